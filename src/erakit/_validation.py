@@ -1,0 +1,84 @@
+"""Small validation helpers shared by all modules (no erakit imports but exceptions)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .exceptions import DataError, ParameterError
+
+
+def as_matrix(value: ArrayLike, name: str, *, shape: tuple[int | None, int | None] | None = None,
+              error: type[Exception] = DataError) -> NDArray[np.float64]:
+    """Return ``value`` as a finite 2-D float array, checking its shape.
+
+    ``shape`` entries of ``None`` are free. The error names ``name`` and both shapes.
+    """
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise error(f"{name} must be numeric; got {type(value).__name__} ({exc})") from None
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    elif arr.ndim == 1:
+        arr = arr.reshape(-1, 1) if shape is None or shape[1] in (None, 1) else arr.reshape(1, -1)
+    if arr.ndim != 2:
+        raise error(f"{name} must be 2-D; got an array with shape {arr.shape}")
+    if shape is not None:
+        for axis, want in enumerate(shape):
+            if want is not None and arr.shape[axis] != want:
+                expected = tuple("any" if s is None else s for s in shape)
+                raise error(f"{name} has shape {arr.shape}; expected {expected}")
+    if not np.all(np.isfinite(arr)):
+        raise error(f"{name} contains NaN or infinite values; remove or repair them first")
+    return arr
+
+
+def check_choice(value: Any, name: str, choices: Sequence[Any]) -> Any:
+    """Raise :class:`ParameterError` unless ``value`` is one of ``choices``."""
+    if value not in choices:
+        allowed = ", ".join(repr(c) for c in choices)
+        raise ParameterError(f"{name} must be one of {allowed}; got {value!r}")
+    return value
+
+
+def check_int(value: Any, name: str, *, minimum: int | None = None,
+              maximum: int | None = None, allow_none: bool = False) -> int | None:
+    """Return ``value`` as an int within bounds, or raise :class:`ParameterError`."""
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ParameterError(f"{name} must be an integer; got {value!r}")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise ParameterError(f"{name} must be >= {minimum}; got {value}")
+    if maximum is not None and value > maximum:
+        raise ParameterError(f"{name} must be <= {maximum}; got {value}")
+    return value
+
+
+def check_positive(value: Any, name: str, *, allow_zero: bool = False) -> float:
+    """Return ``value`` as a finite positive float, or raise :class:`ParameterError`."""
+    try:
+        val = float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name} must be a number; got {value!r}") from None
+    if not np.isfinite(val) or val < 0 or (val == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ParameterError(f"{name} must be a finite number {bound}; got {value!r}")
+    return val
+
+
+def check_names(names: Sequence[str] | None, count: int, kind: str) -> tuple[str, ...]:
+    """Default or validate signal names: ``count`` unique non-empty strings."""
+    if names is None:
+        return tuple(f"{kind}{i + 1}" for i in range(count))
+    names = tuple(str(n) for n in names)
+    if len(names) != count:
+        raise ParameterError(f"{count} {kind} name(s) needed; got {len(names)}: {list(names)}")
+    if len(set(names)) != len(names) or any(not n for n in names):
+        raise ParameterError(f"{kind} names must be unique and non-empty; got {list(names)}")
+    return names

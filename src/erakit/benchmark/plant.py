@@ -1,0 +1,265 @@
+"""The cooling-system benchmark plant and its test simulators.
+
+The plant is the vapor-compression machine of Machado (1996) used by the
+founding paper (continuous time, seconds)::
+
+    G11 = -5.6 / (45 s + 1)                 G12 = 2.5 / (60 s + 1)
+    G21 = 34 (-36 s + 1) / ((26 s + 1)(68 s + 1))
+    G22 = 22 (630 s + 1) / ((80 s + 1)(90 s + 1))
+
+Inputs: ``valve`` (expansion-valve opening, %), ``speed`` (compressor speed, %);
+outputs: ``superheat`` (K) and ``power`` (cooling power, W). McMillan degree 6.
+
+Two noise settings, never to be confused (``benchmark.md``):
+
+* ``"paper"``: Gaussian noise of std ``level`` (default 0.10) x the RMS of each
+  channel's impulse response over the post-step record, added to the Markov
+  parameters after differencing (the founding paper's "10 % white noise");
+* ``"measurement"``: Gaussian noise on the measured outputs, std ``level`` x the
+  largest steady step change of that output over the step tests, added before
+  anything else (what a real plant gives; 0.02 is a good sensor, 0.10 a poor one).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.signal as sig
+from numpy.typing import ArrayLike, NDArray
+
+from .._validation import check_choice, check_int, check_positive
+from ..data import Experiment
+from ..exceptions import ParameterError
+from ..models import StateSpaceModel
+
+__all__ = [
+    "COOLING_INPUTS", "COOLING_OUTPUTS", "COOLING_OPERATING_POINT", "COOLING_TIME_CONSTANTS_S",
+    "cooling_entries", "cooling_plant", "simulate_step_tests", "simulate_impulse_tests",
+]
+
+COOLING_INPUTS = ("valve", "speed")
+COOLING_OUTPUTS = ("superheat", "power")
+#: (valve %, speed %) and (superheat K, power W) at the benchmark's operating point.
+COOLING_OPERATING_POINT = ((40.0, 55.0), (8.0, 1500.0))
+#: The plant's six time constants in seconds.
+COOLING_TIME_CONSTANTS_S = (26.0, 45.0, 60.0, 68.0, 80.0, 90.0)
+
+
+def cooling_entries() -> dict[tuple[int, int], tuple[NDArray[np.float64], NDArray[np.float64]]]:
+    """The four transfer functions as ``{(output, input): (num, den)}``, polynomials in s."""
+    return {
+        (0, 0): (np.array([-5.6]), np.array([45.0, 1.0])),
+        (0, 1): (np.array([2.5]), np.array([60.0, 1.0])),
+        (1, 0): (34.0 * np.array([-36.0, 1.0]), np.polymul([26.0, 1.0], [68.0, 1.0])),
+        (1, 1): (22.0 * np.array([630.0, 1.0]), np.polymul([80.0, 1.0], [90.0, 1.0])),
+    }
+
+
+def _stack(blocks: dict[tuple[int, int], tuple[NDArray, ...]], p: int, q: int):
+    n = sum(b[0].shape[0] for b in blocks.values())
+    A = np.zeros((n, n))
+    B = np.zeros((n, q))
+    C = np.zeros((p, n))
+    D = np.zeros((p, q))
+    i = 0
+    for (r, c), (a, b, cc, d) in sorted(blocks.items()):
+        k = a.shape[0]
+        A[i:i + k, i:i + k], B[i:i + k, c:c + 1], C[r:r + 1, i:i + k] = a, b, cc
+        D[r, c] = d[0, 0]
+        i += k
+    return A, B, C, D
+
+
+def cooling_plant(*, dt: float = 0.0, output_delay_s: ArrayLike = (0.0, 0.0),
+                  operating_point: bool = True, entrywise_discretization: bool = False) -> StateSpaceModel:
+    """The benchmark plant as a state-space model.
+
+    Each of the four entries is realized on its own in controller-canonical form
+    (``scipy.signal.tf2ss``) and the four are stacked block-diagonally: the
+    realization that reproduces the paper's Table 1.
+
+    Parameters
+    ----------
+    dt : float
+        0.0 (default) for the continuous plant, else the ZOH sample time in seconds.
+    output_delay_s : array_like
+        Sensor dead times (superheat, power) in seconds.
+    operating_point : bool
+        Attach the benchmark operating point (valve 40 %, speed 55 %, 8 K, 1500 W).
+    entrywise_discretization : bool
+        For ``dt > 0``: ZOH-discretize each entry's transfer function first and then
+        realize it (the paper's discrete Table 1 realization) instead of
+        discretizing the stacked continuous realization. Same input-output map.
+
+    Examples
+    --------
+    >>> from erakit.benchmark import cooling_plant
+    >>> import numpy as np
+    >>> np.round(cooling_plant().dc_gain(), 6).tolist()
+    [[-5.6, 2.5], [34.0, 22.0]]
+    """
+    dt = check_positive(dt, "dt", allow_zero=True)
+    entries = cooling_entries()
+    if dt > 0 and entrywise_discretization:
+        blocks = {}
+        for key, (num, den) in entries.items():
+            nd, dd, _ = sig.cont2discrete((num, den), dt, method="zoh")
+            blocks[key] = sig.tf2ss(np.squeeze(nd), dd)
+        A, B, C, D = _stack(blocks, 2, 2)
+        cont = None
+    else:
+        A, B, C, D = _stack({k: sig.tf2ss(*v) for k, v in entries.items()}, 2, 2)
+        cont = StateSpaceModel(A, B, C, D, dt=0.0)
+    u0, y0 = COOLING_OPERATING_POINT if operating_point else ((0.0, 0.0), (0.0, 0.0))
+    kw = dict(inputs=COOLING_INPUTS, outputs=COOLING_OUTPUTS, u0=u0, y0=y0,
+              output_delay_s=output_delay_s, provenance={"method": "benchmark plant (Machado 1996)"})
+    if cont is None:
+        return StateSpaceModel(A, B, C, D, dt=dt, **kw)
+    model = cont.replace(**kw)
+    return model.c2d(dt) if dt > 0 else model
+
+
+@dataclass(frozen=True)
+class _Noise:
+    kind: str
+    level: float
+
+
+def _check_noise(noise: str, level: float | None) -> _Noise:
+    check_choice(noise, "noise", ("none", "paper", "measurement"))
+    if noise == "none":
+        return _Noise("none", 0.0)
+    lvl = (0.10 if noise == "paper" else 0.02) if level is None else check_positive(level, "level", allow_zero=True)
+    return _Noise(noise, lvl)
+
+
+def simulate_step_tests(*, noise: str = "none", level: float | None = None, seed: int | None = 0,
+                        n_samples: int = 1500, step_time_s: float = 50.0,
+                        amplitudes: Sequence[float] = (2.0, 5.0), dt: float = 1.0,
+                        output_delay_s: ArrayLike = (0.0, 0.0),
+                        operating_point: tuple[Sequence[float], Sequence[float]] | None = None,
+                        plant: StateSpaceModel | None = None) -> list[Experiment]:
+    """Step tests of the benchmark plant, one per input (the paper's protocol).
+
+    Parameters
+    ----------
+    noise : {"none", "paper", "measurement"}
+        Noise setting (see the module notes).
+    level : float, optional
+        Noise level: 0.10 by default for ``"paper"``, 0.02 for ``"measurement"``.
+    seed : int or None
+        Seed of the noise generator.
+    n_samples : int
+        Samples per test (the record includes the rest period).
+    step_time_s : float
+        Time of the step (the rest period before it gives the operating point).
+    amplitudes : sequence of float
+        Step size on each input, in input units.
+    dt : float
+        Sample time in seconds.
+    output_delay_s : array_like
+        Sensor dead times of (superheat, power), whole multiples of dt.
+    operating_point : (u0, y0), optional
+        Offsets (default the benchmark's: valve 40, speed 55, 8 K, 1500 W).
+    plant : StateSpaceModel, optional
+        Another continuous or discrete plant to test instead (its own dt must match).
+
+    Returns
+    -------
+    list of Experiment
+        One record per input, named ``step_<input>``.
+    """
+    spec = _check_noise(noise, level)
+    n_samples = check_int(n_samples, "n_samples", minimum=3)
+    dt = check_positive(dt, "dt")
+    model = _discrete_plant(plant, dt, output_delay_s, operating_point)
+    q = model.n_inputs
+    amps = np.asarray(amplitudes, dtype=float)
+    if amps.shape != (q,) or np.any(amps == 0):
+        raise ParameterError(f"amplitudes must hold {q} nonzero step sizes; got {list(amplitudes)}")
+    k0 = int(round(step_time_s / dt))
+    if not 1 <= k0 < n_samples - 1:
+        raise ParameterError(f"step_time_s={step_time_s} must leave rest samples before and after the step "
+                             f"within {n_samples} samples of {dt} s")
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_samples) * dt
+    exps = []
+    gain = model.dc_gain()
+    meas_scale = np.max(np.abs(gain * amps[None, :]), axis=1)  # largest steady change per output
+    for j in range(q):
+        u = np.tile(model.u0, (n_samples, 1))
+        u[k0:, j] += amps[j]
+        if spec.kind == "paper":
+            h = model.markov_parameters(n_samples - k0)[:, :, j]
+            rms = np.sqrt(np.mean(h ** 2, axis=0))
+            h_noisy = h + spec.level * rms[None, :] * rng.standard_normal(h.shape)
+            y = np.tile(model.y0, (n_samples, 1))
+            y[k0:] += amps[j] * np.cumsum(h_noisy, axis=0)
+        else:
+            y = model.simulate(u)
+            if spec.kind == "measurement":
+                y = y + spec.level * meas_scale[None, :] * rng.standard_normal(y.shape)
+        exps.append(Experiment(t, u, y, inputs=model.inputs, outputs=model.outputs,
+                               source=f"step_{model.inputs[j]}"))
+    return exps
+
+
+def simulate_impulse_tests(*, noise: str = "none", level: float | None = None, seed: int | None = 0,
+                           n_samples: int = 1500, pulse_time_s: float = 50.0,
+                           areas: Sequence[float] = (2.0, 5.0), dt: float = 1.0,
+                           output_delay_s: ArrayLike = (0.0, 0.0),
+                           operating_point: tuple[Sequence[float], Sequence[float]] | None = None,
+                           plant: StateSpaceModel | None = None) -> list[Experiment]:
+    """One-sample pulse tests, one per input; ``noise`` as in :func:`simulate_step_tests`.
+
+    With ``"measurement"`` noise the std is ``level`` x the peak of each output's
+    pulse responses; with ``"paper"`` noise it is ``level`` x the RMS of the Markov
+    parameters, as for steps.
+    """
+    spec = _check_noise(noise, level)
+    n_samples = check_int(n_samples, "n_samples", minimum=3)
+    dt = check_positive(dt, "dt")
+    model = _discrete_plant(plant, dt, output_delay_s, operating_point)
+    q = model.n_inputs
+    areas = np.asarray(areas, dtype=float)
+    if areas.shape != (q,) or np.any(areas == 0):
+        raise ParameterError(f"areas must hold {q} nonzero pulse areas; got {list(areas)}")
+    k0 = int(round(pulse_time_s / dt))
+    if not 1 <= k0 < n_samples - 1:
+        raise ParameterError(f"pulse_time_s={pulse_time_s} must leave samples before and after the pulse")
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_samples) * dt
+    h = model.markov_parameters(n_samples - k0)
+    peak = np.max(np.abs(h * areas[None, None, :]), axis=(0, 2))
+    exps = []
+    for j in range(q):
+        u = np.tile(model.u0, (n_samples, 1))
+        u[k0, j] += areas[j]
+        hj = h[:, :, j]
+        if spec.kind == "paper":
+            rms = np.sqrt(np.mean(hj ** 2, axis=0))
+            hj = hj + spec.level * rms[None, :] * rng.standard_normal(hj.shape)
+        y = np.tile(model.y0, (n_samples, 1))
+        y[k0:] += areas[j] * hj
+        if spec.kind == "measurement":
+            y = y + spec.level * peak[None, :] * rng.standard_normal(y.shape)
+        exps.append(Experiment(t, u, y, inputs=model.inputs, outputs=model.outputs,
+                               source=f"impulse_{model.inputs[j]}"))
+    return exps
+
+
+def _discrete_plant(plant: StateSpaceModel | None, dt: float, output_delay_s: ArrayLike,
+                    operating_point) -> StateSpaceModel:
+    if plant is None:
+        model = cooling_plant(dt=dt, output_delay_s=output_delay_s)
+    else:
+        model = plant if plant.is_discrete else plant.c2d(dt)
+        if abs(model.dt - dt) > 1e-12 * dt:
+            raise ParameterError(f"plant has dt={model.dt} but dt={dt} was asked for")
+        if np.any(np.asarray(output_delay_s, dtype=float)):
+            model = model.replace(output_delay_s=output_delay_s)
+    if operating_point is not None:
+        model = model.replace(u0=operating_point[0], y0=operating_point[1])
+    return model

@@ -1,0 +1,281 @@
+"""Experiments: measured input/output records, CSV loading, and test recognition.
+
+An :class:`Experiment` holds one uniformly sampled record (time, inputs,
+outputs, names). :func:`load_csv` reads one from a CSV file with a header row,
+validating everything a real file can get wrong. :func:`analyze_experiment`
+recognises what kind of test a record is (a step on one input, a pulse on one
+input, or a general record) and measures its operating point: the mean of the
+inputs and outputs over the rest period before the first input change.
+"""
+
+from __future__ import annotations
+
+import csv
+import difflib
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ._validation import as_matrix, check_names
+from .exceptions import DataError, ExcitationError
+
+__all__ = ["Experiment", "TestInfo", "analyze_experiment", "load_csv", "TEST_KINDS"]
+
+#: The kinds of test :func:`analyze_experiment` recognises.
+TEST_KINDS = ("step", "impulse", "general")
+
+#: Relative tolerance on the sampling interval for a record to count as uniform.
+UNIFORM_RTOL = 1e-4
+#: A pulse lasts at most this many samples (or 2 % of the record, if longer).
+MAX_PULSE_SAMPLES = 5
+
+
+@dataclass(frozen=True, eq=False)
+class Experiment:
+    """One uniformly sampled input/output record.
+
+    Parameters
+    ----------
+    time : array_like, shape (N,)
+        Sample times in seconds, strictly increasing and uniformly spaced.
+    u : array_like, shape (N, q)
+        Inputs in their own units (absolute values, not deviations).
+    y : array_like, shape (N, p)
+        Outputs in their own units.
+    inputs, outputs : sequence of str, optional
+        Signal names.
+    source : str
+        Where the record came from (a file name), used in messages.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from erakit import Experiment
+    >>> t = np.arange(100.0)
+    >>> u = (t >= 10).astype(float)
+    >>> e = Experiment(t, u, 0.5 * u, inputs=["valve"], outputs=["temp"])
+    >>> e.dt, e.n_samples
+    (1.0, 100)
+    """
+
+    time: NDArray[np.float64]
+    u: NDArray[np.float64]
+    y: NDArray[np.float64]
+    inputs: tuple[str, ...] = field(default=())
+    outputs: tuple[str, ...] = field(default=())
+    source: str = "data"
+
+    def __init__(self, time: ArrayLike, u: ArrayLike, y: ArrayLike, *,
+                 inputs: Sequence[str] | None = None, outputs: Sequence[str] | None = None,
+                 source: str = "data") -> None:
+        t = np.ravel(np.asarray(time, dtype=float))
+        u = as_matrix(u, f"{source}: inputs", shape=(t.size, None))
+        y = as_matrix(y, f"{source}: outputs", shape=(t.size, None))
+        if not np.all(np.isfinite(t)):
+            raise DataError(f"{source}: the time column contains NaN or infinite values")
+        if t.size < 2:
+            raise DataError(f"{source}: the record has {t.size} sample(s); at least 2 are needed "
+                            "to know the sample time (and many more to identify a model)")
+        dts = np.diff(t)
+        if np.any(dts <= 0):
+            k = int(np.argmax(dts <= 0))
+            raise DataError(f"{source}: time is not strictly increasing (t={t[k]:g} s is followed by "
+                            f"t={t[k + 1]:g} s at row {k + 2}); sort the record or remove repeated rows")
+        dt = float(np.median(dts))
+        if np.max(np.abs(dts - dt)) > UNIFORM_RTOL * dt:
+            k = int(np.argmax(np.abs(dts - dt)))
+            raise DataError(f"{source}: time is not uniformly sampled (step {dts[k]:g} s at row {k + 2} "
+                            f"against a typical {dt:g} s); resample the record to a fixed sample time")
+        object.__setattr__(self, "time", t)
+        object.__setattr__(self, "u", u)
+        object.__setattr__(self, "y", y)
+        object.__setattr__(self, "inputs", check_names(inputs, u.shape[1], "u"))
+        object.__setattr__(self, "outputs", check_names(outputs, y.shape[1], "y"))
+        object.__setattr__(self, "source", str(source))
+        for a in (t, u, y):
+            a.setflags(write=False)
+
+    @property
+    def dt(self) -> float:
+        """Sample time in seconds (the mean spacing, rounded to 12 significant digits)."""
+        return float(f"{(self.time[-1] - self.time[0]) / (self.time.size - 1):.12g}")
+
+    @property
+    def n_samples(self) -> int:
+        """Number of samples N."""
+        return self.time.size
+
+    def to_csv(self, path: str | os.PathLike[str], *, time_column: str = "time") -> Path:
+        """Write the record as CSV (header row, time column first), atomically."""
+        from .models import write_atomic
+
+        header = [time_column, *self.inputs, *self.outputs]
+        rows = np.column_stack([self.time, self.u, self.y])
+        lines = [",".join(header)] + [",".join(f"{v:.12g}" for v in r) for r in rows]
+        return write_atomic(path, "\n".join(lines) + "\n")
+
+
+def load_csv(path: str | os.PathLike[str], *, inputs: Sequence[str], outputs: Sequence[str],
+             time: str = "time") -> Experiment:
+    """Load one experiment from a CSV file with a header row.
+
+    Parameters
+    ----------
+    path : path-like
+        The CSV file. Columns are named by the header; other columns are ignored.
+    inputs, outputs : sequence of str
+        Column names of the inputs and outputs, in the order the model will use.
+    time : str
+        Name of the time column (seconds, uniformly sampled).
+
+    Raises
+    ------
+    DataError
+        For a missing file, an unknown column (with the closest names offered),
+        non-numeric or empty cells (with row and column), non-uniform time, or a
+        record of fewer than 2 samples.
+    """
+    path = Path(path)
+    inputs, outputs = list(inputs), list(outputs)
+    if not inputs or not outputs:
+        raise DataError("name at least one input and one output column")
+    dup = {c for c in inputs + outputs + [time] if (inputs + outputs + [time]).count(c) > 1}
+    if dup:
+        raise DataError(f"column(s) {sorted(dup)} named more than once among time, inputs and outputs")
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as fh:
+            rows = list(csv.reader(fh))
+    except OSError as exc:
+        raise DataError(f"cannot read {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise DataError(f"{path} is not a UTF-8 text CSV file") from None
+    rows = [r for r in rows if any(c.strip() for c in r)]
+    if not rows:
+        raise DataError(f"{path} is empty; expected a header row and data rows")
+    header = [h.strip() for h in rows[0]]
+    index = {}
+    for name in [time] + inputs + outputs:
+        if name not in header:
+            close = difflib.get_close_matches(name, header, n=3)
+            hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+            raise DataError(f"{path}: no column named {name!r} (columns: {', '.join(header)}){hint}")
+        index[name] = header.index(name)
+    body = rows[1:]
+    if not body:
+        raise DataError(f"{path} has a header but no data rows")
+    cols = [time] + inputs + outputs
+    data = np.empty((len(body), len(cols)))
+    for r, row in enumerate(body):
+        for c, name in enumerate(cols):
+            j = index[name]
+            cell = row[j].strip() if j < len(row) else ""
+            try:
+                val = float(cell)
+            except ValueError:
+                what = "an empty cell" if not cell else f"a non-numeric value {cell!r}"
+                raise DataError(f"{path}: row {r + 2}, column {name!r} has {what}; "
+                                "fix or remove that row") from None
+            if not math.isfinite(val):
+                raise DataError(f"{path}: row {r + 2}, column {name!r} is {cell!r}; erakit needs "
+                                "gap-free records: remove or repair the gap")
+            data[r, c] = val
+    q = len(inputs)
+    return Experiment(data[:, 0], data[:, 1:1 + q], data[:, 1 + q:], inputs=inputs, outputs=outputs,
+                      source=str(path))
+
+
+@dataclass(frozen=True, eq=False)
+class TestInfo:
+    """What kind of test a record is and where it rests.
+
+    Attributes
+    ----------
+    kind : str
+        ``"step"``, ``"impulse"`` or ``"general"``.
+    moving_inputs : tuple of int
+        Indices of the inputs that change during the record.
+    start : int
+        Sample of the first input change (the end of the rest period).
+    u0, y0 : ndarray
+        Operating point: means of inputs and outputs over samples ``0 .. start-1``.
+    amplitude : ndarray, shape (q,)
+        Step size (step test) or pulse area in input-units x samples (impulse
+        test) for each input; zero for inputs that do not move.
+    """
+
+    kind: str
+    moving_inputs: tuple[int, ...]
+    start: int
+    u0: NDArray[np.float64]
+    y0: NDArray[np.float64]
+    amplitude: NDArray[np.float64]
+
+    def describe(self, exp: Experiment) -> str:
+        """One sentence, e.g. ``"step of +2 on valve at t = 50 s"``."""
+        if self.kind == "general":
+            names = ", ".join(exp.inputs[j] for j in self.moving_inputs)
+            return f"general record, inputs moving: {names}"
+        j = self.moving_inputs[0]
+        t = exp.time[self.start]
+        what = "step of" if self.kind == "step" else "pulse of area"
+        return f"{what} {self.amplitude[j]:+.4g} on {exp.inputs[j]} at t = {t:.6g} s"
+
+
+def _input_tolerance(x: NDArray[np.float64]) -> float:
+    """Smallest change of an input that counts as a move (robust to sensor noise)."""
+    scale = max(1.0, float(np.max(np.abs(x))))
+    d = np.diff(x)
+    noise = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2) if d.size else 0.0
+    return max(1e-9 * scale, 5.0 * noise)
+
+
+def analyze_experiment(exp: Experiment) -> TestInfo:
+    """Recognise the test kind of a record and measure its operating point.
+
+    A **step test** moves exactly one input, once, to a new level it then holds.
+    An **impulse test** moves one input away from rest for at most
+    ``max(5, N/50)`` samples and back. Anything else with moving inputs is a
+    **general** record. The rest period is everything before the first change.
+
+    Raises
+    ------
+    ExcitationError
+        If no input moves at all. (The first sample always counts as rest: a
+        record must start before the test does.)
+    """
+    N, q = exp.u.shape
+    first = np.full(q, N)
+    tols = np.empty(q)
+    for j in range(q):
+        x = exp.u[:, j]
+        tols[j] = _input_tolerance(x)
+        moved = np.nonzero(np.abs(x - x[0]) > tols[j])[0]
+        if moved.size:
+            first[j] = moved[0]
+    moving = tuple(int(j) for j in np.nonzero(first < N)[0])
+    if not moving:
+        raise ExcitationError(f"{exp.source}: no input moves in this record ({', '.join(exp.inputs)} "
+                              "are constant); a test needs a step, a pulse or another excitation")
+    start = int(first[list(moving)].min())
+    u0 = exp.u[:start].mean(axis=0)
+    y0 = exp.y[:start].mean(axis=0)
+    amplitude = np.zeros(q)
+    kind = "general"
+    if len(moving) == 1:
+        j = moving[0]
+        dev = exp.u[start:, j] - u0[j]
+        tol = tols[j]
+        level = float(np.median(dev))
+        if abs(level) > tol and np.all(np.abs(dev - level) <= max(tol, 1e-6 * abs(level))):
+            kind, amplitude[j] = "step", float(np.mean(dev))
+        else:
+            active = np.nonzero(np.abs(dev) > tol)[0]
+            span = active[-1] + 1
+            if span <= max(MAX_PULSE_SAMPLES, N // 50) and abs(dev[:span].sum()) > tol:
+                kind, amplitude[j] = "impulse", float(dev[:span].sum())
+    return TestInfo(kind, moving, start, u0, y0, amplitude)

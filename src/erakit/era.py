@@ -1,0 +1,241 @@
+"""The Eigensystem Realization Algorithm (Juang & Pappa 1985).
+
+From Markov parameters ``h`` (``h[0] = D``, ``h[k] = C A^(k-1) B``, shape
+``(L, p, q)``) ERA forms the block Hankel matrices ``H(0)`` and ``H(1)``
+(:mod:`erakit.hankel`), takes the leading ``n`` singular triplets
+``H(0) ~ U_n S_n V_n^T`` and realizes, in balanced coordinates,
+
+    A = S_n^-1/2 U_n^T H(1) V_n S_n^-1/2
+    B = first q columns of S_n^1/2 V_n^T
+    C = first p rows of U_n S_n^1/2
+    D = h[0]
+
+``H(1) V_n`` is computed by the same (dense or FFT) engine as the SVD, so the
+Hankel matrix never needs to exist when it is large. The order is explicit or
+chosen from the singular values against a measured noise floor
+(:mod:`erakit.order`); every mode gets accuracy indicators
+(:mod:`erakit.indicators`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ._validation import check_choice, check_int, check_positive
+from .exceptions import DataError, RealizationError
+from .hankel import HankelOperator, block_hankel, hankel_svd
+from .indicators import modal_indicators
+from .markov import MarkovEstimate, markov_noise_std
+from .models import StateSpaceModel
+from .order import OrderChoice, hankel_noise_floor, select_order
+
+__all__ = ["EraResult", "default_hankel_size", "era"]
+
+#: Default cap on the automatic order.
+MAX_AUTO_ORDER = 40
+
+
+@dataclass(frozen=True, eq=False)
+class EraResult:
+    """The outcome of :func:`era`.
+
+    Attributes
+    ----------
+    model : StateSpaceModel
+        The realized discrete model (balanced ERA coordinates).
+    singular_values : ndarray
+        Singular values of ``H(0)`` that were computed (all of them for the dense
+        engine, the leading ones for the randomized engine), descending.
+    order : OrderChoice
+        The order and why it was chosen.
+    rows, cols : int
+        Block rows and columns of the Hankel matrices.
+    svd_method : str
+        ``"dense"`` or ``"randomized"``.
+    svd_residual : float
+        Accuracy check of the kept singular triplets (relative residual).
+    markov : ndarray, shape (L, p, q)
+        The Markov parameters used.
+    """
+
+    model: StateSpaceModel
+    singular_values: NDArray[np.float64]
+    order: OrderChoice
+    rows: int
+    cols: int
+    svd_method: str
+    svd_residual: float
+    markov: NDArray[np.float64]
+
+    @property
+    def noise_floor(self) -> float:
+        """Estimated noise floor of the singular values."""
+        return self.order.noise_floor
+
+
+def default_hankel_size(h: NDArray[np.float64], noise_std: NDArray[np.float64] | None = None,
+                        *, min_order: int = 1) -> tuple[int, int]:
+    """Block rows and columns for a Markov sequence: half its useful length each.
+
+    On noisy data the useful length is twice the response's extent, the sample by
+    which 99 % of each channel's signal energy (``sum h_k^2 - k sigma^2``, the
+    noise energy removed) has arrived, largest over the channels; beyond it
+    a Hankel matrix only gathers noise, which raises the noise floor above the
+    weaker modes. Noise-free data use the whole record.
+    """
+    L, p, q = h.shape
+    if noise_std is None:
+        noise_std = markov_noise_std(h)
+    usable = L - 1
+    sig2 = np.asarray(noise_std, dtype=float).reshape(-1) ** 2
+    energy = (h[1:] ** 2).reshape(L - 1, -1)
+    if np.any(sig2 > 1e-20 * energy.max(initial=0)) and L > 20:
+        E = np.cumsum(energy - sig2[None, :], axis=0)
+        ends = [int(np.argmax(E[:, c] >= 0.99 * E[:, c].max())) + 1 for c in range(E.shape[1])
+                if E[:, c].max() > 0]
+        if ends:
+            usable = min(usable, max(2 * max(ends), 4 * min_order, 20))
+    rows = max(1, usable // 2)
+    cols = max(1, usable - rows)
+    return rows, cols
+
+
+def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: int | None = None,
+        cols: int | None = None, svd: str = "auto", max_order: int | None = None, dt: float = 1.0,
+        inputs: Sequence[str] | None = None, outputs: Sequence[str] | None = None,
+        provenance: Mapping[str, Any] | None = None) -> EraResult:
+    """Identify a discrete state-space model from Markov parameters by ERA.
+
+    Parameters
+    ----------
+    markov : MarkovEstimate or array_like, shape (L, p, q)
+        Markov parameters, ``h[0] = D``. An estimate from
+        :func:`~erakit.markov_from_experiments` also brings dt, names and the
+        operating point.
+    order : int or "auto"
+        Model order, or ``"auto"`` to count the singular values above the
+        measured noise floor.
+    rows, cols : int, optional
+        Block rows / columns of the Hankel matrix (default
+        :func:`default_hankel_size`). ``rows + cols + 1 <= L`` is required.
+    svd : {"auto", "dense", "randomized"}
+        SVD engine (:func:`erakit.hankel.hankel_svd`).
+    max_order : int, optional
+        Largest order ``"auto"`` may choose (default 40, within the Hankel size).
+    dt : float
+        Sample time in seconds when ``markov`` is a plain array.
+    inputs, outputs : sequence of str, optional
+        Names when ``markov`` is a plain array.
+    provenance : mapping, optional
+        Extra entries for the model's provenance record.
+
+    Returns
+    -------
+    EraResult
+
+    Raises
+    ------
+    RealizationError
+        If the Markov parameters are all zero, too short for the Hankel size,
+        or the order exceeds the Hankel rank.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from erakit import era
+    >>> h = np.zeros((60, 1, 1)); h[1:, 0, 0] = 0.5 * 0.8 ** np.arange(59)
+    >>> res = era(h, order="auto")
+    >>> res.order.order, np.round(res.model.poles().real, 10).tolist()
+    (1, [0.8])
+    """
+    if isinstance(markov, MarkovEstimate):
+        est = markov
+        h = est.h
+        dt, inputs, outputs, u0, y0, noise = est.dt, est.inputs, est.outputs, est.u0, est.y0, est.noise_std
+    else:
+        try:
+            h = np.asarray(markov, dtype=float)
+        except (TypeError, ValueError):
+            raise DataError("Markov parameters must be a numeric array of shape (L, p, q)") from None
+        if h.ndim != 3:
+            raise DataError(f"Markov parameters must have shape (L, p, q); got {h.shape}")
+        dt = check_positive(dt, "dt")
+        u0 = y0 = None
+        noise = None
+    if not np.all(np.isfinite(h)):
+        raise DataError("the Markov parameters contain NaN or infinite values")
+    L, p, q = h.shape
+    if not np.any(h[1:]):
+        raise RealizationError("all Markov parameters h[1:] are zero: the outputs never respond to the "
+                               "inputs, so there is nothing to realize (check the columns and the test)")
+    check_choice(svd, "svd", ("auto", "dense", "randomized"))
+    if noise is None:
+        noise = markov_noise_std(h)
+    auto = order == "auto"
+    if not auto:
+        order = check_int(order, "order", minimum=1)
+    dr, dc = default_hankel_size(h, noise, min_order=1 if auto else int(order))
+    rows = dr if rows is None else check_int(rows, "rows", minimum=1)
+    cols = dc if cols is None else check_int(cols, "cols", minimum=1)
+    if rows + cols + 1 > L:
+        raise RealizationError(f"a {rows} x {cols} block Hankel matrix needs {rows + cols + 1} Markov "
+                               f"parameters (h[0..{rows + cols}]); the record gives {L}. Use fewer rows/cols "
+                               f"(at most {(L - 1) // 2} each) or a longer record")
+    rank_cap = min(rows * p, cols * q)
+    if auto:
+        max_order = MAX_AUTO_ORDER if max_order is None else check_int(max_order, "max_order", minimum=1)
+        max_order = min(max_order, rank_cap)
+        want = max_order
+    else:
+        if order > rank_cap:
+            raise RealizationError(f"order {order} exceeds the rank {rank_cap} a {rows} x {cols} block Hankel "
+                                   f"matrix can have with {p} output(s) and {q} input(s); use more rows/cols "
+                                   "or a lower order")
+        want = order
+    # a few extra triplets show the spectrum beyond the chosen order
+    sv = hankel_svd(h, rows, cols, min(rank_cap, want + 10), method=svd)
+    floor = hankel_noise_floor(h, rows, cols)
+    choice = select_order(sv.spectrum, noise_floor=floor, max_order=want,
+                          order=None if auto else int(order))
+    n = choice.order
+    if sv.s[n - 1] <= 1e-14 * sv.s[0]:
+        raise RealizationError(f"singular value s_{n} of H(0) is zero: the data support at most "
+                               f"{int(np.sum(sv.s > 1e-14 * sv.s[0]))} states; choose a lower order")
+    U, s, V = sv.U[:, :n], sv.s[:n], sv.V[:, :n]
+    A, B, C = _realize(h, rows, cols, U, s, V, sv.method)
+    lam, ind = modal_indicators(A, B, C, U, s, V, rows, cols, p, q)
+    prov = {"method": "era", "hankel_rows": rows, "hankel_cols": cols, "svd": sv.method,
+            "order_rule": choice.rule, "order_reason": choice.reason}
+    prov.update(provenance or {})
+    model = StateSpaceModel(A, B, C, h[0], dt=dt, inputs=inputs, outputs=outputs, u0=u0, y0=y0,
+                            hankel_singular_values=sv.spectrum, provenance=prov)
+    model = model.replace(mode_indicators=_align_indicators(model, lam, ind))
+    return EraResult(model, sv.spectrum, choice, rows, cols, sv.method, sv.residual, h)
+
+
+def _realize(h, rows, cols, U, s, V, method):
+    L, p, q = h.shape
+    if method == "dense":
+        H1V = block_hankel(h, rows, cols, shift=1) @ V
+    else:
+        H1V = HankelOperator(h, rows, cols, shift=1).matmat(V)
+    isq = 1.0 / np.sqrt(s)
+    A = (isq[:, None] * (U.T @ H1V)) * isq[None, :]
+    B = np.sqrt(s)[:, None] * V[:q].T
+    C = U[:p] * np.sqrt(s)[None, :]
+    return A, B, C
+
+
+def _align_indicators(model: StateSpaceModel, lam, ind) -> list[dict[str, float]]:
+    """Indicators in the order of ``model.modes()`` (pairs once, slowest first)."""
+    out = []
+    for m in model.modes():
+        i = int(np.argmin(np.abs(lam - m.eigenvalue)))
+        out.append({k: float(v) for k, v in ind[i].items()})
+    return out
+

@@ -1,0 +1,181 @@
+"""Markov parameters (impulse-response samples) from step and impulse tests.
+
+Layout: ``h`` has shape ``(L, p, q)``; ``h[0] = D`` and ``h[k] = C A^(k-1) B``.
+Column ``j`` of ``h[k]`` is the response at sample ``k`` to a unit pulse on input
+``j`` at ``k = 0``.
+
+* A **step test** on input ``j`` of amplitude ``a`` starting at sample ``k0`` gives
+  ``s_k = y[k0 + k] - y0`` and ``h[0] = s_0 / a``, ``h[k] = (s_k - s_(k-1)) / a``
+  (exact for a zero-order-held input).
+* An **impulse test** (pulse or hammer hit) of area ``a`` (input units x samples)
+  gives ``h[k] = (y[k0 + k] - y0) / a`` (exact for a one-sample pulse).
+
+Several tests of the same input are combined by least squares (weights ``a^2``),
+the minimum-variance average for equal noise.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .data import Experiment, TestInfo, analyze_experiment
+from .exceptions import DataError, ExcitationError
+
+__all__ = ["MarkovEstimate", "markov_from_experiments", "markov_noise_std", "tail_residual"]
+
+
+@dataclass(frozen=True, eq=False)
+class MarkovEstimate:
+    """Markov parameters estimated from one or more tests.
+
+    Attributes
+    ----------
+    h : ndarray, shape (L, p, q)
+        Markov parameters, ``h[0] = D``.
+    dt : float
+        Sample time in seconds.
+    inputs, outputs : tuple of str
+        Signal names.
+    u0, y0 : ndarray
+        Operating point (averaged over the experiments' rest periods).
+    noise_std : ndarray, shape (p, q)
+        Estimated standard deviation of the noise on each channel's Markov
+        parameters (robust, from the tail of the sequence).
+    method : str
+        ``"step"``, ``"impulse"`` or ``"step+impulse"``.
+    tests : tuple of (source, TestInfo)
+        The tests used, in input order.
+    """
+
+    h: NDArray[np.float64]
+    dt: float
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    u0: NDArray[np.float64]
+    y0: NDArray[np.float64]
+    noise_std: NDArray[np.float64]
+    method: str
+    tests: tuple[tuple[str, TestInfo], ...]
+
+    @property
+    def n_samples(self) -> int:
+        """Number of Markov parameters L (including ``h[0]``)."""
+        return self.h.shape[0]
+
+
+def markov_from_experiments(experiments: Sequence[Experiment],
+                            infos: Sequence[TestInfo] | None = None) -> MarkovEstimate:
+    """Markov parameters from step and/or impulse tests, one input moving per test.
+
+    Parameters
+    ----------
+    experiments : sequence of Experiment
+        Records sharing dt, input names and output names. Every input must be
+        moved by at least one of them.
+    infos : sequence of TestInfo, optional
+        Results of :func:`~erakit.analyze_experiment`, if already computed.
+
+    Returns
+    -------
+    MarkovEstimate
+        The sequence is as long as the shortest post-rest part of the tests.
+
+    Raises
+    ------
+    DataError
+        Records with different dt or signal names.
+    ExcitationError
+        A general record (several inputs, or not a step or pulse), or an input
+        that no test moves.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from erakit import Experiment, markov_from_experiments
+    >>> t = np.arange(60.0)
+    >>> u = np.where(t >= 10, 2.0, 0.0)
+    >>> y = np.r_[np.zeros(10), 2 * (1 - 0.5 ** np.arange(1, 51))]   # G(z) = 0.5 / (z - 0.5)
+    >>> est = markov_from_experiments([Experiment(t, u, y)])
+    >>> np.round(est.h[:4, 0, 0], 6).tolist()
+    [0.0, 0.5, 0.25, 0.125]
+    """
+    experiments = list(experiments)
+    if not experiments:
+        raise DataError("no experiment given")
+    ref = experiments[0]
+    for e in experiments[1:]:
+        if e.inputs != ref.inputs or e.outputs != ref.outputs:
+            raise DataError(f"{e.source}: signals {list(e.inputs)} -> {list(e.outputs)} differ from "
+                            f"{ref.source}: {list(ref.inputs)} -> {list(ref.outputs)}")
+        if not math.isclose(e.dt, ref.dt, rel_tol=1e-6):
+            raise DataError(f"{e.source} is sampled at dt={e.dt:g} s but {ref.source} at dt={ref.dt:g} s; "
+                            "all experiments of one identification need the same sample time")
+    infos = [analyze_experiment(e) for e in experiments] if infos is None else list(infos)
+    q, p = len(ref.inputs), len(ref.outputs)
+    per_input: list[list[tuple[NDArray[np.float64], float]]] = [[] for _ in range(q)]
+    kinds = set()
+    for e, info in zip(experiments, infos):
+        if info.kind == "general":
+            raise ExcitationError(f"{e.source}: {info.describe(e)}; the step/impulse path needs one test per "
+                                  "input, each a single step or a single pulse (use method 'okid' for "
+                                  "general records)")
+        j = info.moving_inputs[0]
+        s = e.y[info.start:] - info.y0
+        if info.kind == "step":
+            d = np.diff(s, axis=0, prepend=0.0)
+        else:
+            d = s
+        per_input[j].append((d, info.amplitude[j]))
+        kinds.add(info.kind)
+    missing = [ref.inputs[j] for j in range(q) if not per_input[j]]
+    if missing:
+        raise ExcitationError(f"no test moves input(s) {', '.join(missing)}; add a step or impulse test "
+                              "for each input")
+    L = min(d.shape[0] for col in per_input for d, _ in col)
+    h = np.zeros((L, p, q))
+    for j, col in enumerate(per_input):
+        # least squares over repeated tests: sum a_i d_i / sum a_i^2 (d_i = a_i h + noise)
+        num = sum(a * d[:L] for d, a in col)
+        h[:, :, j] = num / sum(a * a for _, a in col)
+    u0 = np.mean([i.u0 for i in infos], axis=0)
+    y0 = np.mean([i.y0 for i in infos], axis=0)
+    method = "+".join(k for k in ("step", "impulse") if k in kinds)
+    return MarkovEstimate(h, ref.dt, ref.inputs, ref.outputs, u0, y0, markov_noise_std(h), method,
+                          tuple((e.source, i) for e, i in zip(experiments, infos)))
+
+
+def tail_residual(h: NDArray[np.float64], *, tail: float = 0.25) -> NDArray[np.float64]:
+    """The last ``tail`` fraction of ``h`` (at least 16 samples) less a cubic trend, shape (m, p q).
+
+    Where the response has died out this is the noise; the cubic removes a slowly
+    decaying remainder of the response so it is not mistaken for noise.
+    """
+    L = h.shape[0]
+    m = min(L, max(16, int(tail * L)))
+    seg = h[L - m:].reshape(m, -1)
+    t = np.linspace(-1.0, 1.0, m)
+    deg = min(3, m - 1)
+    basis = np.vander(t, deg + 1)
+    coef, *_ = np.linalg.lstsq(basis, seg, rcond=None)
+    return seg - basis @ coef
+
+
+def markov_noise_std(h: NDArray[np.float64], *, tail: float = 0.25) -> NDArray[np.float64]:
+    """Robust noise standard deviation per channel from the tail of ``h``, shape (p, q).
+
+    The smaller of the median-absolute-deviation estimates of :func:`tail_residual`
+    and of its first differences (/ sqrt 2), so what remains of a response is not
+    mistaken for noise.
+    """
+    if h.shape[0] < 8:
+        return np.zeros(h.shape[1:])
+    res = tail_residual(h, tail=tail)
+    mad = 1.4826 * np.median(np.abs(res - np.median(res, axis=0)), axis=0)
+    d = np.diff(res, axis=0)
+    mad_d = 1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0) / math.sqrt(2)
+    return np.minimum(mad, mad_d).reshape(h.shape[1:])

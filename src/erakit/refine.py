@@ -1,0 +1,462 @@
+"""Maximum-likelihood refinement of an ERA model against the measured records.
+
+ERA is fast and needs no initial guess, but on noisy data it is not the
+statistical optimum. :func:`refine` starts from the ERA model and minimises the
+weighted simulation error over all experiments together (an output-error fit,
+the maximum-likelihood estimate for white Gaussian noise on the measured
+signal), with the operating point of every experiment estimated alongside.
+
+Parameterization (well conditioned, stable by construction): the real modal
+form. A real pole is ``z = exp(-exp(r))`` (so ``0 < z < 1``), a complex pair
+``z = exp(-exp(r) + i w)``; each mode has an output vector ``c`` and an input
+vector ``b`` (complex for a pair), so the Markov parameters are
+
+    h[k] = D + sum over real modes  c b^T z^(k-1)  + sum over pairs 2 Re(c b^T z^(k-1)).
+
+The scale ambiguity between ``c`` and ``b`` leaves the Jacobian rank-deficient
+in one direction per mode; the least-squares solver copes, and covariances are
+taken with a pseudo-inverse, which is exact for the identifiable quantities
+reported (time constants, frequencies, damping, DC gains, step responses).
+
+The noise model is chosen from the data: if the Markov parameters' tail noise
+has lag-1 autocorrelation near -0.5, the noise entered the measured outputs
+(differencing a step made it MA(1)) and the raw records are fitted; if it is
+white, the noise sits on the Markov parameters themselves (the founding paper's
+setting) and the differenced records are fitted. Either way the fitted errors
+are white, which is what makes least squares maximum likelihood.
+
+Uncertainty: asymptotic (Gauss-Newton) covariance ``s^2 (J^T W J)^+`` with the
+per-output residual variances, propagated to derived quantities by the delta
+method; 95 % intervals are +-1.96 standard deviations.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import fft as sfft
+from scipy.optimize import least_squares
+
+from .data import Experiment, TestInfo
+from .exceptions import ParameterError, RealizationError
+from .markov import markov_noise_std, tail_residual
+from .models import StateSpaceModel
+
+__all__ = ["Refinement", "refine", "noise_domain"]
+
+Z95 = 1.959963984540054
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where each mode's parameters sit in the parameter vector."""
+    kinds: tuple[str, ...]      # "real" or "pair" per mode
+    offsets: tuple[int, ...]    # start of each mode's block
+    n_modal: int                # parameters of the modes
+    d_mask: NDArray[np.bool_]   # which D entries are free
+    p: int
+    q: int
+    n_exp: int
+
+    @property
+    def n_params(self) -> int:
+        return self.n_modal + int(self.d_mask.sum()) + self.n_exp * self.p
+
+
+@dataclass(frozen=True, eq=False)
+class Refinement:
+    """The refined model and its uncertainty.
+
+    Attributes
+    ----------
+    model : StateSpaceModel
+        The refined model in real modal form (slowest mode first).
+    initial_cost, cost : float
+        Weighted sum of squared errors before and after.
+    domain : str
+        ``"raw"`` (measured outputs fitted) or ``"differenced"``.
+    noise_std : ndarray, shape (p,)
+        Residual standard deviation per output, in the fitted domain.
+    covariance : ndarray
+        Asymptotic covariance of the parameter vector.
+    y0 : ndarray, shape (n_experiments, p)
+        Estimated operating-point outputs of each experiment.
+    n_iterations : int
+    n_residuals : int
+        Number of fitted residuals (samples x outputs).
+    """
+
+    model: StateSpaceModel
+    initial_cost: float
+    cost: float
+    domain: str
+    noise_std: NDArray[np.float64]
+    covariance: NDArray[np.float64]
+    y0: NDArray[np.float64]
+    n_iterations: int
+    n_residuals: int
+    _theta: NDArray[np.float64]
+    _layout: _Layout
+    _n_markov: int
+
+    def _jac_of(self, fun, eps: float = 1e-6) -> NDArray[np.float64]:
+        th = self._theta
+        f0 = np.asarray(fun(th), dtype=float).ravel()
+        J = np.empty((f0.size, th.size))
+        for k in range(th.size):
+            step = eps * max(1.0, abs(th[k]))
+            t2 = th.copy()
+            t2[k] += step
+            J[:, k] = (np.asarray(fun(t2), dtype=float).ravel() - f0) / step
+        return J
+
+    def _interval(self, fun) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        f0 = np.asarray(fun(self._theta), dtype=float)
+        J = self._jac_of(fun)
+        var = np.einsum("ij,jk,ik->i", J, self.covariance, J)
+        return f0, Z95 * np.sqrt(np.maximum(var, 0)).reshape(f0.shape)
+
+    def dc_gain_interval(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """DC gain (p, q) and the half-width of its 95 % interval."""
+        lay = self._layout
+        return self._interval(lambda th: _dc_gain(th, lay))
+
+    def time_constant_interval(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Time constants (s) of the real modes, slowest first, and 95 % half-widths."""
+        lay, dt = self._layout, self.model.dt
+        idx = [i for i, k in enumerate(lay.kinds) if k == "real"]
+        return self._interval(lambda th: np.array([dt / math.exp(th[lay.offsets[i]]) for i in idx]))
+
+    def frequency_interval(self) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                           NDArray[np.float64], NDArray[np.float64]]:
+        """Frequencies (Hz) and damping ratios of the pairs, with 95 % half-widths."""
+        lay, dt = self._layout, self.model.dt
+        idx = [i for i, k in enumerate(lay.kinds) if k == "pair"]
+
+        def fz(th):
+            out = []
+            for i in idx:
+                o = lay.offsets[i]
+                s = complex(-math.exp(th[o]), th[o + 1]) / dt
+                out.append((abs(s) / (2 * math.pi), -s.real / abs(s)))
+            return np.array(out).reshape(-1, 2)
+        val, half = self._interval(fz)
+        return val[:, 0], half[:, 0], val[:, 1], half[:, 1]
+
+    def step_response_interval(self, n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Unit-step responses (n, p, q) (delays excluded) and 95 % half-widths."""
+        lay = self._layout
+        return self._interval(lambda th: np.cumsum(_markov(th, lay, n, self.model.dt), axis=0))
+
+
+def noise_domain(h: NDArray[np.float64]) -> str:
+    """``"raw"`` if the Markov tail noise looks differenced (lag-1 correlation < -0.25), else ``"differenced"``."""
+    res = tail_residual(h)
+    num = np.sum(res[1:] * res[:-1], axis=0)
+    den = np.sum(res * res, axis=0)
+    ok = den > 0
+    if not ok.any():
+        return "raw"
+    rho = float(np.median(num[ok] / den[ok]))
+    return "raw" if rho < -0.25 else "differenced"
+
+
+def _layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int):
+    lam, Psi = np.linalg.eig(model.A)
+    Bm = np.linalg.solve(Psi, model.B)
+    Cm = model.C @ Psi
+    p, q = model.n_outputs, model.n_inputs
+    order = np.argsort(-np.abs(lam))
+    kinds, offsets, theta, done = [], [], [], set()
+    pos = 0
+    for i in order:
+        if i in done:
+            continue
+        z = lam[i]
+        done.add(i)
+        if abs(z.imag) > 1e-9 * max(1, abs(z)):
+            j = next(k for k in order if k not in done and abs(lam[k] - np.conj(z)) < 1e-6 * max(1, abs(z)))
+            done.add(j)
+            if z.imag < 0:
+                i, z = j, lam[j]
+            s = np.log(z)
+            r = math.log(max(-s.real, 1e-8))
+            c, b = Cm[:, i], Bm[i]
+            theta += [r, s.imag, *c.real, *c.imag, *b.real, *b.imag]
+            kinds.append("pair")
+            offsets.append(pos)
+            pos += 2 + 2 * p + 2 * q
+        else:
+            zr = z.real
+            if not 0 < zr < 1:
+                raise RealizationError(f"refinement needs stable, non-aliased poles; the ERA model has z = {zr:.6g}. "
+                                       "Choose a lower order or switch refinement off")
+            r = math.log(-math.log(zr))
+            c, b = Cm[:, i].real, Bm[i].real
+            theta += [r, *c, *b]
+            kinds.append("real")
+            offsets.append(pos)
+            pos += 1 + p + q
+    theta += list(model.D[free_d])
+    lay = _Layout(tuple(kinds), tuple(offsets), pos, free_d, p, q, n_exp)
+    theta = np.array(theta, dtype=float)
+    # c b^T is invariant under c -> a c, b -> b / a: fix the largest entry of each b
+    fixed = np.zeros(theta.size, bool)
+    for kind, o in zip(kinds, offsets):
+        if kind == "real":
+            jb = o + 1 + p
+            fixed[jb + int(np.argmax(np.abs(theta[jb: jb + q])))] = True
+        else:
+            jb = o + 2 + 2 * p
+            mag = np.hypot(theta[jb: jb + q], theta[jb + q: jb + 2 * q])
+            j = int(np.argmax(mag))
+            fixed[jb + j] = fixed[jb + q + j] = True
+    return lay, theta, fixed
+
+
+def _modes(th: NDArray[np.float64], lay: _Layout):
+    p, q = lay.p, lay.q
+    for kind, o in zip(lay.kinds, lay.offsets):
+        if kind == "real":
+            z = math.exp(-math.exp(min(th[o], 6.0)))
+            yield kind, z, th[o + 1: o + 1 + p], th[o + 1 + p: o + 1 + p + q]
+        else:
+            z = np.exp(complex(-math.exp(min(th[o], 6.0)), th[o + 1]))
+            c = th[o + 2: o + 2 + p] + 1j * th[o + 2 + p: o + 2 + 2 * p]
+            b = th[o + 2 + 2 * p: o + 2 + 2 * p + q] + 1j * th[o + 2 + 2 * p + q: o + 2 + 2 * p + 2 * q]
+            yield kind, z, c, b
+
+
+def _D(th, lay):
+    D = np.zeros((lay.p, lay.q))
+    D[lay.d_mask] = th[lay.n_modal: lay.n_modal + int(lay.d_mask.sum())]
+    return D
+
+
+def _markov(th: NDArray[np.float64], lay: _Layout, n: int, dt: float) -> NDArray[np.float64]:
+    h = np.zeros((n, lay.p, lay.q))
+    h[0] = _D(th, lay)
+    k = np.arange(n - 1)
+    for kind, z, c, b in _modes(th, lay):
+        zk = z ** k
+        R = np.outer(c, b)
+        if kind == "real":
+            h[1:] += zk[:, None, None] * R[None]
+        else:
+            h[1:] += 2 * np.real(zk[:, None, None] * R[None])
+    return h
+
+
+def _markov_jacobian(th: NDArray[np.float64], lay: _Layout, n: int) -> NDArray[np.float64]:
+    """d h / d theta for the modal and D parameters, shape (n_modal + n_D, n, p, q)."""
+    p, q = lay.p, lay.q
+    nd = int(lay.d_mask.sum())
+    J = np.zeros((lay.n_modal + nd, n, p, q))
+    k = np.arange(n - 1)
+    eye_p, eye_q = np.eye(p), np.eye(q)
+    for (kind, z, c, b), o in zip(_modes(th, lay), lay.offsets):
+        zk = z ** k
+        R = np.outer(c, b)
+        rate = -math.exp(min(th[o], 6.0))  # dz/dr = rate z
+        if kind == "real":
+            J[o, 1:] = (k * zk * rate)[:, None, None] * R[None]
+            J[o + 1: o + 1 + p, 1:] = zk[None, :, None, None] * (eye_p[:, :, None] * b[None, None, :])[:, None]
+            J[o + 1 + p: o + 1 + p + q, 1:] = zk[None, :, None, None] * (c[None, :, None] * eye_q[:, None, :])[:, None]
+        else:
+            kz = k * zk
+            J[o, 1:] = 2 * np.real((kz * rate)[:, None, None] * R[None])
+            J[o + 1, 1:] = 2 * np.real((1j * kz)[:, None, None] * R[None])
+            dc = eye_p[:, :, None] * b[None, None, :]          # (p, p, q): d(c b^T)/dc_a
+            db = c[None, :, None] * eye_q[:, None, :]          # (q, p, q)
+            base = o + 2
+            J[base: base + p, 1:] = 2 * np.real(zk[None, :, None, None] * dc[:, None])
+            J[base + p: base + 2 * p, 1:] = 2 * np.real(1j * zk[None, :, None, None] * dc[:, None])
+            base += 2 * p
+            J[base: base + q, 1:] = 2 * np.real(zk[None, :, None, None] * db[:, None])
+            J[base + q: base + 2 * q, 1:] = 2 * np.real(1j * zk[None, :, None, None] * db[:, None])
+    idx = np.argwhere(lay.d_mask)
+    for m, (a, b_) in enumerate(idx):
+        J[lay.n_modal + m, 0, a, b_] = 1.0
+    return J
+
+
+def _dc_gain(th, lay):
+    G = _D(th, lay).astype(complex)
+    for kind, z, c, b in _modes(th, lay):
+        R = np.outer(c, b) / (1 - z)
+        G = G + (R if kind == "real" else 2 * R.real)
+    return G.real
+
+
+def _to_model(th, lay, template: StateSpaceModel) -> StateSpaceModel:
+    blocks_A, Bs, Cs = [], [], []
+    for kind, z, c, b in _modes(th, lay):
+        if kind == "real":
+            blocks_A.append(np.array([[z]]))
+            Bs.append(b[None, :])
+            Cs.append(c[:, None])
+        else:
+            # real form of the pair: states (Re x, Im x) with x' = z x + b u, y = 2 Re(c x)
+            blocks_A.append(np.array([[z.real, -z.imag], [z.imag, z.real]]))
+            Bs.append(np.vstack([b.real, b.imag]))
+            Cs.append(np.column_stack([2 * c.real, -2 * c.imag]))
+    from scipy.linalg import block_diag
+    A = block_diag(*blocks_A)
+    return template.replace(A=A, B=np.vstack(Bs), C=np.hstack(Cs), D=_D(th, lay))
+
+
+def _conv(h_cols: NDArray[np.float64], du: NDArray[np.float64], N: int, n_fft: int) -> NDArray[np.float64]:
+    """y[k] = sum_j sum_i h[i, :, j] du[k - i, j] for k < N (zero initial state)."""
+    Hf = sfft.rfft(h_cols, n=n_fft, axis=0)          # (F, p, q)
+    Uf = sfft.rfft(du, n=n_fft, axis=0)              # (F, q)
+    Yf = sum(Hf[:, :, j] * Uf[:, j, None] for j in range(du.shape[1]) if np.any(du[:, j]))
+    if isinstance(Yf, int):  # no input moves in this record
+        return np.zeros((N, h_cols.shape[1]))
+    return sfft.irfft(Yf, n=n_fft, axis=0)[:N]
+
+
+def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Sequence[TestInfo], *,
+           domain: str = "auto", markov: NDArray[np.float64] | None = None,
+           max_nfev: int = 100) -> Refinement:
+    """Refine ``model`` to the minimum weighted simulation error on ``experiments``.
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        Initial model (from ERA), discrete, with stable non-aliased poles.
+    experiments, tests : sequences
+        The records and their recognised tests (operating points are starting
+        values; each experiment's ``y0`` is estimated).
+    domain : {"auto", "raw", "differenced"}
+        Fit the measured outputs or their first differences; ``"auto"`` decides
+        from the noise of ``markov`` (see :func:`noise_domain`).
+    markov : ndarray, optional
+        Markov parameters used to decide the domain.
+    max_nfev : int
+        Budget of model evaluations of the solver.
+
+    Returns
+    -------
+    Refinement
+    """
+    if domain not in ("auto", "raw", "differenced"):
+        raise ParameterError(f"domain must be 'auto', 'raw' or 'differenced'; got {domain!r}")
+    if domain == "auto":
+        domain = noise_domain(markov) if markov is not None else "raw"
+    exps = list(experiments)
+    p, q, dt = model.n_outputs, model.n_inputs, model.dt
+    din, dout = model.input_delay, model.output_delay
+    # deviations of the inputs from each test's rest level
+    dus = [e.u - i.u0 for e, i in zip(exps, tests)]
+    N_max = max(e.n_samples for e in exps)
+    n_fft = sfft.next_fast_len(2 * N_max, real=True)
+    # D is estimated only where the data show a direct feedthrough above the noise
+    if markov is not None:
+        free_d = np.abs(markov[0]) > 3 * markov_noise_std(markov) + 1e-12 * np.abs(markov).max()
+    else:
+        free_d = np.abs(model.D) > 0
+    lay, th0_modal, fixed_modal = _layout_from(model, free_d, len(exps))
+    y0_init = np.array([i.y0 for i in tests])
+    theta0 = np.concatenate([th0_modal, y0_init.ravel()])
+    ys = [np.asarray(e.y, dtype=float) for e in exps]
+    dmax = int(max(din.max(initial=0) + dout.max(initial=0), 0))
+    nh = N_max + dmax
+
+    raw = domain == "raw"
+    n_y0 = len(exps) * p if raw else 0
+    if not raw:
+        theta0 = theta0[: theta0.size - len(exps) * p]  # offsets cancel in differences
+
+    def shift(h):
+        # delays move every channel's sequence right; works on (..., n, p, q)
+        if not (din.any() or dout.any()):
+            return h
+        out = np.zeros_like(h)
+        for a in range(p):
+            for b in range(q):
+                d = int(dout[a] + din[b])
+                out[..., d:, a, b] = h[..., : h.shape[-3] - d, a, b]
+        return out
+
+    def y0_of(th):
+        return th[th.size - n_y0:].reshape(len(exps), p) if raw else y0_init
+
+    def fun_raw(th):
+        h = shift(_markov(th, lay, nh, dt))
+        out = []
+        for du, y0, y in zip(dus, y0_of(th), ys):
+            r = y - y0 - _conv(h[: y.shape[0]], du, y.shape[0], n_fft)
+            out.append(r if raw else np.diff(r, axis=0))
+        return out
+
+    def jac_raw(th):
+        Jh = shift(_markov_jacobian(th, lay, nh))        # (P, nh, p, q)
+        P = Jh.shape[0]
+        Hf = sfft.rfft(Jh, n=n_fft, axis=1)               # (P, F, p, q)
+        blocks = []
+        for e, (du, y) in enumerate(zip(dus, ys)):
+            N = y.shape[0]
+            Uf = sfft.rfft(du, n=n_fft, axis=0)
+            Gf = sum(Hf[..., j] * Uf[None, :, j, None] for j in range(q) if np.any(du[:, j]))
+            G = -sfft.irfft(Gf, n=n_fft, axis=1)[:, :N] if not isinstance(Gf, int) else np.zeros((P, N, p))
+            if raw:
+                Gy = np.zeros((n_y0, N, p))
+                for a in range(p):
+                    Gy[e * p + a, :, a] = -1.0
+                G = np.concatenate([G, Gy], axis=0)
+            else:
+                G = np.diff(G, axis=1)
+            blocks.append(G)
+        return blocks
+
+    def flat(blocks_r, scale):
+        return np.concatenate([(r / scale).ravel() for r in blocks_r])
+
+    def flat_jac(blocks_j, scale):
+        # rows ordered like flat(): sample-major, then output
+        return np.concatenate([(G / scale[None, None, :]).reshape(G.shape[0], -1).T for G in blocks_j], axis=0)
+
+    theta_start = theta0.copy()
+    free = np.ones(theta0.size, bool)
+    free[: fixed_modal.size] = ~fixed_modal
+
+    def full(x):
+        th = theta0.copy()
+        th[free] = x
+        return th
+
+    scale = np.ones(p)
+    for pass_ in range(2):
+        sol = least_squares(lambda x: flat(fun_raw(full(x)), scale), theta0[free],
+                            jac=lambda x: flat_jac(jac_raw(full(x)), scale)[:, free], method="trf",
+                            x_scale="jac", max_nfev=max_nfev, xtol=1e-9, ftol=1e-9, gtol=1e-9)
+        theta0 = full(sol.x)
+        R = np.vstack(fun_raw(theta0))
+        new_scale = np.sqrt(np.mean(R ** 2, axis=0))
+        new_scale = np.where(new_scale > 0, new_scale, 1.0)
+        if pass_ == 0:
+            # the second pass weights each output by its own residual noise (ML for unknown variances)
+            scale = new_scale
+    r0 = flat(fun_raw(theta_start), scale)
+    initial_cost = float(r0 @ r0)
+    J = np.zeros((sol.jac.shape[0], theta0.size))
+    J[:, free] = sol.jac
+    # covariance of theta for residuals normalised by their std: (J^T J)^+ (fixed entries get 0)
+    cov = np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True)
+    th = theta0
+    y0s = y0_of(th)
+    if not raw:
+        # offsets cancel in differences: estimate them from the levels, given the dynamics
+        h = shift(_markov(th, lay, nh, dt))
+        y0s = np.array([(y - _conv(h[: y.shape[0]], du, y.shape[0], n_fft)).mean(axis=0)
+                        for du, y in zip(dus, ys)])
+    refined = _to_model(th, lay, model).replace(y0=y0s.mean(axis=0))
+    prov = dict(refined.provenance)
+    prov.update({"refinement": f"output-error ({domain} records), {sol.nfev} evaluations"})
+    refined = refined.replace(provenance=prov, mode_indicators=model.mode_indicators)
+    return Refinement(refined, initial_cost, float(sol.cost * 2), domain, new_scale, cov, y0s,
+                      int(sol.nfev), int(sol.fun.size), th, lay, nh)
