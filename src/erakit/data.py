@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_matrix, check_names
+from ._validation import as_matrix, check_names, write_atomic
 from .exceptions import DataError, ExcitationError
 
 __all__ = ["Experiment", "TestInfo", "analyze_experiment", "load_csv", "TEST_KINDS"]
@@ -112,8 +112,6 @@ class Experiment:
 
     def to_csv(self, path: str | os.PathLike[str], *, time_column: str = "time") -> Path:
         """Write the record as CSV (header row, time column first), atomically."""
-        from .models import write_atomic
-
         header = [time_column, *self.inputs, *self.outputs]
         rows = np.column_stack([self.time, self.u, self.y])
         lines = [",".join(header)] + [",".join(f"{v:.12g}" for v in r) for r in rows]
@@ -129,7 +127,8 @@ def load_csv(path: str | os.PathLike[str], *, inputs: Sequence[str], outputs: Se
     path : path-like
         The CSV file. Columns are named by the header; other columns are ignored.
     inputs, outputs : sequence of str
-        Column names of the inputs and outputs, in the order the model will use.
+        Column names of the inputs and outputs, in the order the model will use
+        (``outputs`` may be empty, e.g. to simulate a model on recorded inputs).
     time : str
         Name of the time column (seconds, uniformly sampled).
 
@@ -142,8 +141,8 @@ def load_csv(path: str | os.PathLike[str], *, inputs: Sequence[str], outputs: Se
     """
     path = Path(path)
     inputs, outputs = list(inputs), list(outputs)
-    if not inputs or not outputs:
-        raise DataError("name at least one input and one output column")
+    if not inputs:
+        raise DataError("name at least one input column")
     dup = {c for c in inputs + outputs + [time] if (inputs + outputs + [time]).count(c) > 1}
     if dup:
         raise DataError(f"column(s) {sorted(dup)} named more than once among time, inputs and outputs")
@@ -207,6 +206,8 @@ class TestInfo:
         Step size (step test) or pulse area in input-units x samples (impulse
         test) for each input; zero for inputs that do not move.
     """
+
+    __test__ = False  # not a pytest test class, despite the name
 
     kind: str
     moving_inputs: tuple[int, ...]

@@ -94,7 +94,8 @@ def default_hankel_size(h: NDArray[np.float64], noise_std: NDArray[np.float64] |
     usable = L - 1
     sig2 = np.asarray(noise_std, dtype=float).reshape(-1) ** 2
     energy = (h[1:] ** 2).reshape(L - 1, -1)
-    if np.any(sig2 > 1e-20 * energy.max(initial=0)) and L > 20:
+    # noise below 1e-9 of the response is rounding, not noise: keep the whole record
+    if np.any(sig2 > 1e-18 * energy.max(initial=0)) and L > 20:
         E = np.cumsum(energy - sig2[None, :], axis=0)
         ends = [int(np.argmax(E[:, c] >= 0.99 * E[:, c].max())) + 1 for c in range(E.shape[1])
                 if E[:, c].max() > 0]

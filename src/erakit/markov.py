@@ -99,7 +99,7 @@ def markov_from_experiments(experiments: Sequence[Experiment],
     >>> from erakit import Experiment, markov_from_experiments
     >>> t = np.arange(60.0)
     >>> u = np.where(t >= 10, 2.0, 0.0)
-    >>> y = np.r_[np.zeros(10), 2 * (1 - 0.5 ** np.arange(1, 51))]   # G(z) = 0.5 / (z - 0.5)
+    >>> y = np.r_[np.zeros(11), 2 * (1 - 0.5 ** np.arange(1, 50))]   # G(z) = 0.5 / (z - 0.5), ZOH
     >>> est = markov_from_experiments([Experiment(t, u, y)])
     >>> np.round(est.h[:4, 0, 0], 6).tolist()
     [0.0, 0.5, 0.25, 0.125]

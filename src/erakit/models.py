@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +32,7 @@ import numpy as np
 import scipy.linalg as la
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_matrix, check_names, check_positive
+from ._validation import as_matrix, check_names, check_positive, write_atomic
 from .exceptions import ModelError, ModelFileError, ParameterError
 
 __all__ = ["Mode", "ModalTable", "StateSpaceModel", "load_model", "FORMAT"]
@@ -153,7 +152,7 @@ class StateSpaceModel:
     >>> import numpy as np
     >>> from erakit import StateSpaceModel
     >>> m = StateSpaceModel([[0.9]], [[1.0]], [[0.5]], [[0.0]], dt=1.0)
-    >>> float(m.dc_gain()[0, 0])
+    >>> round(float(m.dc_gain()[0, 0]), 12)
     5.0
     >>> m.modes()[0].describe()
     'real, tau = 9.491 s'
@@ -170,9 +169,14 @@ class StateSpaceModel:
         p, q = D.shape
         A = np.asarray(A, dtype=float)
         n = A.shape[0] if A.size else 0
-        A = as_matrix(A.reshape(n, n), "A", shape=(n, n), error=ModelError)
-        B = as_matrix(np.asarray(B, dtype=float).reshape(n, q), "B", shape=(n, q), error=ModelError)
-        C = as_matrix(np.asarray(C, dtype=float).reshape(p, n), "C", shape=(p, n), error=ModelError)
+
+        def mat(M: ArrayLike, name: str, shape: tuple[int, int]) -> NDArray[np.float64]:
+            M = np.asarray(M, dtype=float)
+            if M.size == 0 and 0 in shape:
+                return M.reshape(shape)  # a 0-state model has empty A, B, C
+            return as_matrix(M, name, shape=shape, error=ModelError)
+
+        A, B, C = mat(A, "A", (n, n)), mat(B, "B", (n, q)), mat(C, "C", (p, n))
         try:
             self.dt = check_positive(dt, "dt", allow_zero=True)
         except ParameterError as exc:
@@ -521,24 +525,6 @@ class StateSpaceModel:
 
 
 # ---------------------------------------------------------------- helpers
-def write_atomic(path: str | os.PathLike[str], text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file and a rename."""
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    if not directory.is_dir():
-        raise ParameterError(f"cannot write {path}: folder {directory} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
 def _jsonable(obj: Any) -> Any:
     if isinstance(obj, Mapping):
         return {str(k): _jsonable(v) for k, v in obj.items()}

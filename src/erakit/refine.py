@@ -42,7 +42,7 @@ from scipy import fft as sfft
 from scipy.optimize import least_squares
 
 from .data import Experiment, TestInfo
-from .exceptions import ParameterError, RealizationError
+from .exceptions import ParameterError
 from .markov import markov_noise_std, tail_residual
 from .models import StateSpaceModel
 
@@ -184,17 +184,16 @@ def _layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int):
             if z.imag < 0:
                 i, z = j, lam[j]
             s = np.log(z)
-            r = math.log(max(-s.real, 1e-8))
+            r = math.log(max(-s.real, 1e-4))  # unstable pairs start just inside the unit circle
             c, b = Cm[:, i], Bm[i]
             theta += [r, s.imag, *c.real, *c.imag, *b.real, *b.imag]
             kinds.append("pair")
             offsets.append(pos)
             pos += 2 + 2 * p + 2 * q
         else:
-            zr = z.real
-            if not 0 < zr < 1:
-                raise RealizationError(f"refinement needs stable, non-aliased poles; the ERA model has z = {zr:.6g}. "
-                                       "Choose a lower order or switch refinement off")
+            # an unstable or aliased ERA pole (noise) starts inside the stable, non-aliased range:
+            # the parameterization keeps it there and the fit decides where it goes
+            zr = float(np.clip(abs(z.real), 1e-3, 1 - 1e-4))
             r = math.log(-math.log(zr))
             c, b = Cm[:, i].real, Bm[i].real
             theta += [r, *c, *b]

@@ -106,7 +106,11 @@ def cooling_plant(*, dt: float = 0.0, output_delay_s: ArrayLike = (0.0, 0.0),
         blocks = {}
         for key, (num, den) in entries.items():
             nd, dd, _ = sig.cont2discrete((num, den), dt, method="zoh")
-            blocks[key] = sig.tf2ss(np.squeeze(nd), dd)
+            nd = np.squeeze(nd)
+            # ZOH leaves a leading numerator coefficient at rounding level: drop it
+            while nd.size > 1 and abs(nd[0]) <= 1e-12 * np.max(np.abs(nd)):
+                nd = nd[1:]
+            blocks[key] = sig.tf2ss(nd, dd)
         A, B, C, D = _stack(blocks, 2, 2)
         cont = None
     else:

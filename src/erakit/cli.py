@@ -1,0 +1,182 @@
+"""The ``erakit`` command line: a thin layer over the library.
+
+Commands: ``identify``, ``simulate``, ``demo``. Every failure the user can fix
+ends with one line ``erakit: error: ...`` on stderr and exit status 2; nothing
+is written unless everything succeeded (files are written atomically, after
+all computation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .exceptions import ErakitError, ParameterError
+
+__all__ = ["main"]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, no usage dump
+        raise ParameterError(f"{message} (see 'erakit {self.prog.split()[-1]} --help')"
+                             if " " in self.prog else f"{message} (see 'erakit --help')")
+
+
+def _names(text: str, what: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise ParameterError(f"--{what} needs a comma-separated list of column names")
+    return names
+
+
+def _order(text: str) -> int | str:
+    if text == "auto":
+        return "auto"
+    try:
+        val = int(text)
+    except ValueError:
+        raise ParameterError(f"--order must be a positive integer or 'auto'; got {text!r}") from None
+    if val < 1:
+        raise ParameterError(f"--order must be a positive integer or 'auto'; got {text!r}")
+    return val
+
+
+def _check_out(path: str, *, suffix: str | None = None) -> Path:
+    p = Path(path)
+    if p.exists() and p.is_dir():
+        raise ParameterError(f"output {path} is a folder; give a file name")
+    if not p.parent.exists():
+        raise ParameterError(f"cannot write {path}: folder {p.parent} does not exist")
+    return p
+
+
+def _build() -> _Parser:
+    parser = _Parser(prog="erakit", description="Control-ready state-space models from plant tests (ERA).")
+    parser.add_argument("--version", action="version", version=f"erakit {__version__}")
+    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
+
+    p = sub.add_parser("identify", help="identify a model from CSV test records")
+    p.add_argument("files", nargs="+", help="CSV files, one test each (header row, time column)")
+    p.add_argument("--inputs", required=True, help="input column names, comma-separated")
+    p.add_argument("--outputs", required=True, help="output column names, comma-separated")
+    p.add_argument("--time", default="time", help="time column (seconds; default 'time')")
+    p.add_argument("--order", default="auto", help="model order or 'auto' (default)")
+    p.add_argument("--method", default="auto", choices=["auto", "step", "impulse"],
+                   help="test kind; 'auto' recognises it from the data")
+    p.add_argument("--rows", type=int, help="Hankel block rows (default: from the data)")
+    p.add_argument("--cols", type=int, help="Hankel block columns (default: from the data)")
+    p.add_argument("--no-refine", action="store_true", help="skip the maximum-likelihood refinement")
+    p.add_argument("-o", "--output", required=True, help="model file to write (JSON, erakit-model/1)")
+    p.add_argument("--report", help="also write an HTML report")
+
+    p = sub.add_parser("simulate", help="simulate a model on the inputs of a CSV file")
+    p.add_argument("model", help="model file (erakit-model/1)")
+    p.add_argument("file", help="CSV file with the model's input columns and a time column")
+    p.add_argument("--time", default="time", help="time column (default 'time')")
+    p.add_argument("-o", "--output", required=True, help="CSV file to write (time, inputs, simulated outputs)")
+
+    p = sub.add_parser("demo", help="the cooling benchmark end to end: tests, identification, report")
+    p.add_argument("--out", default="demo-report", help="folder for report.html and model.json")
+    p.add_argument("--seed", type=int, default=0, help="noise seed of the paper-noise tests")
+    return parser
+
+
+def _identify(args: argparse.Namespace) -> int:
+    from .data import load_csv
+    from .identify import identify
+
+    inputs, outputs = _names(args.inputs, "inputs"), _names(args.outputs, "outputs")
+    order = _order(args.order)
+    out = _check_out(args.output)
+    rep = _check_out(args.report) if args.report else None
+    exps = [load_csv(f, inputs=inputs, outputs=outputs, time=args.time) for f in args.files]
+    ident = identify(exps, method=args.method, order=order, rows=args.rows, cols=args.cols,
+                     refine=not args.no_refine)
+    html = None
+    if rep is not None:
+        from .report import identification_report
+
+        html = identification_report(ident)
+    ident.model.save(out)
+    if rep is not None:
+        from ._validation import write_atomic
+
+        write_atomic(rep, html)
+    print(ident.summary())
+    print(f"wrote {out}" + (f" and {rep}" if rep else ""))
+    return 0
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from .data import Experiment, load_csv
+    from .models import load_model
+
+    model = load_model(args.model)
+    out = _check_out(args.output)
+    exp = load_csv(args.file, inputs=list(model.inputs), outputs=[], time=args.time)
+    if abs(exp.dt - model.dt) > 1e-6 * model.dt:
+        raise ParameterError(f"{args.file} is sampled at dt={exp.dt:g} s but the model has dt={model.dt:g} s; "
+                             "resample the inputs to the model's sample time")
+    y = model.simulate(exp.u)
+    Experiment(exp.time, exp.u, y, inputs=model.inputs, outputs=model.outputs, source=str(out)).to_csv(
+        out, time_column=args.time)
+    print(f"simulated {exp.n_samples} samples of {', '.join(model.outputs)}; wrote {out}")
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from .benchmark import COOLING_INPUTS, COOLING_OUTPUTS, cooling_plant, simulate_step_tests
+    from .benchmark.paper import reproduce_paper
+    from .identify import identify
+    from ._validation import write_atomic
+    from .report import paper_report
+    from .validation import step_fit
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ParameterError(f"--out {out} exists and is not a folder")
+    t0 = time.perf_counter()
+    tests = simulate_step_tests()  # the realistic test: offsets, rest 50 s, steps +2 / +5, 1500 samples
+    ident = identify(tests)
+    repro = reproduce_paper(seed=args.seed)
+    units = dict(zip(COOLING_INPUTS + COOLING_OUTPUTS, ("%", "%", "K", "W")))
+    html = paper_report(repro, ident, units=units)
+    out.mkdir(parents=True, exist_ok=True)
+    for e in tests:
+        e.to_csv(out / f"{e.source}.csv")
+    ident.model.save(out / "model.json")
+    write_atomic(out / "report.html", html)
+    fits = step_fit(ident.model, cooling_plant(dt=1.0))
+    print(ident.summary())
+    print(f"Table 1: " + ", ".join(f"{k} {v[0]:.4e} / {v[1]:.4e}" for k, v in repro.table1.items()))
+    print(f"benchmark score (min unit-step fit): clean {fits.min():.4f} %, "
+          f"paper noise {step_fit(repro.noisy.model, repro.plant).min():.2f} %")
+    print(f"wrote {out / 'report.html'}, {out / 'model.json'} and the test records ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status."""
+    parser = _build()
+    try:
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return 2
+        return {"identify": _identify, "simulate": _simulate, "demo": _demo}[args.command](args)
+    except ErakitError as exc:
+        print(f"erakit: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("erakit: error: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,147 @@
+"""Figures: pure functions that draw on a given matplotlib Axes (or a new Figure) and return it.
+
+matplotlib is imported lazily and only through its object-oriented API (no
+pyplot state), so importing erakit never touches a display or global settings.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["figure", "figure_png", "plot_experiment", "plot_response_grid", "plot_singular_values"]
+
+_COLORS = ("#1f4e9c", "#d1495b", "#2e8b57", "#8e6c8a", "#e09f3e", "#555555")
+
+
+def figure(width: float = 7.5, height: float = 4.0) -> Any:
+    """A new matplotlib Figure not registered with pyplot (safe headless)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=110, layout="constrained")
+    return fig
+
+
+def figure_png(fig: Any) -> str:
+    """The figure as a base64 PNG data URI for an HTML ``img`` tag."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _label(name: str, units: Mapping[str, str] | None) -> str:
+    u = (units or {}).get(name)
+    return f"{name} [{u}]" if u else name
+
+
+def plot_singular_values(s: NDArray[np.float64], *, order: int | None = None, noise_floor: float | None = None,
+                         title: str = "Hankel singular values", ax: Any = None, n_show: int = 40) -> Any:
+    """Singular values of H(0) on a log scale, with the chosen order and the noise floor."""
+    if ax is None:
+        ax = figure(6.0, 3.4).add_subplot()
+    s = np.asarray(s, dtype=float)[:n_show]
+    idx = np.arange(1, s.size + 1)
+    ax.semilogy(idx, np.maximum(s, 1e-300), "o-", color=_COLORS[0], ms=4, lw=1, label="singular values")
+    if order:
+        ax.semilogy(idx[:order], s[:order], "o", color=_COLORS[1], ms=6, label=f"kept: order {order}")
+        ax.axvline(order + 0.5, color=_COLORS[1], ls=":", lw=1)
+    if noise_floor and noise_floor > 0:
+        ax.axhline(noise_floor, color=_COLORS[5], ls="--", lw=1, label=f"noise floor {noise_floor:.3g}")
+    ax.set_xlabel("index i")
+    ax.set_ylabel("singular value s_i")
+    ax.set_title(title, fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    return ax
+
+
+def plot_response_grid(t: NDArray[np.float64], curves: Sequence[tuple[str, NDArray[np.float64], str]],
+                       inputs: Sequence[str], outputs: Sequence[str], *, title: str,
+                       units: Mapping[str, str] | None = None, kind: str = "step",
+                       fig: Any = None, bands: Mapping[str, NDArray[np.float64]] | None = None) -> Any:
+    """A p x q grid of responses (one panel per input-output channel).
+
+    Parameters
+    ----------
+    t : ndarray, shape (n,)
+        Time in seconds.
+    curves : sequence of (label, array (n, p, q), matplotlib style)
+    kind : str
+        ``"step"`` or ``"impulse"``: labels the y axes (unit-step / unit-pulse response).
+    bands : mapping label -> half-width array (n, p, q), optional
+        Shaded 95 % intervals around the curve of that label.
+    """
+    p, q = len(outputs), len(inputs)
+    if fig is None:
+        fig = figure(3.6 * q + 0.6, 2.5 * p + 0.6)
+    axes = fig.subplots(p, q, squeeze=False, sharex=True)
+    for i in range(p):
+        for j in range(q):
+            ax = axes[i, j]
+            for c, (label, y, style) in enumerate(curves):
+                ax.plot(t, y[:, i, j], style, lw=1.2, label=label, color=_COLORS[c % len(_COLORS)],
+                        ms=2 if "." in style or "o" in style else None)
+                if bands and label in bands:
+                    hw = bands[label][:, i, j]
+                    ax.fill_between(t, y[:, i, j] - hw, y[:, i, j] + hw, color=_COLORS[c % len(_COLORS)],
+                                    alpha=0.2, lw=0)
+            per = f"{(units or {}).get(outputs[i], '')}/{(units or {}).get(inputs[j], '')}".strip("/")
+            ax.set_title(f"{inputs[j]} -> {outputs[i]}", fontsize=9)
+            ax.set_ylabel(f"{outputs[i]}" + (f" [{per}]" if per and per != "/" else ""), fontsize=8)
+            ax.grid(True, alpha=0.3)
+            ax.tick_params(labelsize=8)
+            if i == p - 1:
+                ax.set_xlabel("time [s]", fontsize=8)
+    axes[0, 0].legend(fontsize=7)
+    what = "unit-step response" if kind == "step" else "unit-pulse response (Markov parameters)"
+    fig.suptitle(f"{title}: {what}", fontsize=10)
+    return fig
+
+
+def plot_experiment(t: NDArray[np.float64], u: NDArray[np.float64], y: NDArray[np.float64],
+                    y_model: NDArray[np.float64] | None, inputs: Sequence[str], outputs: Sequence[str], *,
+                    title: str, fits: Sequence[float] | None = None,
+                    units: Mapping[str, str] | None = None, fig: Any = None) -> Any:
+    """Inputs (top row) and measured vs simulated outputs of one record."""
+    p, q = len(outputs), len(inputs)
+    cols = max(p, q)
+    if fig is None:
+        fig = figure(3.4 * cols + 0.6, 4.8)
+    axes = fig.subplots(2, cols, squeeze=False, sharex=True)
+    for j in range(cols):
+        ax = axes[0, j]
+        if j < q:
+            ax.plot(t, u[:, j], color=_COLORS[2], lw=1.2)
+            ax.set_ylabel(_label(inputs[j], units), fontsize=8)
+            ax.set_title(f"input {inputs[j]}", fontsize=9)
+        else:
+            ax.set_visible(False)
+        ax.grid(True, alpha=0.3)
+        ax.tick_params(labelsize=8)
+    for i in range(cols):
+        ax = axes[1, i]
+        if i < p:
+            ax.plot(t, y[:, i], ".", ms=1.5, color=_COLORS[5], label="measured")
+            if y_model is not None:
+                ax.plot(t, y_model[:, i], color=_COLORS[1], lw=1.3, label="model")
+            ttl = f"output {outputs[i]}"
+            if fits is not None:
+                ttl += f" (fit {fits[i]:.2f} %)"
+            ax.set_title(ttl, fontsize=9)
+            ax.set_ylabel(_label(outputs[i], units), fontsize=8)
+            ax.set_xlabel("time [s]", fontsize=8)
+            ax.legend(fontsize=7)
+        else:
+            ax.set_visible(False)
+        ax.grid(True, alpha=0.3)
+        ax.tick_params(labelsize=8)
+    fig.suptitle(title, fontsize=10)
+    return fig

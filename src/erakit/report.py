@@ -1,0 +1,262 @@
+"""The HTML report: one self-contained page (figures embedded as PNG, no network needed).
+
+:func:`identification_report` renders an :class:`~erakit.Identification`;
+:func:`paper_report` renders the cooling benchmark's paper reproduction. Both
+return the HTML text; writing it is the caller's (atomic) business.
+"""
+
+from __future__ import annotations
+
+import html
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .identify import Identification
+from .models import StateSpaceModel
+from .plots import figure_png, plot_experiment, plot_response_grid, plot_singular_values
+from .validation import step_fit
+
+__all__ = ["identification_report", "paper_report", "SECTIONS"]
+
+#: Section ids every identification report has (checked by the browser test).
+SECTIONS = ("data", "singular-values", "modes", "model-vs-data", "step-responses", "warnings", "provenance")
+
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:2em auto;
+padding:0 1em;color:#222;line-height:1.45}
+h1{font-size:1.6em;margin-bottom:.2em}h2{font-size:1.25em;border-bottom:1px solid #ccc;padding-bottom:.2em;
+margin-top:1.8em}h3{font-size:1.05em}
+table{border-collapse:collapse;margin:.6em 0;font-size:.92em}td,th{border:1px solid #ccc;padding:.25em .6em;
+text-align:right}th{background:#f2f4f8}td.l,th.l{text-align:left}
+img{max-width:100%;height:auto;display:block;margin:.5em 0}
+.note{color:#555;font-size:.92em}.warn{background:#fff6e0;border-left:4px solid #e09f3e;padding:.4em .8em;
+margin:.4em 0}.ok{color:#2e7d32}.bad{color:#c62828}
+nav a{margin-right:1em}
+@media print{nav{display:none}h2{page-break-before:auto}img{page-break-inside:avoid}}
+"""
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[Any]], *, left: int = 1) -> str:
+    def cell(tag: str, v: Any, i: int) -> str:
+        cls = ' class="l"' if i < left else ""
+        return f"<{tag}{cls}>{html.escape(str(v))}</{tag}>"
+
+    head = "".join(cell("th", h, i) for i, h in enumerate(header))
+    body = "".join("<tr>" + "".join(cell("td", v, i) for i, v in enumerate(r)) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _img(fig: Any, alt: str) -> str:
+    return f'<img src="{figure_png(fig)}" alt="{html.escape(alt)}">'
+
+
+def _page(title: str, sections: Sequence[tuple[str, str, str]], intro: str = "") -> str:
+    nav = " ".join(f'<a href="#{sid}">{html.escape(name)}</a>' for sid, name, _ in sections)
+    body = "".join(f'<section id="{sid}"><h2>{html.escape(name)}</h2>{content}</section>'
+                   for sid, name, content in sections)
+    return (f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"
+            f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>"
+            f"<h1>{html.escape(title)}</h1><p class=\"note\">erakit {__version__}</p>{intro}"
+            f"<nav>{nav}</nav>{body}</body></html>\n")
+
+
+def _modes_table(model: StateSpaceModel, ident: Identification | None = None) -> str:
+    ci_tau = ci_f = None
+    if ident is not None and ident.refinement is not None:
+        ci_tau = ident.refinement.time_constant_interval()
+        ci_f = ident.refinement.frequency_interval()
+    rows = []
+    i_real = i_pair = 0
+    for k, m in enumerate(model.modes(), 1):
+        ind = m.indicators
+        tau = f = zeta = ""
+        if m.kind == "real":
+            tau = f"{m.time_constant_s:.5g}"
+            if ci_tau is not None and i_real < ci_tau[0].size:
+                tau += f" ± {ci_tau[1][i_real]:.2g}"
+            i_real += 1
+        elif m.kind == "complex":
+            f, zeta = f"{m.frequency_hz:.5g}", f"{m.damping_ratio:.4f}"
+            if ci_f is not None and i_pair < ci_f[0].size:
+                f += f" ± {ci_f[1][i_pair]:.2g}"
+                zeta += f" ± {ci_f[3][i_pair]:.2g}"
+            i_pair += 1
+        z = m.eigenvalue
+        zs = f"{z.real:.6f}" + (f" ± {abs(z.imag):.6f}j" if m.kind == "complex" else "")
+        rows.append([k, m.kind, zs, tau, f, zeta, "yes" if m.stable else "NO",
+                     *(f"{ind[key]:.3f}" if key in ind else "" for key in ("EMAC", "EMACO", "MPC", "MSV", "CMI"))])
+    note = ("<p class=\"note\">Real poles are first-order modes, described by their time constant; MPC is 1 by "
+            "construction for them and says nothing. Indicators (Juang &amp; Pappa) come from the ERA "
+            "realization; 1 = fully supported by the data.")
+    if ci_tau is not None:
+        note += " ± values are 95 % confidence half-widths (asymptotic, from the refinement's Jacobian)."
+    note += "</p>"
+    return _table(["#", "kind", "pole z", "time constant [s]", "freq [Hz]", "damping", "stable",
+                   "EMAC", "EMACO", "MPC", "MSV", "CMI"], rows, left=2) + note
+
+
+def identification_report(ident: Identification, *, title: str = "erakit identification report",
+                          units: Mapping[str, str] | None = None, truth: StateSpaceModel | None = None,
+                          extra_sections: Sequence[tuple[str, str, str]] = ()) -> str:
+    """The HTML report of an identification.
+
+    Parameters
+    ----------
+    ident : Identification
+    units : mapping of signal name to unit, optional
+        Used in axis labels.
+    truth : StateSpaceModel, optional
+        A known plant (benchmarks): step responses are compared and scored against it.
+    extra_sections : sequence of (id, heading, html)
+        Appended after the standard sections.
+    """
+    model = ident.model
+    sections = []
+    # data
+    rows = []
+    for e, t in zip(ident.experiments, ident.tests):
+        op = ", ".join(f"{n} = {v:.6g}" for n, v in zip(e.inputs + e.outputs, np.r_[t.u0, t.y0]))
+        rows.append([e.source, t.kind, t.describe(e), f"{e.dt:g}", e.n_samples, t.start, op])
+    data_html = _table(["record", "test", "detected", "dt [s]", "samples", "rest samples", "operating point"],
+                       rows, left=3)
+    sections.append(("data", "Data and detected tests", data_html))
+    # singular values
+    er = ident.era
+    fig_sv = plot_singular_values(er.singular_values, order=er.order.order, noise_floor=er.noise_floor,
+                                  title=f"H(0), {er.rows} x {er.cols} blocks ({er.svd_method} SVD)")
+    sv_html = (_img(fig_sv.figure, "Hankel singular values") +
+               f"<p><b>Order {er.order.order}</b> ({html.escape(er.order.rule)}): {html.escape(er.order.reason)}.</p>")
+    sections.append(("singular-values", "Hankel singular values and order", sv_html))
+    sections.append(("modes", "Modes", _modes_table(model, ident)))
+    # model vs data
+    mv = []
+    for e, t, fits in zip(ident.experiments, ident.tests, ident.fits):
+        y_hat = model.simulate(e.u - t.u0, deviation=True) + t.y0
+        fig = plot_experiment(e.time, e.u, e.y, y_hat, e.inputs, e.outputs, title=f"{e.source}: model against data",
+                              fits=fits, units=units)
+        mv.append(_img(fig, f"model against {e.source}"))
+    mv.append("<p class=\"note\">Simulation from rest at each record's operating point (no initial-state "
+              "estimation); fit = 100 (1 - ||y - yhat|| / ||y - mean y||).</p>")
+    sections.append(("model-vs-data", "Model against the data", "".join(mv)))
+    # step responses
+    n = max(50, min(ident.markov.n_samples, 4000))
+    tt = np.arange(n) * model.dt
+    curves = [("model", model.step_response(n), "-")]
+    bands = None
+    if ident.refinement is not None:
+        _, hw = ident.refinement.step_response_interval(n)
+        if model.has_delays:
+            from .models import _delay_markov
+            hw = _delay_markov(hw, model.input_delay, model.output_delay)
+        bands = {"model": hw}
+    step_html = ""
+    if truth is not None:
+        tr = truth if truth.is_discrete else truth.c2d(model.dt)
+        curves.insert(0, ("true plant", tr.step_response(n), "--"))
+        fits = step_fit(model, truth)
+        rows = [[model.outputs[i], *(f"{fits[i, j]:.3f}" for j in range(model.n_inputs))]
+                for i in range(model.n_outputs)]
+        step_html += ("<p>Unit-step fit against the true plant over 1000 s (benchmark score), %:</p>" +
+                      _table(["output \\ input", *model.inputs], rows))
+    fig = plot_response_grid(tt, curves, model.inputs, model.outputs, title="Step-response matrix",
+                             units=units, bands=bands)
+    gain = model.dc_gain()
+    rows = [[model.outputs[i], *(f"{gain[i, j]:.5g}" for j in range(model.n_inputs))] for i in range(model.n_outputs)]
+    if ident.refinement is not None:
+        _, hw = ident.refinement.dc_gain_interval()
+        rows = [[model.outputs[i], *(f"{gain[i, j]:.5g} ± {hw[i, j]:.2g}" for j in range(model.n_inputs))]
+                for i in range(model.n_outputs)]
+    step_html = (_img(fig, "step-response matrix") + ("<p class=\"note\">Shaded: 95 % confidence band.</p>"
+                 if bands else "") + "<h3>DC gain</h3>" + _table(["output \\ input", *model.inputs], rows) + step_html)
+    sections.append(("step-responses", "Step responses and DC gain", step_html))
+    warn = "".join(f'<div class="warn">{html.escape(w)}</div>' for w in ident.warnings) or \
+        '<p class="ok">No warnings.</p>'
+    sections.append(("warnings", "Warnings", warn))
+    prov = model.provenance
+    rows = [[k, v if not isinstance(v, (list, tuple)) else ", ".join(map(str, v))] for k, v in prov.items()]
+    sections.append(("provenance", "Provenance", _table(["item", "value"], rows, left=2)))
+    sections.extend(extra_sections)
+    return _page(title, sections)
+
+
+def paper_report(repro: Any, ident: Identification, *, units: Mapping[str, str]) -> str:
+    """The demo report: the identification of the realistic test plus the paper's tables and Figures 4-12."""
+    from .benchmark.paper import TABLE1_PAPER
+
+    plant = repro.plant
+    cont = plant.d2c()
+    names_in, names_out = plant.inputs, plant.outputs
+    n = 600
+    t = np.arange(n) * plant.dt
+    figs = []
+
+    def add(num: int, caption: str, fig: Any) -> None:
+        figs.append(f"<h3>Figure {num}. {html.escape(caption)}</h3>{_img(fig, caption)}")
+
+    clean_m, noisy_m = repro.clean.model, repro.noisy.model
+    add(4, "Impulse responses of the discrete (ZOH) plant",
+        plot_response_grid(t, [("plant (ZOH, Ts = 1 s)", plant.impulse_response(n), "-")], names_in, names_out,
+                           title="Plant", units=units, kind="impulse"))
+    add(5, "Step responses of the plant: continuous and discrete",
+        plot_response_grid(t, [("continuous", cont.step_response(n), "-"),
+                               ("discrete (ZOH)", plant.step_response(n), "--")], names_in, names_out,
+                           title="Plant", units=units))
+    add(6, "Impulse responses: plant and ERA model from clean step tests",
+        plot_response_grid(t, [("plant", plant.impulse_response(n), "-"), ("ERA model", clean_m.impulse_response(n), "--")],
+                           names_in, names_out, title="Clean data", units=units, kind="impulse"))
+    add(7, "Step responses: plant and ERA model from clean step tests",
+        plot_response_grid(t, [("plant", plant.step_response(n), "-"), ("ERA model", clean_m.step_response(n), "--")],
+                           names_in, names_out, title="Clean data", units=units))
+    add(8, "Step responses: continuous plant and the continuous (d2c) ERA model",
+        plot_response_grid(t, [("continuous plant", cont.step_response(n), "-"),
+                               ("d2c of ERA model", clean_m.d2c().step_response(n), "--")],
+                           names_in, names_out, title="Continuous time", units=units))
+    fig9 = plot_singular_values(repro.hsv_clean, order=clean_m.n_states, title="Figure 9: singular values, "
+                                "clean data, 1000 x 1000 block Hankel", n_show=12)
+    add(9, "Hankel singular values, clean data (1000 x 1000 blocks)", fig9.figure)
+    fig10 = plot_singular_values(repro.hsv_noisy, title="Figure 10: singular values, 10 % paper noise, "
+                                 "1000 x 1000 block Hankel", n_show=12)
+    add(10, "Hankel singular values, 10 % paper noise (1000 x 1000 blocks)", fig10.figure)
+    add(11, "Impulse responses: noisy Markov parameters, plant and erakit model",
+        plot_response_grid(t, [("noisy data", repro.noisy.markov.h[:n], "."), ("plant", plant.impulse_response(n), "-"),
+                               ("erakit model", noisy_m.impulse_response(n), "--")],
+                           names_in, names_out, title="Paper noise", units=units, kind="impulse"))
+    add(12, "Step responses: plant and erakit model from the noisy tests",
+        plot_response_grid(t, [("plant", plant.step_response(n), "-"), ("erakit model", noisy_m.step_response(n), "--")],
+                           names_in, names_out, title="Paper noise", units=units))
+    t1 = repro.table1
+    rows = []
+    for key, label in (("continuous", "continuous"), ("discrete", "discrete")):
+        for k, what in enumerate(("controllability", "observability")):
+            ours, paper = t1[key][k], TABLE1_PAPER[key][k]
+            rows.append([label, what, f"{ours:.4e}", f"{paper:.4e}", "yes" if f"{ours:.4e}" == f"{paper:.4e}" else "NO"])
+    zc = t1["discrete_zoh_of_continuous"]
+    table_html = (_table(["model", "matrix", "erakit", "paper", "4 digits agree"], rows, left=2) +
+                  f"<p class=\"note\">Realization: each entry realized alone in controller-canonical form "
+                  f"(scipy.signal.tf2ss) and stacked block-diagonally; for the discrete figures each entry is "
+                  f"ZOH-discretized first. ZOH-discretizing the continuous realization instead gives "
+                  f"{zc[0]:.4e} / {zc[1]:.4e}: condition numbers depend on the basis.</p>")
+    hsv_rows = [[i + 1, f"{a:.4g}", f"{b:.4g}"] for i, (a, b) in enumerate(zip(repro.hsv_clean[:8], repro.hsv_noisy[:8]))]
+    fits_clean = step_fit(clean_m, plant)
+    fits_noisy = step_fit(noisy_m, plant)
+    score_rows = [["clean", clean_m.n_states, f"{fits_clean.min():.4f}"],
+                  ["10 % paper noise", noisy_m.n_states, f"{fits_noisy.min():.2f}"]]
+    taus = ", ".join(f"{v:.6g}" for v in clean_m.d2c().modes().time_constants_s)
+    paper_html = (
+        "<h3>Table 1. Condition numbers (2-norm)</h3>" + table_html +
+        "<h3>Singular values of Figures 9 and 10</h3>" +
+        _table(["i", "clean", "10 % paper noise"], hsv_rows, left=0) +
+        "<h3>Scores (minimum over the four channels of the unit-step fit, %)</h3>" +
+        _table(["data", "order", "min fit %"], score_rows) +
+        f"<p>Time constants of the d2c clean model: {taus} s.</p>" + "".join(figs))
+    extra = [("paper", "Paper reproduction: Table 1 and Figures 4-12", paper_html)]
+    intro = ("<p>The built-in cooling benchmark (Machado 1996 plant; valve and compressor speed in, superheat and "
+             "cooling power out) identified end to end from simulated step tests, and the founding paper's "
+             "tables and figures reproduced.</p>")
+    page = identification_report(ident, title="erakit demo: the cooling benchmark", units=units,
+                                 truth=plant.replace(u0=ident.model.u0, y0=ident.model.y0), extra_sections=extra)
+    return page.replace("<nav>", intro + "<nav>", 1)

@@ -1,0 +1,64 @@
+"""The public surface is pinned, and imports flow one way down the layers."""
+
+import ast
+from pathlib import Path
+
+import erakit
+
+SRC = Path(erakit.__file__).parent
+
+PUBLIC = [
+    "DataError", "EraResult", "ErakitError", "ExcitationError", "Experiment", "HankelOperator",
+    "Identification", "MarkovEstimate", "ModalTable", "Mode", "ModelError", "ModelFileError",
+    "OrderChoice", "ParameterError", "RealizationError", "StateSpaceModel", "TestInfo",
+    "__version__", "analyze_experiment", "block_hankel", "default_hankel_size", "era", "fit_percent",
+    "hankel_svd", "identify", "load_csv", "load_model", "markov_from_experiments", "select_order",
+    "simulation_fit", "step_fit",
+]
+
+# each module may import only from modules of a lower layer number
+LAYERS = {
+    "exceptions": 0, "_validation": 1, "data": 2, "models": 2, "markov": 3, "hankel": 3,
+    "indicators": 3, "order": 4, "era": 5, "refine": 5, "validation": 5, "identify": 6,
+    "benchmark": 7, "plots": 8, "report": 9, "cli": 10,
+}
+
+
+def test_public_api_is_pinned():
+    assert erakit.__all__ == sorted(PUBLIC)
+    for name in erakit.__all__:
+        assert hasattr(erakit, name)
+
+
+def _imports(path):
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.level >= 1 and node.module:
+            yield node.module.split(".")[0], node.level
+        elif isinstance(node, ast.ImportFrom) and node.level >= 1:
+            for a in node.names:
+                yield a.name, node.level
+
+
+def test_imports_flow_one_way():
+    for path in SRC.rglob("*.py"):
+        rel = path.relative_to(SRC)
+        mod = rel.parts[0].removesuffix(".py")
+        if mod == "__init__":
+            continue
+        here = LAYERS[mod]
+        for target, level in _imports(path):
+            if mod == "benchmark" and level == 1:
+                continue  # inside the benchmark package
+            if target == "__version__" or target not in LAYERS:
+                continue
+            allowed = LAYERS[target] < here or (mod == "benchmark" and target in ("identify", "hankel"))
+            assert allowed, f"{rel} imports {target} (layer {LAYERS[target]} >= {here})"
+
+
+def test_matplotlib_and_control_are_lazy():
+    import subprocess
+    import sys
+    code = "import erakit, sys; print('matplotlib' in sys.modules, 'control' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "False"]

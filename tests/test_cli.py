@@ -1,0 +1,131 @@
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from erakit import Experiment, load_model
+from erakit.benchmark import simulate_step_tests
+from erakit.cli import main
+
+IO = ["--inputs", "valve,speed", "--outputs", "superheat,power"]
+
+
+@pytest.fixture
+def step_files(tmp_path):
+    return [str(e.to_csv(tmp_path / f"{e.source}.csv")) for e in simulate_step_tests()]
+
+
+def run(argv, capsys):
+    code = main(argv)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_identify_auto_order(step_files, tmp_path, capsys):
+    out = tmp_path / "model.json"
+    rep = tmp_path / "r.html"
+    code, stdout, err = run(["identify", *step_files, *IO, "--order", "auto", "-o", str(out),
+                             "--report", str(rep)], capsys)
+    assert code == 0, err
+    m = load_model(out)
+    assert m.n_states == 6 and m.inputs == ("valve", "speed")
+    obj = json.loads(out.read_text())
+    assert obj["provenance"]["input_files"] == step_files and len(obj["modes"]) == 6
+    assert "order 6" in stdout and rep.read_text().startswith("<!DOCTYPE html>")
+
+
+def test_simulate_round_trip(step_files, tmp_path, capsys):
+    model = tmp_path / "m.json"
+    assert main(["identify", *step_files, *IO, "-o", str(model)]) == 0
+    out = tmp_path / "sim.csv"
+    code, _, err = run(["simulate", str(model), step_files[0], "-o", str(out)], capsys)
+    assert code == 0, err
+    from erakit import load_csv
+    sim = load_csv(out, inputs=["valve", "speed"], outputs=["superheat", "power"])
+    meas = load_csv(step_files[0], inputs=["valve", "speed"], outputs=["superheat", "power"])
+    np.testing.assert_allclose(sim.y, meas.y, atol=1e-6)
+
+
+def one_line_error(code, out_path, err, match):
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("erakit: error: "), err
+    assert match in lines[0], lines[0]
+    assert out_path is None or not out_path.exists()
+
+
+def _csv(tmp_path, name, t, u, y):
+    return str(Experiment(t, u, y, inputs=["valve", "speed"], outputs=["superheat", "power"]).to_csv(tmp_path / name))
+
+
+@pytest.mark.parametrize("case,match", [
+    ("nan", "gap"), ("text", "non-numeric"), ("column", "no column named 'power'"),
+    ("nonuniform", "not uniformly sampled"), ("decreasing", "not strictly increasing"),
+    ("single", "1 sample"), ("constant", "no input moves"), ("general", "step tests and impulse"),
+    ("short", "needs 2001 Markov parameters"), ("missing", "cannot read"), ("order", "--order"),
+])
+def test_identify_bad_input(case, match, step_files, tmp_path, capsys):
+    files = list(step_files)
+    text = Path(files[0]).read_text()
+    bad = tmp_path / "bad.csv"
+    extra = []
+    if case == "nan":
+        bad.write_text(text.replace("\n10,", "\n10,nan,", 1).replace("nan,40", "nan", 1))
+    elif case == "text":
+        lines = text.splitlines()
+        lines[5] = lines[5].rsplit(",", 1)[0] + ",hot"
+        bad.write_text("\n".join(lines))
+    elif case == "column":
+        bad.write_text(text.replace(",power", ",pwr", 1))
+    elif case == "nonuniform":
+        bad.write_text(text.replace("\n10,", "\n10.5,", 1))
+    elif case == "decreasing":
+        bad.write_text(text.replace("\n10,", "\n8,", 1))
+    elif case == "single":
+        bad.write_text("\n".join(text.splitlines()[:2]))
+    elif case == "constant":
+        t = np.arange(100.0)
+        files = [_csv(tmp_path, "c.csv", t, np.tile([40.0, 55.0], (100, 1)), np.zeros((100, 2)))]
+    elif case == "general":
+        t = np.arange(300.0)
+        u = np.c_[np.where(t > 50, 42.0, 40.0), np.where(t > 150, 60.0, 55.0)]
+        files = [_csv(tmp_path, "g.csv", t, u, np.zeros((300, 2)))]
+    elif case == "short":
+        extra = ["--rows", "1000", "--cols", "1000"]
+    elif case == "missing":
+        files = [str(tmp_path / "nothere.csv")]
+    elif case == "order":
+        extra = ["--order", "six"]
+    if bad.exists():
+        files = [str(bad), files[1]]
+    out = tmp_path / "model.json"
+    code, _, err = run(["identify", *files, *IO, "-o", str(out), *extra], capsys)
+    one_line_error(code, out, err, match)
+
+
+def test_simulate_bad_model_file(step_files, tmp_path, capsys):
+    bad = tmp_path / "m.json"
+    bad.write_text(json.dumps({"format": "erakit-model/1", "dt": 1.0}))
+    out = tmp_path / "o.csv"
+    code, _, err = run(["simulate", str(bad), step_files[0], "-o", str(out)], capsys)
+    one_line_error(code, out, err, "missing field(s)")
+
+
+def test_usage_errors_are_one_line(capsys):
+    code, _, err = run(["identify", "x.csv"], capsys)
+    one_line_error(code, None, err, "required")
+    code, _, err = run(["bogus"], capsys)
+    one_line_error(code, None, err, "invalid choice")
+
+
+def test_demo_writes_report(tmp_path, capsys):
+    code, out, err = run(["demo", "--out", str(tmp_path / "d")], capsys)
+    assert code == 0, err
+    page = (tmp_path / "d" / "report.html").read_text()
+    for sid in ("data", "singular-values", "modes", "model-vs-data", "step-responses", "paper"):
+        assert f'id="{sid}"' in page
+    for k in range(4, 13):
+        assert f"Figure {k}." in page
+    assert "8.6478e+04" in page and "1.9499e+09" in page
+    assert load_model(tmp_path / "d" / "model.json").n_states == 6

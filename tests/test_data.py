@@ -1,0 +1,93 @@
+import numpy as np
+import pytest
+
+from erakit import DataError, ExcitationError, Experiment, analyze_experiment, load_csv
+
+
+def write(tmp_path, text, name="t.csv"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+GOOD = "time,valve,speed,superheat,power\n" + "\n".join(
+    f"{k},{40 + 2 * (k >= 5)},{55},{8 - 0.1 * max(0, k - 5)},{1500}" for k in range(20))
+
+
+def test_load_good_csv(tmp_path):
+    e = load_csv(write(tmp_path, GOOD), inputs=["valve", "speed"], outputs=["superheat", "power"])
+    assert e.u.shape == (20, 2) and e.y.shape == (20, 2) and e.dt == 1.0
+    assert e.inputs == ("valve", "speed")
+
+
+@pytest.mark.parametrize("text,match", [
+    (GOOD.replace("superheat", "superheatt"), r"no column named 'superheat'.*did you mean 'superheatt'"),
+    (GOOD.replace("\n3,", "\n3.7,", 1), "not uniformly sampled"),
+    (GOOD.replace("\n3,", "\n1,", 1), "not strictly increasing"),
+    (GOOD.replace(",1500\n", ",nan\n", 1), "row 2, column 'power'.*gap"),
+    (GOOD.replace(",1500\n", ",abc\n", 1), "row 2, column 'power' has a non-numeric value 'abc'"),
+    (GOOD.replace(",1500\n", ",\n", 1), "row 2, column 'power' has an empty cell"),
+    ("time,valve,speed,superheat,power\n0,40,55,8,1500\n", "1 sample"),
+    ("time,valve,speed,superheat,power\n", "no data rows"),
+    ("", "empty"),
+])
+def test_bad_csv(tmp_path, text, match):
+    with pytest.raises(DataError, match=match):
+        load_csv(write(tmp_path, text), inputs=["valve", "speed"], outputs=["superheat", "power"])
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(DataError, match="cannot read"):
+        load_csv(tmp_path / "nope.csv", inputs=["a"], outputs=["b"])
+
+
+def test_column_named_twice(tmp_path):
+    with pytest.raises(DataError, match="more than once"):
+        load_csv(write(tmp_path, GOOD), inputs=["valve"], outputs=["valve"])
+
+
+def test_step_impulse_and_general_are_recognised():
+    t = np.arange(200.0)
+    step = np.where(t >= 30, 42.0, 40.0)
+    y = np.zeros((200, 1))
+    info = analyze_experiment(Experiment(t, np.c_[step, np.full(200, 55.0)], y))
+    assert (info.kind, info.start, info.moving_inputs) == ("step", 30, (0,))
+    assert info.amplitude[0] == pytest.approx(2.0) and info.u0[1] == pytest.approx(55.0)
+    pulse = np.zeros(200)
+    pulse[30:32] = 3.0
+    info = analyze_experiment(Experiment(t, pulse, y))
+    assert info.kind == "impulse" and info.amplitude[0] == pytest.approx(6.0)
+    both = np.c_[step, np.where(t >= 100, 60.0, 55.0)]
+    assert analyze_experiment(Experiment(t, both, y)).kind == "general"
+    prbs = np.sign(np.sin(t / 7.0)) + 40
+    assert analyze_experiment(Experiment(t, prbs, y)).kind == "general"
+
+
+def test_operating_point_is_rest_mean():
+    t = np.arange(100.0)
+    u = np.where(t >= 20, 1.0, 0.0)
+    y = np.r_[np.full(20, 5.0) + np.tile([0.1, -0.1], 10), np.full(80, 7.0)]
+    info = analyze_experiment(Experiment(t, u, y))
+    assert info.y0[0] == pytest.approx(5.0, abs=1e-12)
+
+
+def test_no_excitation():
+    t = np.arange(50.0)
+    with pytest.raises(ExcitationError, match="no input moves"):
+        analyze_experiment(Experiment(t, np.ones(50), np.zeros(50), inputs=["valve"]))
+
+
+def test_noisy_input_step_is_still_a_step():
+    rng = np.random.default_rng(0)
+    t = np.arange(300.0)
+    u = np.where(t >= 50, 2.0, 0.0) + 0.01 * rng.standard_normal(300)
+    info = analyze_experiment(Experiment(t, u, np.zeros(300)))
+    assert info.kind == "step" and abs(info.start - 50) <= 1 and info.amplitude[0] == pytest.approx(2.0, abs=0.01)
+
+
+def test_csv_round_trip(tmp_path):
+    t = np.arange(10.0) * 0.5
+    e = Experiment(t, np.c_[t], np.c_[2 * t], inputs=["a"], outputs=["b"])
+    back = load_csv(e.to_csv(tmp_path / "r.csv"), inputs=["a"], outputs=["b"])
+    np.testing.assert_allclose(back.y, e.y) and np.testing.assert_allclose(back.time, t)
+    assert back.dt == 0.5

@@ -1,0 +1,161 @@
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from erakit import ModelError, ModelFileError, StateSpaceModel, load_model
+from erakit.models import model_from_dict
+
+
+def random_stable(rng, n, p, q, dt=1.0):
+    A = rng.normal(size=(n, n))
+    A = 0.9 * A / max(1e-9, np.max(np.abs(np.linalg.eigvals(A))))
+    return StateSpaceModel(A, rng.normal(size=(n, q)), rng.normal(size=(p, n)), rng.normal(size=(p, q)), dt=dt)
+
+
+def test_shapes_are_checked():
+    with pytest.raises(ModelError, match=r"B has shape"):
+        StateSpaceModel(np.eye(2), np.ones((3, 1)), np.ones((1, 2)), [[0.0]], dt=1.0)
+    with pytest.raises(ModelError, match="dt"):
+        StateSpaceModel([[0.5]], [[1]], [[1]], [[0]], dt=-1.0)
+    with pytest.raises(ModelError, match="NaN"):
+        StateSpaceModel([[np.nan]], [[1]], [[1]], [[0]], dt=1.0)
+
+
+def test_markov_simulate_and_step_agree(rng):
+    m = random_stable(rng, 4, 2, 3)
+    h = m.markov_parameters(30)
+    np.testing.assert_allclose(h[0], m.D, rtol=1e-12)
+    np.testing.assert_allclose(h[3], m.C @ m.A @ m.A @ m.B, rtol=1e-12)
+    u = np.zeros((30, 3))
+    u[0, 1] = 1.0
+    np.testing.assert_allclose(m.simulate(u), h[:, :, 1], atol=1e-12)
+    np.testing.assert_allclose(m.step_response(30), np.cumsum(h, axis=0), atol=1e-12)
+
+
+def test_dc_gain_and_integrator_refusal():
+    m = StateSpaceModel([[0.5]], [[1.0]], [[1.0]], [[0.0]], dt=1.0)
+    assert m.dc_gain()[0, 0] == pytest.approx(2.0, rel=1e-14)
+    integ = StateSpaceModel([[1.0]], [[1.0]], [[1.0]], [[0.0]], dt=1.0)
+    with pytest.raises(ModelError, match="integrator"):
+        integ.dc_gain()
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 5))
+def test_d2c_c2d_round_trip(seed, n):
+    rng = np.random.default_rng(seed)
+    # continuous, stable, distinct poles
+    A = -np.diag(rng.uniform(0.05, 2.0, n)) + 0.1 * rng.normal(size=(n, n))
+    c = StateSpaceModel(A - 0.5 * np.eye(n) * (np.max(np.linalg.eigvals(A).real) > -0.05), rng.normal(size=(n, 2)),
+                        rng.normal(size=(2, n)), np.zeros((2, 2)), dt=0.0)
+    d = c.c2d(0.5)
+    back = d.d2c()
+    f = [0.01, 0.1, 0.5]
+    np.testing.assert_allclose(back.frequency_response(f), c.frequency_response(f), rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(np.sort_complex(back.poles()), np.sort_complex(c.poles()), rtol=1e-8, atol=1e-10)
+
+
+def test_d2c_refuses_aliased_and_integrator_poles():
+    with pytest.raises(ModelError, match="negative real"):
+        StateSpaceModel([[-0.5]], [[1]], [[1]], [[0]], dt=1.0).d2c()
+    with pytest.raises(ModelError, match="z = 1"):
+        StateSpaceModel([[1.0]], [[1]], [[1]], [[0]], dt=1.0).d2c()
+
+
+def test_modal_table_time_constants_and_pairs():
+    s = np.array([-1 / 45, -1 / 90])
+    w, z = 2 * np.pi * 2.0, 0.02
+    A = np.zeros((4, 4))
+    A[0, 0], A[1, 1] = s
+    A[2:, 2:] = [[0, 1], [-w * w, -2 * z * w]]
+    c = StateSpaceModel(A, np.ones((4, 1)), np.ones((1, 4)), [[0.0]], dt=0.0)
+    for m in (c, c.c2d(0.01)):
+        modes = m.modes()
+        assert [x.kind for x in modes] == ["real", "real", "complex"]
+        np.testing.assert_allclose(modes.time_constants_s, [45, 90], rtol=1e-9)
+        assert modes[2].frequency_hz == pytest.approx(2.0, rel=1e-9)
+        assert modes[2].damping_ratio == pytest.approx(0.02, rel=1e-8)
+    assert "tau = 90" in str(modes) or "90" in str(modes)
+
+
+def test_delays_shift_markov_and_simulation(rng):
+    m = random_stable(rng, 3, 2, 2)
+    md = m.replace(input_delay_s=[2.0, 0.0], output_delay_s=[0.0, 3.0])
+    h, hd = m.markov_parameters(40), md.markov_parameters(40)
+    np.testing.assert_allclose(hd[2:, 0, 0], h[:-2, 0, 0])
+    np.testing.assert_allclose(hd[5:, 1, 0], h[:-5, 1, 0])
+    np.testing.assert_allclose(hd[3:, 1, 1], h[:-3, 1, 1])
+    assert np.all(hd[:3, 1, 1] == 0)
+    u = rng.normal(size=(40, 2))
+    y = md.simulate(u, deviation=True)
+    y_conv = np.array([sum(hd[i] @ u[k - i] for i in range(k + 1)) for k in range(40)])
+    np.testing.assert_allclose(y, y_conv, atol=1e-10)
+    aug = md.with_delays_as_states()
+    assert not aug.has_delays and aug.n_states == 3 + 2 + 3
+    np.testing.assert_allclose(aug.markov_parameters(40), hd, atol=1e-12)
+    with pytest.raises(ModelError, match="whole multiples"):
+        m.replace(input_delay_s=[0.5, 0.0])
+
+
+def test_frequency_response_includes_delay():
+    m = StateSpaceModel([[0.5]], [[1.0]], [[1.0]], [[0.0]], dt=1.0, output_delay_s=[2.0])
+    f = np.array([0.1])
+    z = np.exp(2j * np.pi * 0.1)
+    np.testing.assert_allclose(m.frequency_response(f)[0, 0, 0], z ** -2 / (z - 0.5), rtol=1e-12)
+
+
+def test_control_round_trip(rng):
+    control = pytest.importorskip("control")
+    m = random_stable(rng, 3, 2, 2).replace(inputs=["a", "b"], outputs=["x", "y"])
+    sys = m.to_control()
+    assert sys.dt == 1.0 and list(sys.input_labels) == ["a", "b"]
+    back = StateSpaceModel.from_control(sys)
+    np.testing.assert_allclose(back.markov_parameters(10), m.markov_parameters(10), atol=1e-12)
+    delayed = m.replace(output_delay_s=[1.0, 0.0])
+    np.testing.assert_allclose(StateSpaceModel.from_control(delayed.to_control()).markov_parameters(12),
+                               delayed.markov_parameters(12), atol=1e-12)
+    with pytest.raises(ValueError, match="dt"):
+        StateSpaceModel.from_control(control.ss([[0.5]], [[1]], [[1]], [[0]], True))
+
+
+def test_json_round_trip(tmp_path, rng):
+    m = random_stable(rng, 3, 2, 2).replace(u0=[1, 2], y0=[3, 4], output_delay_s=[2.0, 0.0],
+                                            provenance={"method": "test"})
+    path = m.save(tmp_path / "m.json")
+    obj = json.loads(path.read_text())
+    assert obj["format"] == "erakit-model/1" and obj["output_delay"] == [2, 0]
+    back = load_model(path)
+    np.testing.assert_allclose(back.markov_parameters(15), m.markov_parameters(15), atol=1e-12)
+    np.testing.assert_allclose(back.y0, [3, 4])
+
+
+@pytest.mark.parametrize("field", ["format", "dt", "A", "B", "C", "D", "u0", "y0", "inputs", "outputs",
+                                   "input_delay", "output_delay", "modes", "provenance", "hankel_singular_values"])
+def test_model_file_missing_field(field, rng):
+    obj = random_stable(rng, 2, 1, 1).to_dict()
+    del obj[field]
+    with pytest.raises(ModelFileError, match=repr(field)):
+        model_from_dict(obj)
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("format", "other/1", "format"), ("dt", 0, "dt"), ("B", [[1.0]], "'B' has shape"),
+    ("u0", [1, 2, 3], "u0"), ("input_delay", [0.5], "whole numbers"), ("A", [[1, 2], [3]], "A"),
+])
+def test_model_file_bad_field(field, value, match, rng):
+    obj = random_stable(rng, 2, 1, 1).to_dict()
+    obj[field] = value
+    with pytest.raises(ModelFileError, match=match):
+        model_from_dict(obj)
+
+
+def test_model_file_not_json(tmp_path):
+    p = tmp_path / "bad.json"
+    p.write_text("{not json")
+    with pytest.raises(ModelFileError, match="not valid JSON"):
+        load_model(p)
+    with pytest.raises(ModelFileError, match="cannot read"):
+        load_model(tmp_path / "missing.json")

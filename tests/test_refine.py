@@ -1,0 +1,63 @@
+import numpy as np
+import pytest
+
+from erakit import Experiment, StateSpaceModel, analyze_experiment, identify, step_fit
+from erakit.benchmark import simulate_step_tests
+from erakit.refine import noise_domain, refine
+
+
+def first_order_tests(seed, noise=0.02, n=400):
+    """SISO z = 0.95, gain 2: a cheap plant for mechanism tests."""
+    m = StateSpaceModel([[0.95]], [[0.1]], [[1.0]], [[0.0]], dt=1.0, u0=[0.0], y0=[3.0])
+    t = np.arange(n, dtype=float)
+    u = np.where(t >= 20, 1.0, 0.0)[:, None]
+    rng = np.random.default_rng(seed)
+    y = m.simulate(u) + noise * 2.0 * rng.standard_normal((n, 1))
+    return m, Experiment(t, u, y)
+
+
+def test_refinement_recovers_known_model():
+    truth, e = first_order_tests(0)
+    rough = StateSpaceModel([[0.9]], [[0.15]], [[1.0]], [[0.0]], dt=1.0, u0=[0.0], y0=[3.0])
+    ref = refine(rough, [e], [analyze_experiment(e)], domain="raw")
+    assert ref.cost < ref.initial_cost
+    assert ref.model.poles()[0].real == pytest.approx(0.95, abs=2e-3)
+    assert ref.model.dc_gain()[0, 0] == pytest.approx(2.0, rel=5e-3)
+    assert ref.y0[0, 0] == pytest.approx(3.0, abs=0.01)
+
+
+def test_interval_coverage_on_a_cheap_model():
+    # 40 seeds: the 95 % intervals of tau and gain should hold the truth about 38 times
+    hits_tau = hits_gain = 0
+    tau_true = -1 / np.log(0.95)
+    rough = StateSpaceModel([[0.93]], [[0.12]], [[1.0]], [[0.0]], dt=1.0, u0=[0.0], y0=[3.0])
+    for seed in range(40):
+        _, e = first_order_tests(seed, noise=0.05)
+        ref = refine(rough, [e], [analyze_experiment(e)], domain="raw")
+        tau, hw = ref.time_constant_interval()
+        g, gh = ref.dc_gain_interval()
+        hits_tau += abs(tau[0] - tau_true) <= hw[0]
+        hits_gain += abs(g[0, 0] - 2.0) <= gh[0, 0]
+    # binomial(40, 0.95): 34..40 holds with probability > 0.99
+    assert 34 <= hits_tau <= 40 and 34 <= hits_gain <= 40
+
+
+def test_noise_domain_detection():
+    rng = np.random.default_rng(0)
+    e = rng.standard_normal((2000, 1, 1))
+    assert noise_domain(e) == "differenced"  # white noise on the Markov parameters
+    assert noise_domain(np.diff(e, axis=0)) == "raw"  # differenced white output noise
+
+
+def test_paper_noise_identification_is_refined(plant_d):
+    ident = identify(simulate_step_tests(noise="paper", level=0.1, seed=0, n_samples=2051))
+    assert ident.refinement is not None and ident.refinement.domain == "differenced"
+    # one seed; the 10-seed median is measured by benchmarks/foundation.py
+    assert step_fit(ident.model, plant_d).min() > 85.0
+    g, hw = ident.refinement.dc_gain_interval()
+    assert np.all(hw > 0) and g.shape == (2, 2)
+
+
+def test_refine_can_be_switched_off():
+    ident = identify(simulate_step_tests(noise="paper", level=0.1, seed=0, n_samples=2051), refine=False)
+    assert ident.refinement is None
