@@ -65,11 +65,15 @@ def test_randomized_and_dense_agree(plant_d):
 @given(seed=st.integers(0, 10_000), n=st.integers(1, 6), p=st.integers(1, 3), q=st.integers(1, 3))
 def test_exact_data_gives_exactly_n_singular_values(seed, n, p, q):
     rng = np.random.default_rng(seed)
-    poles = rng.uniform(0.3, 0.9, n) * rng.choice([-1, 1], n)
+    # well-separated poles and entries bounded away from 0: every mode is clearly in the data
+    poles = (0.5 + 0.07 * rng.permutation(7)[:n]) * rng.choice([-1, 1], n)
     A = np.diag(poles)
     from erakit import StateSpaceModel
-    m = StateSpaceModel(A, rng.normal(size=(n, q)), rng.normal(size=(p, n)), np.zeros((p, q)), dt=1.0)
-    h = m.markov_parameters(80)
+
+    def entries(shape):
+        return rng.uniform(0.5, 1.5, shape) * rng.choice([-1, 1], shape)
+    m = StateSpaceModel(A, entries((n, q)), entries((p, n)), np.zeros((p, q)), dt=1.0)
+    h = m.markov_parameters(200)
     res = era(h, order="auto")
     s = res.singular_values
     assert np.sum(s > 1e-8 * s[0]) == n and res.order.order == n

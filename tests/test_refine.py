@@ -61,3 +61,25 @@ def test_paper_noise_identification_is_refined(plant_d):
 def test_refine_can_be_switched_off():
     ident = identify(simulate_step_tests(noise="paper", level=0.1, seed=0, n_samples=2051), refine=False)
     assert ident.refinement is None
+
+
+def test_step_deficit_sequence_is_exact_on_clean_data(plant_d):
+    from erakit import markov_from_experiments
+    from erakit.era import era_step_deficit
+    from erakit.markov import step_deficit
+    tests = simulate_step_tests(n_samples=3000)  # long enough that s_inf is reached to 1e-12
+    est = markov_from_experiments(tests)
+    g = step_deficit(est, tests)
+    A, B, C = plant_d.A, plant_d.B, plant_d.C
+    want = C @ np.linalg.matrix_power(A, 5) @ np.linalg.solve(np.eye(6) - A, B)
+    np.testing.assert_allclose(g[5], want, atol=1e-9)
+    m = era_step_deficit(est, g, order=6).model
+    np.testing.assert_allclose(m.markov_parameters(200), plant_d.markov_parameters(200), atol=1e-8)
+
+
+def test_measurement_noise_steps_take_the_deficit_path(plant_d):
+    ident = identify(simulate_step_tests(noise="measurement", level=0.02, seed=0))
+    assert ident.refinement is not None and ident.refinement.domain == "raw"
+    assert ident.model.provenance["markov"] == "step deficit"
+    # one seed; the 10-seed medians are measured by benchmarks/measurement_noise.py
+    assert step_fit(ident.model, plant_d).min() > 90.0

@@ -34,7 +34,7 @@ from .markov import MarkovEstimate, markov_noise_std
 from .models import StateSpaceModel
 from .order import OrderChoice, hankel_noise_floor, select_order
 
-__all__ = ["EraResult", "default_hankel_size", "era"]
+__all__ = ["EraResult", "default_hankel_size", "era", "era_step_deficit"]
 
 #: Default cap on the automatic order.
 MAX_AUTO_ORDER = 40
@@ -240,3 +240,27 @@ def _align_indicators(model: StateSpaceModel, lam, ind) -> list[dict[str, float]
         out.append({k: float(v) for k, v in ind[i].items()})
     return out
 
+
+
+def era_step_deficit(est: MarkovEstimate, deficit: NDArray[np.float64], *, order: int | str = "auto",
+                     svd: str = "auto", max_order: int | None = None,
+                     provenance: Mapping[str, Any] | None = None) -> EraResult:
+    """ERA on the step-response deficit ``g[k] = C A^k (I - A)^-1 B`` (see :func:`~erakit.markov.step_deficit`).
+
+    ERA realizes ``g[k] = C A^(k-1) B_g`` for ``k >= 1`` with ``B_g = A (I - A)^-1 B``, so the
+    model is ``(A, (I - A) A^-1 B_g, C, 0)``. Noise on measured step outputs enters ``g`` as it is,
+    while differencing would double it and make it high-pass.
+    """
+    g = np.array(deficit, dtype=float)
+    g[0] = 0.0
+    res = era(g, order=order, svd=svd, max_order=max_order, dt=est.dt, inputs=est.inputs, outputs=est.outputs,
+              provenance={**(provenance or {}), "markov": "step deficit"})
+    m = res.model
+    n = m.n_states
+    try:
+        B = (np.eye(n) - m.A) @ np.linalg.solve(m.A, m.B)
+    except np.linalg.LinAlgError:
+        raise RealizationError("the step-deficit realization has a pole at z = 0; use the Markov path") from None
+    model = m.replace(B=B, D=np.zeros_like(m.D), u0=est.u0, y0=est.y0)
+    return EraResult(model, res.singular_values, res.order, res.rows, res.cols, res.svd_method,
+                     res.svd_residual, est.h)

@@ -18,11 +18,11 @@ from numpy.typing import NDArray
 from . import __version__
 from ._validation import check_choice
 from .data import Experiment, TestInfo, analyze_experiment
-from .era import EraResult, era
+from .era import EraResult, era, era_step_deficit
 from .exceptions import DataError, ErakitError, ExcitationError
-from .markov import MarkovEstimate, markov_from_experiments
+from .markov import MarkovEstimate, markov_from_experiments, step_deficit
 from .models import StateSpaceModel
-from .refine import Refinement, refine as _refine_model
+from .refine import Refinement, noise_domain, refine as _refine_model
 from .validation import simulation_fit
 
 __all__ = ["Identification", "identify", "METHODS"]
@@ -146,13 +146,19 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
                             "input_files": [e.source for e in exps]}
     prov.update(provenance or {})
     res = era(est, order=order, rows=rows, cols=cols, svd=svd, max_order=max_order, provenance=prov)
+    deficit_path = (refine and rows is None and cols is None and all(i.kind == "step" for i in infos)
+                    and "noise-free" not in res.order.reason and noise_domain(est.h) == "raw")
+    if deficit_path:
+        # noise on the measured outputs: differencing amplifies it, so ERA starts from the step deficit
+        res = era_step_deficit(est, step_deficit(est, exps), order=order, svd=svd, max_order=max_order,
+                               provenance=prov)
     model = res.model
     warnings_extra: list[str] = []
     refinement = None
     noise_free = "noise-free" in res.order.reason
     if refine and not noise_free:
         res, refinement, note = _refine_and_select(est, res, exps, infos, auto=order == "auto", svd=svd,
-                                                   provenance=prov)
+                                                   provenance=prov, deficit=deficit_path)
         if note:
             warnings_extra.append(note)
         if refinement is not None:
@@ -163,7 +169,7 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
 
 
 def _refine_and_select(est: MarkovEstimate, res: EraResult, exps, infos, *, auto: bool, svd: str,
-                       provenance: Mapping[str, Any]):
+                       provenance: Mapping[str, Any], deficit: bool = False):
     """Refine the ERA model; with an automatic order also try the next orders and keep the best BIC.
 
     Near the noise floor the singular values cannot tell a weak mode from noise;
@@ -177,7 +183,12 @@ def _refine_and_select(est: MarkovEstimate, res: EraResult, exps, infos, *, auto
     notes = []
     p, q = est.h.shape[1:]
     for n in candidates:
-        r_n = res if n == n0 else era(est, order=n, rows=res.rows, cols=res.cols, svd=svd, provenance=provenance)
+        if n == n0:
+            r_n = res
+        elif deficit:
+            r_n = era_step_deficit(est, step_deficit(est, exps), order=n, svd=svd, provenance=provenance)
+        else:
+            r_n = era(est, order=n, rows=res.rows, cols=res.cols, svd=svd, provenance=provenance)
         try:
             ref = _refine_model(r_n.model, exps, infos, markov=est.h)
         except ErakitError as exc:
@@ -186,8 +197,9 @@ def _refine_and_select(est: MarkovEstimate, res: EraResult, exps, infos, *, auto
         if ref.cost > ref.initial_cost:
             continue
         bic = _bic(ref, n, p, q, len(exps))
-        if best is None or bic < best[0]:
-            best = (bic, n, r_n, ref)
+        if best is not None and bic >= best[0]:
+            break  # BIC rose: higher orders only fit noise
+        best = (bic, n, r_n, ref)
     if best is None:
         return res, None, ("maximum-likelihood refinement did not improve on ERA; the ERA model is used"
                            + (f" ({'; '.join(notes)})" if notes else ""))

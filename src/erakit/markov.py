@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from .data import Experiment, TestInfo, analyze_experiment
 from .exceptions import DataError, ExcitationError
 
-__all__ = ["MarkovEstimate", "markov_from_experiments", "markov_noise_std", "tail_residual"]
+__all__ = ["MarkovEstimate", "markov_from_experiments", "markov_noise_std", "step_deficit", "tail_residual"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -147,6 +147,29 @@ def markov_from_experiments(experiments: Sequence[Experiment],
     method = "+".join(k for k in ("step", "impulse") if k in kinds)
     return MarkovEstimate(h, ref.dt, ref.inputs, ref.outputs, u0, y0, markov_noise_std(h), method,
                           tuple((e.source, i) for e, i in zip(experiments, infos)))
+
+
+def step_deficit(est: MarkovEstimate, experiments: Sequence[Experiment]) -> NDArray[np.float64]:
+    """The step-response deficit ``g[k] = s_inf - s[k]`` per unit step, shape (L, p, q).
+
+    For a stable system ``g[k] = C A^k (I - A)^-1 B``: a Markov-like sequence with
+    the same ``A`` and ``C`` whose noise is the raw measurement noise (white),
+    not its differences. ERA on it is the robust start when noise sits on the
+    measured outputs. ``s_inf`` is the mean of the last 10 % of each step response.
+    """
+    L, p, q = est.h.shape
+    g = np.zeros((L, p, q))
+    count = np.zeros(q)
+    for e, (_, info) in zip(experiments, est.tests):
+        if info.kind != "step":
+            raise ExcitationError(f"{e.source}: the step-deficit sequence needs step tests")
+        j = info.moving_inputs[0]
+        a = info.amplitude[j]
+        s = (e.y[info.start: info.start + L] - info.y0) / a
+        tail = max(5, L // 10)
+        g[:, :, j] += (s[-tail:].mean(axis=0) - s)
+        count[j] += 1
+    return g / np.maximum(count, 1)[None, None, :]
 
 
 def tail_residual(h: NDArray[np.float64], *, tail: float = 0.25) -> NDArray[np.float64]:

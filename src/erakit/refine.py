@@ -430,9 +430,11 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
 
     scale = np.ones(p)
     for pass_ in range(2):
+        # the first pass (equal weights) only needs to find the basin; the second converges
         sol = least_squares(lambda x: flat(fun_raw(full(x)), scale), theta0[free],
                             jac=lambda x: flat_jac(jac_raw(full(x)), scale)[:, free], method="trf",
-                            x_scale="jac", max_nfev=max_nfev, xtol=1e-9, ftol=1e-9, gtol=1e-9)
+                            x_scale="jac", max_nfev=max_nfev if pass_ else max(10, max_nfev // 4),
+                            xtol=1e-8, ftol=1e-8, gtol=1e-8)
         theta0 = full(sol.x)
         R = np.vstack(fun_raw(theta0))
         new_scale = np.sqrt(np.mean(R ** 2, axis=0))
