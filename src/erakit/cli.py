@@ -47,7 +47,7 @@ def _order(text: str) -> int | str:
     return val
 
 
-def _check_out(path: str, *, suffix: str | None = None) -> Path:
+def _check_out(path: str) -> Path:
     p = Path(path)
     if p.exists() and p.is_dir():
         raise ParameterError(f"output {path} is a folder; give a file name")

@@ -85,9 +85,8 @@ class HankelOperator:
         self.rows, self.cols, self.p, self.q = rows, cols, p, q
         self.shape = (rows * p, cols * q)
         g = h[shift + 1: shift + rows + cols]  # length rows+cols-1
-        n_fft = sfft.next_fast_len(rows + 2 * cols - 2 if rows >= cols else 2 * rows + cols - 2, real=True)
-        n_fft = max(n_fft, sfft.next_fast_len(rows + cols + max(rows, cols), real=True))
-        self._n_fft = n_fft
+        # linear (not circular) convolution of g with a reversed block of either side's length
+        self._n_fft = n_fft = sfft.next_fast_len(rows + cols - 2 + max(rows, cols), real=True)
         self._G = sfft.rfft(g, n=n_fft, axis=0)  # (F, p, q)
 
     def matmat(self, X: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -101,7 +101,6 @@ class Refinement:
     n_residuals: int
     _theta: NDArray[np.float64]
     _layout: _Layout
-    _n_markov: int
 
     def _jac_of(self, fun, eps: float = 1e-6) -> NDArray[np.float64]:
         th = self._theta
@@ -460,4 +459,4 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     prov.update({"refinement": f"output-error ({domain} records), {sol.nfev} evaluations"})
     refined = refined.replace(provenance=prov, mode_indicators=model.mode_indicators)
     return Refinement(refined, initial_cost, float(sol.cost * 2), domain, new_scale, cov, y0s,
-                      int(sol.nfev), int(sol.fun.size), th, lay, nh)
+                      int(sol.nfev), int(sol.fun.size), th, lay)
