@@ -182,7 +182,9 @@ def _refine_and_select(est: MarkovEstimate, res: EraResult, exps, infos, *, auto
     best = None
     notes = []
     p, q = est.h.shape[1:]
+    tried = []
     for n in candidates:
+        tried.append(n)
         if n == n0:
             r_n = res
         elif deficit:
@@ -206,7 +208,7 @@ def _refine_and_select(est: MarkovEstimate, res: EraResult, exps, infos, *, auto
     bic, n, r_n, ref = best
     if auto and n != n0:
         choice = r_n.order
-        reason = (f"{res.order.reason}; refined models of orders {candidates[0]}..{candidates[-1]} compared by "
+        reason = (f"{res.order.reason}; refined models of orders {', '.join(map(str, tried))} compared by "
                   f"BIC (maximum likelihood): order {n} is best")
         r_n = replace(r_n, order=replace(choice, rule="bic", reason=reason))
         ref = replace(ref, model=ref.model.replace(provenance={**ref.model.provenance, "order_rule": "bic",
