@@ -316,9 +316,14 @@ class StateSpaceModel:
         for k in range(1, n):
             h[k] = self.C @ X
             X = self.A @ X
-        if self.has_delays:
-            h = _delay_markov(h, self.input_delay, self.output_delay)
-        return h
+        return self.delay_sequence(h)
+
+    def delay_sequence(self, h: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Shift a per-channel sequence (n, p, q) right by each channel's total dead time."""
+        self._require_discrete("delay_sequence")
+        if not self.has_delays:
+            return h
+        return _delay_markov(h, self.input_delay, self.output_delay)
 
     def impulse_response(self, n: int) -> NDArray[np.float64]:
         """Response to a unit pulse on each input, shape (n, p, q) (= Markov parameters)."""

@@ -149,9 +149,7 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
     bands = None
     if ident.refinement is not None:
         _, hw = ident.refinement.step_response_interval(n)
-        if model.has_delays:
-            from .models import _delay_markov
-            hw = _delay_markov(hw, model.input_delay, model.output_delay)
+        hw = model.delay_sequence(hw)
         bands = {"model": hw}
     step_html = ""
     if truth is not None:
