@@ -20,7 +20,8 @@ from ._validation import check_choice
 from .data import Experiment, TestInfo, analyze_experiment
 from .era import EraResult, era, era_step_deficit
 from .exceptions import DataError, ErakitError, ExcitationError
-from .markov import MarkovEstimate, markov_from_experiments, step_deficit
+from .markov import (MarkovEstimate, estimate_dead_times, markov_from_experiments, markov_noise_std,
+                     remove_dead_times, step_deficit)
 from .models import StateSpaceModel
 from .refine import Refinement, noise_domain, refine as _refine_model
 from .validation import simulation_fit
@@ -84,7 +85,7 @@ class Identification:
 def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "auto",
              order: int | str = "auto", rows: int | None = None, cols: int | None = None,
              svd: str = "auto", max_order: int | None = None, refine: bool = True,
-             provenance: Mapping[str, Any] | None = None) -> Identification:
+             dead_times: bool = True, provenance: Mapping[str, Any] | None = None) -> Identification:
     """Identify a MIMO state-space model from step and/or impulse tests.
 
     Parameters
@@ -103,6 +104,10 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
         Refine the ERA model by maximum likelihood (:func:`~erakit.refine`) on
         noisy data (default); with an automatic order, the orders just above the
         noise-floor count compete by BIC. Noise-free data skip it (ERA is exact).
+    dead_times : bool
+        Estimate input and output dead times from step tests (default) and carry them
+        in the model instead of spending states on them; on noisy data each output's
+        dead time is then settled by likelihood among its neighbours.
     provenance : mapping, optional
         Extra provenance entries (e.g. the input files).
 
@@ -145,54 +150,71 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
     prov: dict[str, Any] = {"erakit_version": __version__, "markov": est.method,
                             "input_files": [e.source for e in exps]}
     prov.update(provenance or {})
-    res = era(est, order=order, rows=rows, cols=cols, svd=svd, max_order=max_order, provenance=prov)
-    deficit_path = (refine and rows is None and cols is None and all(i.kind == "step" for i in infos)
-                    and "noise-free" not in res.order.reason and noise_domain(est.h) == "raw")
-    if deficit_path:
+    all_steps = all(i.kind == "step" for i in infos)
+    din = np.zeros(est.h.shape[2], dtype=np.int64)
+    dout = np.zeros(est.h.shape[1], dtype=np.int64)
+    est_raw = est
+    if dead_times and all_steps:
+        found = estimate_dead_times(est, exps)
+        din, dout = found.input_delay, found.output_delay
+        if din.any() or dout.any():
+            # remove the dead times so ERA spends no states on them; the model carries them
+            h = remove_dead_times(est.h, din, dout)
+            est = replace(est, h=h, noise_std=markov_noise_std(h))
+    first = era(est, order=order, rows=rows, cols=cols, svd=svd, max_order=max_order, provenance=prov)
+    noise_free = "noise-free" in first.order.reason
+    deficit = None
+    if refine and rows is None and cols is None and all_steps and not noise_free and noise_domain(est.h) == "raw":
         # noise on the measured outputs: differencing amplifies it, so ERA starts from the step deficit
-        res = era_step_deficit(est, step_deficit(est, exps), order=order, svd=svd, max_order=max_order,
-                               provenance=prov)
+        deficit = remove_dead_times(step_deficit(est_raw, exps), din, dout)
+
+    def realize(n: int | str, delays: tuple[NDArray[np.int64], NDArray[np.int64]] = (din, dout)) -> EraResult:
+        if deficit is not None:
+            r = era_step_deficit(est, deficit, order=n, svd=svd, max_order=max_order, provenance=prov)
+        elif n == order:
+            r = first
+        else:
+            r = era(est, order=n, rows=first.rows, cols=first.cols, svd=svd, provenance=prov)
+        return replace(r, model=r.model.replace(input_delay_s=delays[0] * est.dt,
+                                                output_delay_s=delays[1] * est.dt))
+
+    res = realize(order)
     model = res.model
     warnings_extra: list[str] = []
     refinement = None
-    noise_free = "noise-free" in res.order.reason
     if refine and not noise_free:
-        res, refinement, note = _refine_and_select(est, res, exps, infos, auto=order == "auto", svd=svd,
-                                                   provenance=prov, deficit=deficit_path)
+        res, refinement, note = _refine_and_select(res, realize, exps, infos, auto=order == "auto")
         if note:
             warnings_extra.append(note)
         if refinement is not None:
+            if dead_times and all_steps:
+                refinement = _search_delays(refinement, exps, infos, est_raw.h)
             model = refinement.model
     fits = np.array([simulation_fit(model, e, u0=i.u0, y0=i.y0) for e, i in zip(exps, infos)])
     warnings = tuple(_warnings(model, est, exps, infos) + warnings_extra)
     return Identification(model, res, est, tuple(exps), tuple(infos), fits, est.method, warnings, refinement)
 
 
-def _refine_and_select(est: MarkovEstimate, res: EraResult, exps, infos, *, auto: bool, svd: str,
-                       provenance: Mapping[str, Any], deficit: bool = False):
+def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool):
     """Refine the ERA model; with an automatic order also try the next orders and keep the best BIC.
 
     Near the noise floor the singular values cannot tell a weak mode from noise;
     the likelihood can. BIC = sum_outputs N log(SSE/N) + k log(N_total), with
     k = n (p + q) + free D entries + p per experiment (identifiable parameters).
+    Orders are tried upwards from the noise-floor count until BIC rises.
     """
     n0 = res.order.order
-    cap = min(res.rows * est.h.shape[1], res.cols * est.h.shape[2], n0 + 3)
+    p, q = res.model.n_outputs, res.model.n_inputs
+    cap = min(res.rows * p, res.cols * q, n0 + 3)
     candidates = list(range(n0, cap + 1)) if auto else [n0]
     best = None
     notes = []
-    p, q = est.h.shape[1:]
     tried = []
     for n in candidates:
         tried.append(n)
-        if n == n0:
-            r_n = res
-        elif deficit:
-            r_n = era_step_deficit(est, step_deficit(est, exps), order=n, svd=svd, provenance=provenance)
-        else:
-            r_n = era(est, order=n, rows=res.rows, cols=res.cols, svd=svd, provenance=provenance)
+        r_n = res if n == n0 else realize(n)
         try:
-            ref = _refine_model(r_n.model, exps, infos, markov=est.h)
+            ref = _refine_model(r_n.model, exps, infos, markov=res.markov)
         except ErakitError as exc:
             notes.append(f"order {n}: {exc}")
             continue
@@ -207,13 +229,42 @@ def _refine_and_select(est: MarkovEstimate, res: EraResult, exps, infos, *, auto
                            + (f" ({'; '.join(notes)})" if notes else ""))
     bic, n, r_n, ref = best
     if auto and n != n0:
-        choice = r_n.order
         reason = (f"{res.order.reason}; refined models of orders {', '.join(map(str, tried))} compared by "
                   f"BIC (maximum likelihood): order {n} is best")
-        r_n = replace(r_n, order=replace(choice, rule="bic", reason=reason))
+        r_n = replace(r_n, order=replace(r_n.order, rule="bic", reason=reason))
         ref = replace(ref, model=ref.model.replace(provenance={**ref.model.provenance, "order_rule": "bic",
                                                                "order_reason": reason}))
     return r_n, ref, None
+
+
+def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
+    """Settle each output dead time by likelihood: try one sample less and more, keep the lower cost.
+
+    The step-response estimate is within a sample or two on noisy data; the refined
+    model, warm-started, tells which neighbour fits the records better (the
+    parameter count does not change, so the cost alone decides).
+    """
+    model = ref.model
+    # re-weigh the incumbent with fixed weights so every trial's cost compares with it
+    best = _refine_model(model, exps, infos, markov=markov, domain=ref.domain, scale=ref.noise_std)
+    for i in range(model.n_outputs):
+        for step in (-1, 1):
+            while True:
+                d = best.model.output_delay.copy()
+                d[i] += step
+                if d[i] < 0:
+                    break
+                trial_model = best.model.replace(output_delay_s=d * model.dt)
+                try:
+                    trial = _refine_model(trial_model, exps, infos, markov=markov, domain=best.domain,
+                                          scale=best.noise_std)
+                except ErakitError:
+                    break
+                if trial.cost < best.cost:
+                    best = trial
+                else:
+                    break
+    return best
 
 
 def _bic(ref: Refinement, n: int, p: int, q: int, n_exp: int) -> float:

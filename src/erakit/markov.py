@@ -26,7 +26,8 @@ from numpy.typing import NDArray
 from .data import Experiment, TestInfo, analyze_experiment
 from .exceptions import DataError, ExcitationError
 
-__all__ = ["MarkovEstimate", "markov_from_experiments", "markov_noise_std", "step_deficit", "tail_residual"]
+__all__ = ["DeadTimes", "MarkovEstimate", "estimate_dead_times", "markov_from_experiments", "markov_noise_std",
+           "remove_dead_times", "step_deficit", "tail_residual"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -170,6 +171,112 @@ def step_deficit(est: MarkovEstimate, experiments: Sequence[Experiment]) -> NDAr
         g[:, :, j] += (s[-tail:].mean(axis=0) - s)
         count[j] += 1
     return g / np.maximum(count, 1)[None, None, :]
+
+
+@dataclass(frozen=True)
+class DeadTimes:
+    """Dead times estimated from step tests, in samples.
+
+    Attributes
+    ----------
+    input_delay : ndarray of int, shape (q,)
+    output_delay : ndarray of int, shape (p,)
+    channel : ndarray, shape (p, q)
+        Per-channel estimates (NaN where the channel's response is too weak to tell).
+    """
+
+    input_delay: NDArray[np.int64]
+    output_delay: NDArray[np.int64]
+    channel: NDArray[np.float64]
+
+
+def _fopdt_delay(s: NDArray[np.float64], max_delay: int) -> float:
+    """Dead time of one step response by a first-order-plus-dead-time fit of its early rise.
+
+    The grid is over the delay (whole samples) and the time constant; the gain is
+    linear and solved in closed form. Only the rise (to about 2x the 63 % point) is
+    fitted, so higher-order shapes later in the response do not bias the delay.
+    """
+    L = s.size
+    tail = max(5, L // 10)
+    s_inf = s[-tail:].mean()
+    noise = 1.4826 * np.median(np.abs(np.diff(s) - np.median(np.diff(s)))) / math.sqrt(2)
+    if abs(s_inf) < 8 * noise / math.sqrt(tail) + 1e-300 or abs(s_inf) < 4 * noise:
+        return float("nan")
+    frac = s / s_inf
+    k63 = int(np.argmax(frac >= 0.63)) if np.any(frac >= 0.63) else L - 1
+    W = min(L, max(2 * k63 + 2, 10))
+    k = np.arange(W)
+    seg = s[:W]
+    best = (np.inf, 0.0)
+    for tau in np.geomspace(0.3, max(2.0, 3.0 * k63), 40):
+        a = math.exp(-1.0 / tau)
+        for theta in range(0, min(max_delay, W - 2) + 1):
+            basis = np.where(k > theta, 1.0 - a ** np.maximum(k - theta, 0), 0.0)
+            bb = basis @ basis
+            if bb <= 0:
+                continue
+            K = (basis @ seg) / bb
+            cost = float(np.sum((seg - K * basis) ** 2))
+            if cost < best[0]:
+                best = (cost, float(theta))
+    return best[1]
+
+
+def estimate_dead_times(est: MarkovEstimate, experiments: Sequence[Experiment], *,
+                        max_delay: int | None = None) -> DeadTimes:
+    """Input and output dead times from step tests.
+
+    Each channel's delay ``d_ij`` comes from a first-order-plus-dead-time fit of
+    its step response's early rise. A sensor dead time delays every channel of
+    its output, an actuator's every channel of its input, so the channel delays
+    are split as ``output_delay_i = min_j d_ij`` and ``input_delay_j =
+    min_i (d_ij - output_delay_i)`` (kept only from 2 samples on, below the
+    scatter of the estimate): a non-minimum-phase or slow channel can only
+    over-estimate, and the minimum keeps the part all channels share.
+
+    Parameters
+    ----------
+    est : MarkovEstimate
+        Built from ``experiments`` (step tests only).
+    max_delay : int, optional
+        Largest delay considered (default: a tenth of the record, at most 200).
+    """
+    L, p, q = est.h.shape
+    max_delay = min(200, L // 10) if max_delay is None else int(max_delay)
+    per = [[[] for _ in range(q)] for _ in range(p)]
+    for e, (_, info) in zip(experiments, est.tests):
+        if info.kind != "step":
+            raise ExcitationError(f"{e.source}: dead times are estimated from step tests only")
+        j = info.moving_inputs[0]
+        s = (e.y[info.start: info.start + L] - info.y0) / info.amplitude[j]
+        for i in range(p):
+            per[i][j].append(_fopdt_delay(s[:, i], max_delay))
+    channel = np.array([[np.nanmedian(v) if np.any(np.isfinite(v)) else np.nan for v in row] for row in per])
+    out = np.zeros(p, dtype=np.int64)
+    for i in range(p):
+        row = channel[i][np.isfinite(channel[i])]
+        out[i] = int(row.min()) if row.size else 0
+    inp = np.zeros(q, dtype=np.int64)
+    for j in range(q):
+        col = (channel[:, j] - out)[np.isfinite(channel[:, j])]
+        # an actuator delay shows in every output; one sample is within the estimate's scatter
+        lag = int(col.min()) if col.size else 0
+        inp[j] = lag if lag >= 2 else 0
+    return DeadTimes(inp, out, channel)
+
+
+def remove_dead_times(h: NDArray[np.float64], input_delay: NDArray[np.int64],
+                      output_delay: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Shift each channel of ``h`` (L, p, q) left by its dead time, shortening to the common length."""
+    L, p, q = h.shape
+    d = output_delay[:, None] + input_delay[None, :]
+    n = L - int(d.max())
+    out = np.empty((n, p, q))
+    for i in range(p):
+        for j in range(q):
+            out[:, i, j] = h[d[i, j]: d[i, j] + n, i, j]
+    return out
 
 
 def tail_residual(h: NDArray[np.float64], *, tail: float = 0.25) -> NDArray[np.float64]:

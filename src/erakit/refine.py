@@ -319,7 +319,7 @@ def _conv(h_cols: NDArray[np.float64], du: NDArray[np.float64], N: int, n_fft: i
 
 def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Sequence[TestInfo], *,
            domain: str = "auto", markov: NDArray[np.float64] | None = None,
-           max_nfev: int = 100) -> Refinement:
+           max_nfev: int = 100, scale: NDArray[np.float64] | None = None) -> Refinement:
     """Refine ``model`` to the minimum weighted simulation error on ``experiments``.
 
     Parameters
@@ -336,6 +336,10 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
         Markov parameters used to decide the domain.
     max_nfev : int
         Budget of model evaluations of the solver.
+    scale : ndarray, shape (p,), optional
+        Fixed residual weights (noise std per output). By default a first pass with
+        equal weights estimates them; fixed weights make costs of different fits
+        comparable.
 
     Returns
     -------
@@ -427,8 +431,9 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
         th[free] = x
         return th
 
-    scale = np.ones(p)
-    for pass_ in range(2):
+    fixed_scale = scale is not None
+    scale = np.ones(p) if scale is None else np.asarray(scale, dtype=float)
+    for pass_ in ([1] if fixed_scale else [0, 1]):
         # the first pass (equal weights) only needs to find the basin; the second converges
         sol = least_squares(lambda x: flat(fun_raw(full(x)), scale), theta0[free],
                             jac=lambda x: flat_jac(jac_raw(full(x)), scale)[:, free], method="trf",
@@ -441,6 +446,8 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
         if pass_ == 0:
             # the second pass weights each output by its own residual noise (ML for unknown variances)
             scale = new_scale
+    if fixed_scale:
+        new_scale = scale
     r0 = flat(fun_raw(theta_start), scale)
     initial_cost = float(r0 @ r0)
     J = np.zeros((sol.jac.shape[0], theta0.size))
