@@ -72,6 +72,9 @@ def _build() -> _Parser:
     p.add_argument("--rows", type=int, help="Hankel block rows (default: from the data)")
     p.add_argument("--cols", type=int, help="Hankel block columns (default: from the data)")
     p.add_argument("--no-refine", action="store_true", help="skip the maximum-likelihood refinement")
+    p.add_argument("--no-dead-times", action="store_true", help="do not estimate dead times (step tests)")
+    p.add_argument("--validate", nargs="+", default=[], metavar="FILE",
+                   help="held-out CSV records to score the model on (not used for fitting)")
     p.add_argument("-o", "--output", required=True, help="model file to write (JSON, erakit-model/1)")
     p.add_argument("--report", help="also write an HTML report")
 
@@ -96,8 +99,9 @@ def _identify(args: argparse.Namespace) -> int:
     out = _check_out(args.output)
     rep = _check_out(args.report) if args.report else None
     exps = [load_csv(f, inputs=inputs, outputs=outputs, time=args.time) for f in args.files]
+    held = [load_csv(f, inputs=inputs, outputs=outputs, time=args.time) for f in args.validate]
     ident = identify(exps, method=args.method, order=order, rows=args.rows, cols=args.cols,
-                     refine=not args.no_refine)
+                     refine=not args.no_refine, dead_times=not args.no_dead_times, validate=held)
     html = None
     if rep is not None:
         from .report import identification_report

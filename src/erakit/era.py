@@ -34,7 +34,7 @@ from .markov import MarkovEstimate, markov_noise_std
 from .models import StateSpaceModel
 from .order import OrderChoice, hankel_noise_floor, select_order
 
-__all__ = ["EraResult", "default_hankel_size", "era", "era_step_deficit"]
+__all__ = ["EraResult", "Stabilization", "default_hankel_size", "era", "era_step_deficit", "stabilization_diagram"]
 
 #: Default cap on the automatic order.
 MAX_AUTO_ORDER = 40
@@ -60,7 +60,8 @@ class EraResult:
     svd_residual : float
         Accuracy check of the kept singular triplets (relative residual).
     markov : ndarray, shape (L, p, q)
-        The Markov parameters used.
+        The sequence realized: the Markov parameters, or the step deficit
+        (:func:`era_step_deficit`).
     """
 
     model: StateSpaceModel
@@ -263,4 +264,75 @@ def era_step_deficit(est: MarkovEstimate, deficit: NDArray[np.float64], *, order
         raise RealizationError("the step-deficit realization has a pole at z = 0; use the Markov path") from None
     model = m.replace(B=B, D=np.zeros_like(m.D), u0=est.u0, y0=est.y0)
     return EraResult(model, res.singular_values, res.order, res.rows, res.cols, res.svd_method,
-                     res.svd_residual, est.h)
+                     res.svd_residual, g)
+
+
+@dataclass(frozen=True, eq=False)
+class Stabilization:
+    """Poles of ERA models of increasing order on one Hankel matrix (a stabilization diagram).
+
+    Attributes
+    ----------
+    orders : ndarray of int
+    poles : list of ndarray
+        Discrete poles of each order's model.
+    stable : list of ndarray of bool
+        Per pole: whether a pole of the previous order lies within 1 % in natural
+        frequency (or time constant) and 5 % in damping, i.e. the pole has settled.
+    dt : float
+    """
+
+    orders: NDArray[np.int64]
+    poles: list[NDArray[np.complex128]]
+    stable: list[NDArray[np.bool_]]
+    dt: float
+
+
+def stabilization_diagram(markov: MarkovEstimate | NDArray[np.float64], rows: int, cols: int, *,
+                          max_order: int = 20, svd: str = "auto", dt: float = 1.0,
+                          freq_tol: float = 0.01, damping_tol: float = 0.05) -> Stabilization:
+    """ERA poles for orders 1..max_order from one SVD (``H(1) V`` is formed once and sliced).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from erakit.era import stabilization_diagram
+    >>> h = np.zeros((80, 1, 1)); h[1:, 0, 0] = 0.9 ** np.arange(79) + 0.5 ** np.arange(79)
+    >>> st = stabilization_diagram(h, 30, 30, max_order=5)
+    >>> st.orders.tolist()          # the data have rank 2: higher orders stop
+    [1, 2]
+    >>> np.round(np.sort(st.poles[1].real), 10).tolist()
+    [0.5, 0.9]
+    """
+    if isinstance(markov, MarkovEstimate):
+        h, dt = markov.h, markov.dt
+    else:
+        h = np.asarray(markov, dtype=float)
+    L, p, q = h.shape
+    max_order = min(max_order, rows * p, cols * q)
+    sv = hankel_svd(h, rows, cols, max_order, method=svd)
+    U, s, V = sv.U, sv.s, sv.V
+    H1V = (block_hankel(h, rows, cols, 1) @ V) if sv.method == "dense" else HankelOperator(h, rows, cols, 1).matmat(V)
+    UtH1V = U.T @ H1V
+    orders, poles, stable = [], [], []
+    prev = None
+    for n in range(1, max_order + 1):
+        if s[n - 1] <= 1e-14 * s[0]:
+            break
+        isq = 1 / np.sqrt(s[:n])
+        A = isq[:, None] * UtH1V[:n, :n] * isq[None, :]
+        z = np.linalg.eigvals(A)
+        sc = np.log(z.astype(complex)) / dt
+        wn = np.abs(sc)
+        zeta = np.where(wn > 0, -sc.real / np.maximum(wn, 1e-300), 0)
+        if prev is None:
+            ok = np.zeros(z.size, bool)
+        else:
+            pw, pz = prev
+            ok = np.array([np.any((np.abs(pw - w) <= freq_tol * max(w, 1e-300)) &
+                                  (np.abs(pz - zt) <= damping_tol * max(abs(zt), 1e-3))) for w, zt in zip(wn, zeta)])
+        prev = (wn, zeta)
+        orders.append(n)
+        poles.append(z)
+        stable.append(ok)
+    return Stabilization(np.array(orders), poles, stable, dt)

@@ -24,7 +24,7 @@ from .markov import (MarkovEstimate, estimate_dead_times, markov_from_experiment
                      remove_dead_times, step_deficit)
 from .models import StateSpaceModel
 from .refine import Refinement, noise_domain, refine as _refine_model
-from .validation import simulation_fit
+from .validation import ResidualTests, residual_tests, simulation_fit
 
 __all__ = ["Identification", "identify", "METHODS"]
 
@@ -55,6 +55,10 @@ class Identification:
         Things a user should know about the data or the model.
     refinement : Refinement or None
         The maximum-likelihood refinement, with the uncertainty, if one was made.
+    residuals : ResidualTests or None
+        Whiteness and input cross-correlation of the residuals on the records used.
+    validation : tuple of (Experiment, TestInfo, fits)
+        Held-out records and the model's fit per output on each.
     """
 
     model: StateSpaceModel
@@ -66,6 +70,8 @@ class Identification:
     method: str
     warnings: tuple[str, ...]
     refinement: Refinement | None = None
+    residuals: ResidualTests | None = None
+    validation: tuple[tuple[Experiment, TestInfo, NDArray[np.float64]], ...] = ()
 
     def summary(self) -> str:
         """A plain-text summary: tests, order and why, modes, fits."""
@@ -78,6 +84,9 @@ class Identification:
         for e, f in zip(self.experiments, self.fits):
             fits = ", ".join(f"{n} {v:.2f} %" for n, v in zip(self.model.outputs, f))
             lines.append(f"fit on {e.source}: {fits}")
+        for e, _, f in self.validation:
+            fits = ", ".join(f"{n} {v:.2f} %" for n, v in zip(self.model.outputs, f))
+            lines.append(f"validation on {e.source}: {fits}")
         lines.extend(f"warning: {w}" for w in self.warnings)
         return "\n".join(lines)
 
@@ -85,7 +94,7 @@ class Identification:
 def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "auto",
              order: int | str = "auto", rows: int | None = None, cols: int | None = None,
              svd: str = "auto", max_order: int | None = None, refine: bool = True,
-             dead_times: bool = True, provenance: Mapping[str, Any] | None = None) -> Identification:
+             dead_times: bool = True, validate: Sequence[Experiment] = (), provenance: Mapping[str, Any] | None = None) -> Identification:
     """Identify a MIMO state-space model from step and/or impulse tests.
 
     Parameters
@@ -108,6 +117,9 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
         Estimate input and output dead times from step tests (default) and carry them
         in the model instead of spending states on them; on noisy data each output's
         dead time is then settled by likelihood among its neighbours.
+    validate : sequence of Experiment
+        Held-out records (any excitation, same signals and dt): the model is scored
+        on them, not fitted to them.
     provenance : mapping, optional
         Extra provenance entries (e.g. the input files).
 
@@ -183,19 +195,30 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
     warnings_extra: list[str] = []
     refinement = None
     if refine and not noise_free:
-        res, refinement, note = _refine_and_select(res, realize, exps, infos, auto=order == "auto")
+        res, refinement, note = _refine_and_select(res, realize, exps, infos, auto=order == "auto", markov=est.h)
         if note:
             warnings_extra.append(note)
         if refinement is not None:
             if dead_times and all_steps:
                 refinement = _search_delays(refinement, exps, infos, est_raw.h)
-            model = refinement.model
+            model = refinement.model.replace(uncertainty=refinement.uncertainty())
+            refinement = replace(refinement, model=model)
     fits = np.array([simulation_fit(model, e, u0=i.u0, y0=i.y0) for e, i in zip(exps, infos)])
-    warnings = tuple(_warnings(model, est, exps, infos) + warnings_extra)
-    return Identification(model, res, est, tuple(exps), tuple(infos), fits, est.method, warnings, refinement)
+    resid = residual_tests(model, exps, [(i.u0, i.y0) for i in infos],
+                           domain=refinement.domain if refinement is not None else "raw")
+    held = []
+    for e in validate:
+        if e.inputs != model.inputs or e.outputs != model.outputs or abs(e.dt - model.dt) > 1e-6 * model.dt:
+            raise DataError(f"validation record {e.source} must have the signals {list(model.inputs)} -> "
+                            f"{list(model.outputs)} and dt={model.dt:g} s of the identification records")
+        vi = analyze_experiment(e)
+        held.append((e, vi, simulation_fit(model, e, u0=vi.u0, y0=vi.y0)))
+    warnings = tuple(_warnings(model, res, est_raw, exps, infos, resid) + warnings_extra)
+    return Identification(model, res, est, tuple(exps), tuple(infos), fits, est.method, warnings, refinement,
+                          resid, tuple(held))
 
 
-def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool):
+def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, markov: NDArray[np.float64]):
     """Refine the ERA model; with an automatic order also try the next orders and keep the best BIC.
 
     Near the noise floor the singular values cannot tell a weak mode from noise;
@@ -214,7 +237,7 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool):
         tried.append(n)
         r_n = res if n == n0 else realize(n)
         try:
-            ref = _refine_model(r_n.model, exps, infos, markov=res.markov)
+            ref = _refine_model(r_n.model, exps, infos, markov=markov)
         except ErakitError as exc:
             notes.append(f"order {n}: {exc}")
             continue
@@ -275,19 +298,70 @@ def _bic(ref: Refinement, n: int, p: int, q: int, n_exp: int) -> float:
     return float(per_out * np.sum(np.log(ref.noise_std ** 2)) + k * np.log(n_res))
 
 
-def _warnings(model: StateSpaceModel, est: MarkovEstimate, exps: list[Experiment],
-              infos: list[TestInfo]) -> list[str]:
+def _warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate, exps: list[Experiment],
+              infos: list[TestInfo], resid: ResidualTests) -> list[str]:
+    """Plain sentences on what in the data or the model deserves attention, each with what to do."""
     out = []
     if not model.is_stable():
         out.append("the identified model is unstable; check the data for drift or choose a lower order")
+    dt = model.dt
+    modes = model.modes()
+    taus = [m.time_constant_s for m in modes if m.kind == "real" and m.stable]
+    record_s = est.n_samples * dt
+    if taus and max(taus) * 5 > record_s:
+        out.append(f"the record after the test ({record_s:.4g} s) is shorter than 5 x the slowest time constant "
+                   f"({max(taus):.4g} s): the steady state is not reached; record longer")
+    fast = [m for m in modes if (m.kind == "real" and m.time_constant_s is not None and 0 < m.time_constant_s < 2 * dt)
+            or (m.kind == "complex" and m.frequency_hz > 0.2 / dt) or m.kind == "aliased"]
+    if fast:
+        out.append(f"{len(fast)} mode(s) are within a factor 2.5 of the Nyquist limit or aliased (sampling "
+                   f"{1 / dt:.4g} Hz): sample faster (at least 10 samples per fastest time constant or period) "
+                   "and low-pass filter before sampling")
+    s, n = res.singular_values, res.order.order
+    if res.order.rule == "noise-floor" and res.order.noise_floor > 0 and n <= s.size and \
+            s[n - 1] < 2 * res.order.noise_floor:
+        out.append(f"the last kept singular value s_{n} = {s[n - 1]:.3g} is within 2x the noise floor "
+                   f"{res.order.noise_floor:.3g}: that mode is weakly supported; a larger step or longer test helps")
     for e, i in zip(exps, infos):
         if i.start < 10:
             out.append(f"{e.source}: only {i.start} rest sample(s) before the test; the operating point is "
                        "uncertain (record at least a few time constants of rest)")
-    modes = model.modes()
-    taus = [m.time_constant_s for m in modes if m.kind == "real" and m.stable]
-    record_s = est.n_samples * est.dt
-    if taus and max(taus) * 5 > record_s:
-        out.append(f"the record after the test ({record_s:.4g} s) is shorter than 5 x the slowest time constant "
-                   f"({max(taus):.4g} s): the steady state is not reached; record longer")
+        y = e.y
+        noise = 1.4826 * np.median(np.abs(np.diff(y, axis=0) - np.median(np.diff(y, axis=0), axis=0)), axis=0) / np.sqrt(2)
+        for k, name in enumerate(e.outputs):
+            col = y[:, k]
+            at_edge = max(np.sum(col == col.max()), np.sum(col == col.min()))
+            if at_edge >= max(5, 0.05 * col.size) and np.ptp(col) > 0:
+                out.append(f"{e.source}: {name} sits at its extreme value for {at_edge} samples: saturation or "
+                           "clipping; keep the test inside the sensor's and the plant's range")
+        if i.kind == "step":
+            j = i.moving_inputs[0]
+            resp = y[i.start:] - i.y0
+            tail = max(5, resp.shape[0] // 10)
+            steady = resp[-tail:].mean(axis=0)
+            for k, name in enumerate(e.outputs):
+                if noise[k] > 0 and abs(steady[k]) < 10 * noise[k] and abs(model.dc_gain()[k, j]) > 0:
+                    out.append(f"{e.source}: the step on {e.inputs[j]} moves {name} by {steady[k]:.3g}, only "
+                               f"{abs(steady[k]) / noise[k]:.1f} x its noise; use a larger step if the plant allows")
+                seg = resp[-tail:, k]
+                t = np.arange(tail) - (tail - 1) / 2
+                drift = abs(t @ seg / (t @ t)) * tail
+                if drift > max(0.02 * abs(steady[k]), 4 * noise[k] / np.sqrt(tail / 12)):
+                    out.append(f"{e.source}: {name} still moves by {drift:.3g} over the last {tail} samples: the "
+                               "record ends before steady state; record longer")
+        if i.start >= 20:
+            rest = y[: i.start]
+            t = np.arange(i.start) - (i.start - 1) / 2
+            slope = (t @ (rest - rest.mean(axis=0))) / (t @ t)
+            drift = np.abs(slope) * i.start
+            for k, name in enumerate(e.outputs):
+                if drift[k] > max(6 * noise[k] / np.sqrt(i.start / 12), 1e-12):
+                    out.append(f"{e.source}: {name} drifts by {drift[k]:.3g} during the rest period: the plant was "
+                               "not at rest; wait longer before the step or detrend the record")
+    exact = all(f > 99.9999 for f in np.ravel([simulation_fit(model, e, u0=i.u0, y0=i.y0)
+                                                for e, i in zip(exps, infos)]))
+    for k, name in enumerate(model.outputs):
+        if not resid.white[k] and not exact:  # rounding-level residuals of exact data are not noise
+            out.append(f"the residuals of {name} are not white (Ljung-Box p = {resid.whiteness_p[k]:.2g}): "
+                       "unmodelled dynamics or coloured noise; try a higher order or check the sensor")
     return out

@@ -24,7 +24,7 @@ import json
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -146,6 +146,9 @@ class StateSpaceModel:
         Accuracy indicators per mode, in the order of :meth:`modes`.
     provenance : mapping, optional
         Free-form record of how the model was made (stored in the model file).
+    uncertainty : mapping, optional
+        95 % confidence intervals from the identification (DC gains, time
+        constants, frequencies, damping), stored in the model file as ``"uncertainty"``.
 
     Examples
     --------
@@ -164,7 +167,8 @@ class StateSpaceModel:
                  input_delay_s: ArrayLike | None = None, output_delay_s: ArrayLike | None = None,
                  hankel_singular_values: ArrayLike | None = None,
                  mode_indicators: Sequence[Mapping[str, float]] | None = None,
-                 provenance: Mapping[str, Any] | None = None) -> None:
+                 provenance: Mapping[str, Any] | None = None,
+                 uncertainty: Mapping[str, Any] | None = None) -> None:
         D = as_matrix(D, "D", error=ModelError)
         p, q = D.shape
         A = np.asarray(A, dtype=float)
@@ -192,6 +196,7 @@ class StateSpaceModel:
         self.hankel_singular_values = _array_readonly(np.ravel(np.asarray(hsv, dtype=float)))
         self.mode_indicators = tuple(dict(d) for d in (mode_indicators or ()))
         self.provenance = dict(provenance or {})
+        self.uncertainty = dict(uncertainty or {})
 
     # ------------------------------------------------------------------ basics
     @staticmethod
@@ -262,7 +267,7 @@ class StateSpaceModel:
             A=self.A, B=self.B, C=self.C, D=self.D, dt=self.dt, inputs=self.inputs,
             outputs=self.outputs, u0=self.u0, y0=self.y0, input_delay_s=self.input_delay_s,
             output_delay_s=self.output_delay_s, hankel_singular_values=self.hankel_singular_values,
-            mode_indicators=self.mode_indicators, provenance=self.provenance)
+            mode_indicators=self.mode_indicators, provenance=self.provenance, uncertainty=self.uncertainty)
         kw.update(changes)
         return StateSpaceModel(**kw)
 
@@ -466,7 +471,7 @@ class StateSpaceModel:
                 z = complex(z.real, abs(z.imag))
             modes.append(_mode(complex(z), self.dt))
         if self.mode_indicators and len(self.mode_indicators) == len(modes):
-            modes = [Mode(**{**m.__dict__, "indicators": ind}) for m, ind in zip(modes, self.mode_indicators)]
+            modes = [replace(m, indicators=ind) for m, ind in zip(modes, self.mode_indicators)]
         return ModalTable(modes)
 
     def to_control(self) -> Any:
@@ -522,6 +527,7 @@ class StateSpaceModel:
             "hankel_singular_values": self.hankel_singular_values.tolist(),
             "modes": [m.to_dict() for m in self.modes()],
             "provenance": _jsonable(self.provenance),
+            "uncertainty": _jsonable(self.uncertainty),
         }
 
     def save(self, path: str | os.PathLike[str]) -> Path:
@@ -639,6 +645,7 @@ def _append_output_delay(A, B, C, D, i):
 # -------------------------------------------------------------- model files
 _REQUIRED = ("format", "dt", "inputs", "outputs", "A", "B", "C", "D", "u0", "y0",
              "input_delay", "output_delay", "hankel_singular_values", "modes", "provenance")
+# optional: "uncertainty" (95 % intervals from the identification)
 
 
 def load_model(path: str | os.PathLike[str]) -> StateSpaceModel:
@@ -722,11 +729,13 @@ def model_from_dict(obj: Any, *, source: str = "model") -> StateSpaceModel:
         raise ModelFileError(f"{source}: field 'modes' must be a list")
     if not isinstance(obj["provenance"], dict):
         raise ModelFileError(f"{source}: field 'provenance' must be an object")
+    if not isinstance(obj.get("uncertainty", {}), dict):
+        raise ModelFileError(f"{source}: field 'uncertainty' must be an object")
     indicators = [m.get("indicators", {}) if isinstance(m, dict) else {} for m in obj["modes"]]
     try:
         return StateSpaceModel(A, B, C, D, dt=float(dt), inputs=obj["inputs"], outputs=obj["outputs"],
                                u0=u0, y0=y0, input_delay_s=din * dt, output_delay_s=dout * dt,
                                hankel_singular_values=hsv, mode_indicators=indicators,
-                               provenance=obj["provenance"])
+                               provenance=obj["provenance"], uncertainty=obj.get("uncertainty"))
     except (ModelError, ParameterError, ValueError, TypeError) as exc:
         raise ModelFileError(f"{source}: {exc}") from None

@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["figure", "figure_png", "plot_experiment", "plot_response_grid", "plot_singular_values"]
+__all__ = ["figure", "figure_png", "plot_experiment", "plot_response_grid", "plot_singular_values",
+           "plot_stabilization"]
 
 _COLORS = ("#1f4e9c", "#d1495b", "#2e8b57", "#8e6c8a", "#e09f3e", "#555555")
 
@@ -145,3 +146,31 @@ def plot_experiment(t: NDArray[np.float64], u: NDArray[np.float64], y: NDArray[n
         ax.tick_params(labelsize=8)
     fig.suptitle(title, fontsize=10)
     return fig
+
+
+def plot_stabilization(stab: Any, *, order: int | None = None, ax: Any = None) -> Any:
+    """Stabilization diagram: natural frequency of every pole against model order.
+
+    Real poles are triangles at ``1 / (2 pi tau)``, pairs circles at ``|s| / 2 pi``;
+    filled markers have settled (see :func:`erakit.era.stabilization_diagram`).
+    """
+    if ax is None:
+        ax = figure(7.0, 3.8).add_subplot()
+    for n, z, ok in zip(stab.orders, stab.poles, stab.stable):
+        s = np.log(z.astype(complex)) / stab.dt
+        f = np.abs(s) / (2 * np.pi)
+        real = np.abs(z.imag) < 1e-10
+        for mask, marker in ((real, "^"), (~real, "o")):
+            for settled in (True, False):
+                sel = mask & (ok == settled)
+                if sel.any():
+                    ax.semilogx(f[sel], np.full(sel.sum(), n), marker, ms=5, color=_COLORS[0 if settled else 5],
+                                mfc=_COLORS[0] if settled else "none", lw=0)
+    if order:
+        ax.axhline(order, color=_COLORS[1], ls=":", lw=1, label=f"chosen order {order}")
+        ax.legend(fontsize=8, loc="lower right")
+    ax.set_xlabel("natural frequency [Hz] (real poles: 1 / (2 pi tau))")
+    ax.set_ylabel("model order")
+    ax.set_title("Stabilization diagram (triangles: real poles, circles: pairs; filled = settled)", fontsize=9)
+    ax.grid(True, which="both", alpha=0.3)
+    return ax.figure

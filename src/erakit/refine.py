@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -145,6 +146,22 @@ class Refinement:
             return np.array(out).reshape(-1, 2)
         val, half = self._interval(fz)
         return val[:, 0], half[:, 0], val[:, 1], half[:, 1]
+
+    def uncertainty(self) -> dict[str, Any]:
+        """The 95 % intervals as a JSON-ready mapping (stored in the model file)."""
+        g, gh = self.dc_gain_interval()
+        tau, th = self.time_constant_interval()
+        f, fh, z, zh = self.frequency_interval()
+        return {
+            "method": "asymptotic: Gauss-Newton covariance of the output-error fit, delta method; "
+                      "95 % = +-1.96 standard deviations",
+            "fitted_records": self.domain,
+            "dc_gain": g.tolist(), "dc_gain_ci95": gh.tolist(),
+            "time_constants_s": tau.tolist(), "time_constants_ci95_s": th.tolist(),
+            "frequencies_hz": f.tolist(), "frequencies_ci95_hz": fh.tolist(),
+            "damping_ratios": z.tolist(), "damping_ratios_ci95": zh.tolist(),
+            "residual_std": self.noise_std.tolist(),
+        }
 
     def step_response_interval(self, n: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Unit-step responses (n, p, q) (delays excluded) and 95 % half-widths."""

@@ -16,13 +16,14 @@ import numpy as np
 from . import __version__
 from .identify import Identification
 from .models import StateSpaceModel
-from .plots import figure_png, plot_experiment, plot_response_grid, plot_singular_values
+from .plots import figure_png, plot_experiment, plot_response_grid, plot_singular_values, plot_stabilization
 from .validation import step_fit
 
 __all__ = ["identification_report", "paper_report", "SECTIONS"]
 
 #: Section ids every identification report has (checked by the browser test).
-SECTIONS = ("data", "singular-values", "modes", "model-vs-data", "step-responses", "warnings", "provenance")
+SECTIONS = ("data", "singular-values", "stabilization", "modes", "dead-times", "model-vs-data", "validation",
+            "step-responses", "warnings", "provenance")
 
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:2em auto;
@@ -131,7 +132,21 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
     sv_html = (_img(fig_sv.figure, "Hankel singular values") +
                f"<p><b>Order {er.order.order}</b> ({html.escape(er.order.rule)}): {html.escape(er.order.reason)}.</p>")
     sections.append(("singular-values", "Hankel singular values and order", sv_html))
+    from .era import stabilization_diagram
+    stab = stabilization_diagram(er.markov, er.rows, er.cols, max_order=min(30, 2 * er.order.order + 10),
+                                 dt=model.dt)
+    sections.append(("stabilization", "Stabilization diagram", _img(plot_stabilization(stab, order=er.order.order),
+                     "stabilization diagram") + "<p class=\"note\">ERA poles of every order on the Hankel matrix the "
+                     "model was realized from (dead times removed). Filled: within 1 % in natural frequency and 5 % in "
+                     "damping of a pole one order lower (settled); hollow: not settled (noise or still moving). "
+                     "Physical modes form vertical columns.</p>"))
     sections.append(("modes", "Modes", _modes_table(model, ident)))
+    rows = [[n, "input", f"{d:g}", f"{d / model.dt:g}"] for n, d in zip(model.inputs, model.input_delay_s)]
+    rows += [[n, "output", f"{d:g}", f"{d / model.dt:g}"] for n, d in zip(model.outputs, model.output_delay_s)]
+    sections.append(("dead-times", "Dead times", _table(["signal", "side", "dead time [s]", "samples"], rows, left=2) +
+                     "<p class=\"note\">Estimated from the step tests (first-order-plus-dead-time fits of each "
+                     "channel's rise, split into sensor and actuator delays, then settled by likelihood). The model "
+                     "carries them instead of spending states on them.</p>"))
     # model vs data
     mv = []
     for e, t, fits in zip(ident.experiments, ident.tests, ident.fits):
@@ -142,6 +157,21 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
     mv.append("<p class=\"note\">Simulation from rest at each record's operating point (no initial-state "
               "estimation); fit = 100 (1 - ||y - yhat|| / ||y - mean y||).</p>")
     sections.append(("model-vs-data", "Model against the data", "".join(mv)))
+    val = []
+    for e, vi, fits in ident.validation:
+        y_hat = model.simulate(e.u - vi.u0, deviation=True) + vi.y0
+        val.append(_img(plot_experiment(e.time, e.u, e.y, y_hat, e.inputs, e.outputs, units=units, fits=fits,
+                                        title=f"held-out {e.source}: model against data"), f"validation {e.source}"))
+    if not val:
+        val.append("<p class=\"note\">No held-out record was given (use --validate FILE).</p>")
+    r = ident.residuals
+    if r is not None:
+        rows = [[name, f"{r.whiteness_p[i]:.3g}", "yes" if r.white[i] else "NO",
+                 *(f"{r.cross_max[i, j]:.3g}" for j in range(model.n_inputs))] for i, name in enumerate(model.outputs)]
+        val.append(f"<h3>Residual tests (records used, lags 1..{r.lags})</h3>" +
+                   _table(["output", "Ljung-Box p", "white (1 %)", *(f"max |r| with {n}" for n in model.inputs)], rows) +
+                   f"<p class=\"note\">Cross-correlation bound (99 %): {r.cross_bound:.3g}.</p>")
+    sections.append(("validation", "Validation and residuals", "".join(val)))
     # step responses
     n = max(50, min(ident.markov.n_samples, 4000))
     tt = np.arange(n) * model.dt

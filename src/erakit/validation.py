@@ -7,6 +7,9 @@ operating point (zero initial state), not from an estimated initial state.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -14,7 +17,7 @@ from .data import Experiment
 from .exceptions import DataError
 from .models import StateSpaceModel
 
-__all__ = ["fit_percent", "simulation_fit", "step_fit"]
+__all__ = ["ResidualTests", "fit_percent", "residual_tests", "simulation_fit", "step_fit"]
 
 
 def fit_percent(y: ArrayLike, yhat: ArrayLike) -> NDArray[np.float64]:
@@ -65,3 +68,80 @@ def simulation_fit(model: StateSpaceModel, experiment: Experiment, *, u0: ArrayL
     y0 = model.y0 if y0 is None else np.asarray(y0, dtype=float)
     y = model.simulate(experiment.u - u0, deviation=True) + y0
     return fit_percent(experiment.y, y)
+
+
+@dataclass(frozen=True, eq=False)
+class ResidualTests:
+    """Whiteness and input cross-correlation of the simulation residuals.
+
+    Attributes
+    ----------
+    lags : int
+    whiteness_p : ndarray, shape (p,)
+        Ljung-Box p-value per output (residual autocorrelation at lags 1..lags); below
+        0.01 the residuals are not white: unmodelled dynamics or coloured noise.
+    cross_max : ndarray, shape (p, q)
+        Largest |normalised cross-correlation| between each output's residual and
+        each input's deviation, lags 0..lags.
+    cross_bound : float
+        The 99 % bound ``2.58 / sqrt(N)``; above it the model misses part of that
+        input's effect.
+    """
+
+    lags: int
+    whiteness_p: NDArray[np.float64]
+    cross_max: NDArray[np.float64]
+    cross_bound: float
+
+    @property
+    def white(self) -> NDArray[np.bool_]:
+        """Per output: residuals pass the whiteness test at the 1 % level."""
+        return self.whiteness_p >= 0.01
+
+    @property
+    def uncorrelated(self) -> NDArray[np.bool_]:
+        """Per channel: residual and input pass the cross-correlation test at the 1 % level."""
+        return self.cross_max <= self.cross_bound
+
+
+def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
+                   operating_points: Sequence[tuple[ArrayLike, ArrayLike]] | None = None, *,
+                   lags: int = 20, domain: str = "raw") -> ResidualTests:
+    """Residual analysis over one or more records (residuals of each record pooled by lag).
+
+    Parameters
+    ----------
+    operating_points : sequence of (u0, y0), optional
+        Each record's own rest point (default the model's).
+    domain : {"raw", "differenced"}
+        Test the residuals as they are, or their first differences (when the noise
+        is white on the differenced records, e.g. noise on Markov parameters).
+    """
+    from scipy.stats import chi2
+
+    exps = list(experiments)
+    ops = operating_points or [(model.u0, model.y0)] * len(exps)
+    p, q = model.n_outputs, model.n_inputs
+    num_auto = np.zeros((lags + 1, p))
+    num_cross = np.zeros((lags + 1, p, q))
+    ee = np.zeros(p)
+    uu = np.zeros(q)
+    N = 0
+    for e, (u0, y0) in zip(exps, ops):
+        du = e.u - np.asarray(u0, dtype=float)
+        r = e.y - (model.simulate(du, deviation=True) + np.asarray(y0, dtype=float))
+        if domain == "differenced":
+            r, du = np.diff(r, axis=0), np.diff(du, axis=0)
+        r = r - r.mean(axis=0)
+        n = r.shape[0]
+        N += n
+        ee += np.sum(r * r, axis=0)
+        uu += np.sum(du * du, axis=0)
+        for k in range(lags + 1):
+            num_auto[k] += np.sum(r[k:] * r[: n - k], axis=0)
+            num_cross[k] += r[k:].T @ du[: n - k]
+    rho = num_auto[1:] / np.where(ee > 0, ee, 1)[None, :]
+    Q = N * (N + 2) * np.sum(rho ** 2 / (N - np.arange(1, lags + 1))[:, None], axis=0)
+    pval = chi2.sf(Q, lags)
+    cross = np.abs(num_cross) / np.sqrt(np.where(ee > 0, ee, 1)[None, :, None] * np.where(uu > 0, uu, 1)[None, None, :])
+    return ResidualTests(lags, pval, cross.max(axis=0), 2.58 / np.sqrt(N))
