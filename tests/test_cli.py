@@ -129,3 +129,29 @@ def test_demo_writes_report(tmp_path, capsys):
         assert f"Figure {k}." in page
     assert "8.6478e+04" in page and "1.9499e+09" in page
     assert load_model(tmp_path / "d" / "model.json").n_states == 6
+
+
+def test_identify_with_validation_and_report_sections(tmp_path, capsys):
+    from erakit.report import SECTIONS
+    fit = [str(e.to_csv(tmp_path / f"fit_{e.source}.csv"))
+           for e in simulate_step_tests(noise="measurement", level=0.02, seed=0, output_delay_s=(7, 3))]
+    held = str(simulate_step_tests(noise="measurement", level=0.02, seed=1, output_delay_s=(7, 3))[0]
+               .to_csv(tmp_path / "held.csv"))
+    out, rep = tmp_path / "m.json", tmp_path / "r.html"
+    code, stdout, err = run(["identify", *fit, *IO, "-o", str(out), "--report", str(rep), "--validate", held],
+                            capsys)
+    assert code == 0, err
+    assert "validation on" in stdout
+    page = rep.read_text()
+    for sid in SECTIONS:
+        assert f'id="{sid}"' in page, sid
+    obj = json.loads(out.read_text())
+    assert obj["output_delay"] == [7, 3] and "dc_gain_ci95" in obj["uncertainty"]
+
+
+def test_validate_file_with_wrong_columns(step_files, tmp_path, capsys):
+    bad = tmp_path / "v.csv"
+    bad.write_text(Path(step_files[0]).read_text().replace("superheat", "sh", 1))
+    out = tmp_path / "m.json"
+    code, _, err = run(["identify", *step_files, *IO, "-o", str(out), "--validate", str(bad)], capsys)
+    one_line_error(code, out, err, "no column named 'superheat'")

@@ -1,0 +1,110 @@
+"""The identification pipeline on realistic records: dead times, uncertainty, validation, warnings."""
+
+import numpy as np
+import pytest
+
+from erakit import DataError, Experiment, identify, load_model, step_fit
+from erakit.benchmark import cooling_plant, simulate_step_tests
+from erakit.markov import estimate_dead_times, markov_from_experiments
+from erakit.validation import residual_tests
+
+
+def test_dead_times_estimated_exactly_and_carried(tmp_path):
+    tests = simulate_step_tests(noise="measurement", level=0.02, seed=0, output_delay_s=(7.0, 3.0))
+    ident = identify(tests)
+    m = ident.model
+    assert m.output_delay.tolist() == [7, 3] and m.input_delay.tolist() == [0, 0]
+    truth = cooling_plant(dt=1.0, output_delay_s=(7.0, 3.0))
+    assert step_fit(m, truth).min() >= 95.0  # issue target on one seed; the benchmark runs 10
+    back = load_model(m.save(tmp_path / "m.json"))
+    assert back.output_delay.tolist() == [7, 3]
+
+
+def test_dead_time_estimate_on_clean_data_and_actuator_delay():
+    plant = cooling_plant(dt=1.0).replace(input_delay_s=(4.0, 0.0), output_delay_s=(7.0, 3.0))
+    tests = simulate_step_tests(plant=plant)
+    d = estimate_dead_times(markov_from_experiments(tests), tests)
+    assert d.output_delay.tolist() == [7, 3] and d.input_delay.tolist() == [4, 0]
+    ident = identify(tests)
+    assert ident.model.n_states == 6  # no states spent on the delays
+    np.testing.assert_allclose(ident.model.markov_parameters(300), plant.markov_parameters(300), atol=1e-9)
+
+
+def test_uncertainty_is_in_the_result_and_the_file(tmp_path):
+    ident = identify(simulate_step_tests(noise="measurement", level=0.02, seed=1))
+    unc = ident.model.uncertainty
+    assert np.shape(unc["dc_gain_ci95"]) == (2, 2) and len(unc["time_constants_s"]) == ident.model.n_states
+    g = np.array(unc["dc_gain"])
+    hw = np.array(unc["dc_gain_ci95"])
+    truth = cooling_plant().dc_gain()
+    assert np.all(np.abs(g - truth) <= 3 * hw)  # 3 half-widths: a loose, seed-robust check
+    back = load_model(ident.model.save(tmp_path / "m.json"))
+    assert back.uncertainty["dc_gain_ci95"] == unc["dc_gain_ci95"]
+
+
+def test_validation_records_are_scored_not_fitted():
+    fit_tests = simulate_step_tests(noise="measurement", level=0.02, seed=2)
+    held = simulate_step_tests(noise="measurement", level=0.02, seed=3)
+    ident = identify(fit_tests, validate=held)
+    assert len(ident.validation) == 2
+    assert all(np.all(f > 80) for _, _, f in ident.validation)
+    bad = Experiment(held[0].time * 2, held[0].u, held[0].y, inputs=held[0].inputs, outputs=held[0].outputs)
+    with pytest.raises(DataError, match="dt="):
+        identify(fit_tests, validate=[bad])
+
+
+def test_residual_tests_tell_right_from_wrong_models():
+    tests = simulate_step_tests(noise="measurement", level=0.02, seed=4)
+    right = residual_tests(cooling_plant(dt=1.0), tests)
+    assert right.white.all() and right.uncorrelated.all()
+    wrong = cooling_plant(dt=1.0).replace(B=cooling_plant(dt=1.0).B * 1.1)
+    r = residual_tests(wrong, tests)
+    assert not r.uncorrelated.all()
+
+
+def test_clean_benchmark_has_no_warnings():
+    assert identify(simulate_step_tests()).warnings == ()
+
+
+def _warnings_of(tests, **kw):
+    return " | ".join(identify(tests, **kw).warnings)
+
+
+def test_warning_record_too_short():
+    w = _warnings_of(simulate_step_tests(n_samples=250))
+    assert "record longer" in w
+
+
+def test_warning_saturation():
+    tests = simulate_step_tests(noise="measurement", level=0.02, seed=5)
+    e = tests[0]
+    y = e.y.copy()
+    y[:, 1] = np.minimum(y[:, 1], 1540.0)  # a power sensor clipping at 1540 W
+    clipped = Experiment(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs, source="clipped")
+    assert "saturation or clipping" in _warnings_of([clipped, tests[1]])
+
+
+def test_warning_step_too_small():
+    tests = simulate_step_tests(noise="measurement", level=0.02, seed=6)
+    rng = np.random.default_rng(0)
+    e = tests[1]
+    y = e.y.copy()
+    y[:, 0] += 2.0 * rng.standard_normal(y.shape[0])  # superheat noise: the 12.5 K step is only ~6x it
+    noisy = Experiment(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs, source="noisy")
+    assert "use a larger step" in _warnings_of([tests[0], noisy], refine=False)
+
+
+def test_warning_drift_in_rest_period():
+    tests = simulate_step_tests(step_time_s=300.0, n_samples=1800)
+    e = tests[0]
+    y = e.y.copy()
+    y[:, 0] += 0.002 * e.time  # superheat creeping up by 0.6 K over the rest period
+    drifting = Experiment(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs, source="drift")
+    assert "drifts" in _warnings_of([drifting, tests[1]], refine=False)
+
+
+def test_warning_fast_mode_near_nyquist():
+    # a structure sampled too slowly for its fastest mode
+    from erakit.benchmark import simulate_hammer_tests, structure_model
+    tests = simulate_hammer_tests(dt=0.05, model=structure_model(dt=0.05))
+    assert "Nyquist" in _warnings_of(tests)
