@@ -201,7 +201,9 @@ class TestInfo:
     start : int
         Sample of the first input change (the end of the rest period).
     u0, y0 : ndarray
-        Operating point: means of inputs and outputs over samples ``0 .. start-1``.
+        Operating point: means of inputs and outputs over samples ``0 .. start-1``
+        (for an impulse test, pooled with the record's last fifth, where the
+        response has died out).
     amplitude : ndarray, shape (q,)
         Step size (step test) or pulse area in input-units x samples (impulse
         test) for each input; zero for inputs that do not move.
@@ -279,4 +281,29 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
             span = active[-1] + 1
             if span <= max(MAX_PULSE_SAMPLES, N // 50) and abs(dev[:span].sum()) > tol:
                 kind, amplitude[j] = "impulse", float(dev[:span].sum())
+                y0 = _impulse_baseline(exp.y, start, y0)
     return TestInfo(kind, moving, start, u0, y0, amplitude)
+
+
+def _impulse_baseline(y: NDArray[np.float64], start: int, y_rest: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rest level of an impulse test: the pre-pulse mean, pooled with the record's last fifth.
+
+    A pulse response dies out, so the end of the record rests at the same level; a
+    hammer test often has only a few samples before the hit, and a baseline error
+    would turn into a constant (a spurious pole at z = 1) in every Markov parameter.
+    The tail is pooled only per output where it is noise alone and agrees with the
+    pre-pulse mean.
+    """
+    N = y.shape[0]
+    tail = y[N - max(N // 5, 1):]
+    if tail.shape[0] < 10 or N - tail.shape[0] <= start:
+        return y_rest
+    noise = 1.4826 * np.median(np.abs(np.diff(tail, axis=0) - np.median(np.diff(tail, axis=0), axis=0)),
+                               axis=0) / np.sqrt(2)
+    t_mean = tail.mean(axis=0)
+    # the tail must be noise only (its spread no larger than the sample-to-sample noise
+    # says) and agree with the pre-pulse mean
+    quiet = tail.std(axis=0) <= 1.5 * noise + 1e-300
+    agree = quiet & (np.abs(t_mean - y_rest) <= 4 * noise / np.sqrt(max(start, 1)) + 1e-12 * np.abs(y_rest))
+    pooled = (start * y_rest + tail.shape[0] * t_mean) / (start + tail.shape[0])
+    return np.where(agree, pooled, y_rest)

@@ -237,7 +237,7 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, mark
         tried.append(n)
         r_n = res if n == n0 else realize(n)
         try:
-            ref = _refine_model(r_n.model, exps, infos, markov=markov)
+            ref = _refine_model(r_n.model, exps, infos, markov=markov, domain=_fit_domain(markov, infos))
         except ErakitError as exc:
             notes.append(f"order {n}: {exc}")
             continue
@@ -260,33 +260,66 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, mark
     return r_n, ref, None
 
 
-def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
-    """Settle each output dead time by likelihood: try one sample less and more, keep the lower cost.
+def _fit_domain(markov: NDArray[np.float64], infos: Sequence[TestInfo]) -> str:
+    """Which records to fit so that the fitted errors are white.
 
-    The step-response estimate is within a sample or two on noisy data; the refined
-    model, warm-started, tells which neighbour fits the records better (the
-    parameter count does not change, so the cost alone decides).
+    The Markov parameters of a step test are the differenced record, those of an
+    impulse test the record itself. If their noise is white (noise on the
+    Markov parameters, the paper's setting), step records are fitted differenced;
+    if it looks differenced (noise on the measured outputs), or for impulse and
+    general records, the records are fitted as measured.
+    """
+    if all(i.kind == "step" for i in infos) and noise_domain(markov) == "differenced":
+        return "differenced"
+    return "raw"
+
+
+def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
+    """Settle every dead time by likelihood: walk one sample at a time, and try none at all.
+
+    The step-response estimates are within a sample or two on noisy data and can
+    be fooled by noise; the refined model, warm-started, tells which neighbour (or
+    zero) fits the records better. The parameter count does not change, so the
+    cost alone decides.
     """
     model = ref.model
-    # re-weigh the incumbent with fixed weights so every trial's cost compares with it
-    best = _refine_model(model, exps, infos, markov=markov, domain=ref.domain, scale=ref.noise_std)
-    for i in range(model.n_outputs):
-        for step in (-1, 1):
-            while True:
-                d = best.model.output_delay.copy()
-                d[i] += step
-                if d[i] < 0:
-                    break
-                trial_model = best.model.replace(output_delay_s=d * model.dt)
-                try:
-                    trial = _refine_model(trial_model, exps, infos, markov=markov, domain=best.domain,
-                                          scale=best.noise_std)
-                except ErakitError:
-                    break
-                if trial.cost < best.cost:
-                    best = trial
-                else:
-                    break
+    # every trial is weighed with the incumbent's residual std, at which the incumbent's own
+    # cost is exactly its number of residuals: costs then compare directly
+    scale = ref.noise_std
+    best, best_cost = ref, float(ref.n_residuals)
+
+    def delays(m: StateSpaceModel) -> list[NDArray[np.int64]]:
+        return [m.output_delay.copy(), m.input_delay.copy()]
+
+    def attempt(d: list[NDArray[np.int64]]) -> bool:
+        nonlocal best, best_cost
+        if min(d[0].min(initial=0), d[1].min(initial=0)) < 0:
+            return False
+        trial_model = best.model.replace(output_delay_s=d[0] * model.dt, input_delay_s=d[1] * model.dt)
+        try:
+            trial = _refine_model(trial_model, exps, infos, markov=markov, domain=ref.domain, scale=scale)
+        except ErakitError:
+            return False
+        if trial.cost < best_cost:
+            best, best_cost = trial, trial.cost
+            return True
+        return False
+
+    for side, count in ((0, model.n_outputs), (1, model.n_inputs)):
+        for i in range(count):
+            if delays(best.model)[side][i] > 0:
+                d = delays(best.model)
+                d[side][i] = 0
+                attempt(d)
+            for step in (-1, 1):
+                while True:
+                    d = delays(best.model)
+                    d[side][i] += step
+                    if not attempt(d):
+                        break
+    if best is not ref:
+        # final weights and covariance at the settled dead times
+        best = _refine_model(best.model, exps, infos, markov=markov, domain=ref.domain)
     return best
 
 

@@ -209,6 +209,7 @@ def _fopdt_delay(s: NDArray[np.float64], max_delay: int) -> float:
     k = np.arange(W)
     seg = s[:W]
     best = (np.inf, 0.0)
+    best0 = np.inf  # the best fit without dead time
     for tau in np.geomspace(0.3, max(2.0, 3.0 * k63), 40):
         a = math.exp(-1.0 / tau)
         for theta in range(0, min(max_delay, W - 2) + 1):
@@ -220,6 +221,12 @@ def _fopdt_delay(s: NDArray[np.float64], max_delay: int) -> float:
             cost = float(np.sum((seg - K * basis) ** 2))
             if cost < best[0]:
                 best = (cost, float(theta))
+            if theta == 0:
+                best0 = min(best0, cost)
+    # a dead time must earn its place: the fit must improve by more than noise alone
+    # would allow for one extra parameter (about 3 standard deviations of chi-square(1))
+    if best0 - best[0] < 9.0 * noise ** 2:
+        return 0.0
     return best[1]
 
 

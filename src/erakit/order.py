@@ -30,7 +30,7 @@ from .markov import tail_residual
 __all__ = ["OrderChoice", "hankel_noise_floor", "select_order"]
 
 #: A singular value counts as signal when it exceeds the noise floor by this factor.
-FLOOR_MARGIN = 1.15
+FLOOR_MARGIN = 1.3
 #: Relative level below which singular values are rounding error.
 NUMERICAL_FLOOR = 1e-8
 #: A drop s_(i+1)/s_i below this is a cliff: what follows is rounding error, not noise.

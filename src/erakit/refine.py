@@ -455,7 +455,9 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
         sol = least_squares(lambda x: flat(fun_raw(full(x)), scale), theta0[free],
                             jac=lambda x: flat_jac(jac_raw(full(x)), scale)[:, free], method="trf",
                             x_scale="jac", max_nfev=max_nfev if pass_ else max(10, max_nfev // 4),
-                            xtol=1e-8, ftol=1e-8, gtol=1e-8)
+                            # a relative cost change of 1e-7 is far below one unit of the
+                            # normalised cost (N residuals): statistically converged
+                            xtol=1e-7, ftol=1e-7, gtol=1e-8)
         theta0 = full(sol.x)
         R = np.vstack(fun_raw(theta0))
         new_scale = np.sqrt(np.mean(R ** 2, axis=0))
