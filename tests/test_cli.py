@@ -62,7 +62,8 @@ def _csv(tmp_path, name, t, u, y):
 @pytest.mark.parametrize("case,match", [
     ("nan", "gap"), ("text", "non-numeric"), ("column", "no column named 'power'"),
     ("nonuniform", "not uniformly sampled"), ("decreasing", "not strictly increasing"),
-    ("single", "1 sample"), ("constant", "no input moves"), ("general", "step tests and impulse"),
+    ("single", "1 sample"), ("constant", "no input moves"), ("general", "speed never move"),
+    ("fewsamples", "too few samples"),
     ("short", "needs 2001 Markov parameters"), ("missing", "cannot read"), ("order", "--order"),
 ])
 def test_identify_bad_input(case, match, step_files, tmp_path, capsys):
@@ -87,10 +88,14 @@ def test_identify_bad_input(case, match, step_files, tmp_path, capsys):
     elif case == "constant":
         t = np.arange(100.0)
         files = [_csv(tmp_path, "c.csv", t, np.tile([40.0, 55.0], (100, 1)), np.zeros((100, 2)))]
-    elif case == "general":
+    elif case == "general":  # the valve moves twice, the speed never: OKID cannot see the speed
         t = np.arange(300.0)
-        u = np.c_[np.where(t > 50, 42.0, 40.0), np.where(t > 150, 60.0, 55.0)]
-        files = [_csv(tmp_path, "g.csv", t, u, np.zeros((300, 2)))]
+        u = np.c_[np.where((t > 50) & (t < 150), 42.0, 40.0) + np.where(t > 200, 1.0, 0.0), np.full(300, 55.0)]
+        files = [_csv(tmp_path, "g.csv", t, u, np.random.default_rng(0).normal(size=(300, 2)))]
+    elif case == "fewsamples":  # a general record far too short for any observer
+        t = np.arange(12.0)
+        u = np.c_[40 + (t % 3 == 0), 55 + (t % 2 == 0)]
+        files = [_csv(tmp_path, "f.csv", t, u, np.random.default_rng(0).normal(size=(12, 2)))]
     elif case == "short":
         extra = ["--rows", "1000", "--cols", "1000"]
     elif case == "missing":

@@ -232,6 +232,8 @@ class TestInfo:
 def _input_tolerance(x: NDArray[np.float64]) -> float:
     """Smallest change of an input that counts as a move (robust to sensor noise)."""
     scale = max(1.0, float(np.max(np.abs(x))))
+    if np.unique(x).size <= max(10, x.size // 20):
+        return 1e-9 * scale  # a commanded signal on a few levels: every change is a move
     d = np.diff(x)
     noise = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2) if d.size else 0.0
     return max(1e-9 * scale, 5.0 * noise)

@@ -34,7 +34,8 @@ from .markov import MarkovEstimate, markov_noise_std
 from .models import StateSpaceModel
 from .order import OrderChoice, hankel_noise_floor, select_order
 
-__all__ = ["EraResult", "Stabilization", "default_hankel_size", "era", "era_step_deficit", "stabilization_diagram"]
+__all__ = ["EraResult", "Stabilization", "default_hankel_size", "era", "era_dc", "era_family", "era_step_deficit",
+           "stabilization_diagram"]
 
 #: Default cap on the automatic order.
 MAX_AUTO_ORDER = 40
@@ -288,10 +289,39 @@ class Stabilization:
     dt: float
 
 
+def era_family(markov: MarkovEstimate | NDArray[np.float64], rows: int, cols: int, *, max_order: int = 20,
+               svd: str = "auto", dt: float = 1.0) -> list[StateSpaceModel]:
+    """ERA models of orders 1..max_order from one SVD and one product ``H(1) V``.
+
+    The order-n model uses the leading n triplets, so the family costs one
+    realization; orders stop where the singular values reach rounding level.
+    """
+    if isinstance(markov, MarkovEstimate):
+        h, dt, names = markov.h, markov.dt, dict(inputs=markov.inputs, outputs=markov.outputs,
+                                                  u0=markov.u0, y0=markov.y0)
+    else:
+        h, names = np.asarray(markov, dtype=float), {}
+    L, p, q = h.shape
+    max_order = min(max_order, rows * p, cols * q)
+    sv = hankel_svd(h, rows, cols, max_order, method=svd)
+    U, s, V = sv.U, sv.s, sv.V
+    H1V = (block_hankel(h, rows, cols, 1) @ V) if sv.method == "dense" else HankelOperator(h, rows, cols, 1).matmat(V)
+    UtH1V = U.T @ H1V
+    out = []
+    for n in range(1, max_order + 1):
+        if s[n - 1] <= 1e-14 * s[0]:
+            break
+        sq = np.sqrt(s[:n])
+        A = UtH1V[:n, :n] / sq[:, None] / sq[None, :]
+        out.append(StateSpaceModel(A, sq[:, None] * V[:q, :n].T, U[:p, :n] * sq[None, :], h[0], dt=dt,
+                                   hankel_singular_values=sv.spectrum, **names))
+    return out
+
+
 def stabilization_diagram(markov: MarkovEstimate | NDArray[np.float64], rows: int, cols: int, *,
                           max_order: int = 20, svd: str = "auto", dt: float = 1.0,
                           freq_tol: float = 0.01, damping_tol: float = 0.05) -> Stabilization:
-    """ERA poles for orders 1..max_order from one SVD (``H(1) V`` is formed once and sliced).
+    """ERA poles for orders 1..max_order from one SVD (see :func:`era_family`).
 
     Examples
     --------
@@ -304,24 +334,12 @@ def stabilization_diagram(markov: MarkovEstimate | NDArray[np.float64], rows: in
     >>> np.round(np.sort(st.poles[1].real), 10).tolist()
     [0.5, 0.9]
     """
-    if isinstance(markov, MarkovEstimate):
-        h, dt = markov.h, markov.dt
-    else:
-        h = np.asarray(markov, dtype=float)
-    L, p, q = h.shape
-    max_order = min(max_order, rows * p, cols * q)
-    sv = hankel_svd(h, rows, cols, max_order, method=svd)
-    U, s, V = sv.U, sv.s, sv.V
-    H1V = (block_hankel(h, rows, cols, 1) @ V) if sv.method == "dense" else HankelOperator(h, rows, cols, 1).matmat(V)
-    UtH1V = U.T @ H1V
+    family = era_family(markov, rows, cols, max_order=max_order, svd=svd, dt=dt)
+    dt = family[0].dt if family else dt
     orders, poles, stable = [], [], []
     prev = None
-    for n in range(1, max_order + 1):
-        if s[n - 1] <= 1e-14 * s[0]:
-            break
-        isq = 1 / np.sqrt(s[:n])
-        A = isq[:, None] * UtH1V[:n, :n] * isq[None, :]
-        z = np.linalg.eigvals(A)
+    for n, m in enumerate(family, 1):
+        z = m.poles()
         sc = np.log(z.astype(complex)) / dt
         wn = np.abs(sc)
         zeta = np.where(wn > 0, -sc.real / np.maximum(wn, 1e-300), 0)
@@ -336,3 +354,41 @@ def stabilization_diagram(markov: MarkovEstimate | NDArray[np.float64], rows: in
         poles.append(z)
         stable.append(ok)
     return Stabilization(np.array(orders), poles, stable, dt)
+
+
+def era_dc(markov: MarkovEstimate, order: int, rows: int, cols: int, *, xi: int = 2, spacing: int = 1,
+           provenance: Mapping[str, Any] | None = None) -> StateSpaceModel:
+    """ERA with data correlations (ERA/DC, Juang, Cooper & Wright 1988).
+
+    With ``R(k) = H(k) H(0)^T``, the block correlation matrix ``CR(k)`` holds
+    ``R(k + (i + j) spacing)`` for ``i, j = 0..xi``. Its SVD ``CR(0) = R S Q^T`` gives
+    ``A = S^-1/2 R_n^T CR(1) Q_n S^-1/2``, ``C`` = first p rows of ``R_n S^1/2`` and
+    ``B`` = first q columns of ``O^+ H(0)`` (O = the first ``rows`` block rows of
+    ``R_n S^1/2``). Correlating averages out noise uncorrelated with ``H(0)``.
+    """
+    h = markov.h
+    L, p, q = h.shape
+    need = rows + cols + 1 + 2 * xi * spacing
+    if need > L:
+        raise RealizationError(f"ERA/DC with {rows} x {cols} blocks and xi={xi} needs {need} Markov parameters; "
+                               f"the record gives {L}")
+    H0 = block_hankel(h, rows, cols)
+    Hs = {k: block_hankel(h, rows, cols, k) for k in range(2 * xi * spacing + 2)}
+    Rhh = {k: Hk @ H0.T for k, Hk in Hs.items()}
+
+    def corr(k):
+        return np.block([[Rhh[k + (i + j) * spacing] for j in range(xi + 1)] for i in range(xi + 1)])
+    R0, R1 = corr(0), corr(1)
+    U, sv, Vt = np.linalg.svd(R0)  # CR(0) is not symmetric once xi > 0: left and right differ
+    if order > np.sum(sv > 1e-12 * sv[0]):
+        raise RealizationError(f"ERA/DC: order {order} exceeds the rank of the correlation matrix")
+    Un, sn, Vn = U[:, :order], sv[:order], Vt[:order].T
+    isq = 1 / np.sqrt(sn)
+    A = isq[:, None] * (Un.T @ R1 @ Vn) * isq[None, :]
+    O = Un * np.sqrt(sn)[None, :]
+    C = O[:p]
+    B = (np.linalg.pinv(O[: rows * p]) @ H0)[:, :q]
+    prov = {"method": "era-dc", "hankel_rows": rows, "hankel_cols": cols, "xi": xi, "spacing": spacing}
+    prov.update(provenance or {})
+    return StateSpaceModel(A, B, C, h[0], dt=markov.dt, inputs=markov.inputs, outputs=markov.outputs,
+                           u0=markov.u0, y0=markov.y0, provenance=prov)

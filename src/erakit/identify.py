@@ -18,10 +18,10 @@ from numpy.typing import NDArray
 from . import __version__
 from ._validation import check_choice
 from .data import Experiment, TestInfo, analyze_experiment
-from .era import EraResult, era, era_step_deficit
+from .era import EraResult, era, era_dc, era_step_deficit
 from .exceptions import DataError, ErakitError, ExcitationError
-from .markov import (MarkovEstimate, estimate_dead_times, markov_from_experiments, markov_noise_std,
-                     remove_dead_times, step_deficit)
+from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, markov_from_experiments,
+                     markov_noise_std, okid, remove_dead_times, step_deficit)
 from .models import StateSpaceModel
 from .refine import Refinement, noise_domain, refine as _refine_model
 from .validation import ResidualTests, residual_tests, simulation_fit
@@ -29,7 +29,7 @@ from .validation import ResidualTests, residual_tests, simulation_fit
 __all__ = ["Identification", "identify", "METHODS"]
 
 #: Values of ``method`` accepted by :func:`identify`.
-METHODS = ("auto", "step", "impulse")
+METHODS = ("auto", "step", "impulse", "okid", "era-dc")
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,6 +59,9 @@ class Identification:
         Whiteness and input cross-correlation of the residuals on the records used.
     validation : tuple of (Experiment, TestInfo, fits)
         Held-out records and the model's fit per output on each.
+    observer_gain : ndarray, shape (n, p), or None
+        For the OKID path: the identified observer gain ``G`` (``A + G C`` is the
+        observer; ``-G`` is the Kalman-type predictor gain for the model).
     """
 
     model: StateSpaceModel
@@ -72,6 +75,7 @@ class Identification:
     refinement: Refinement | None = None
     residuals: ResidualTests | None = None
     validation: tuple[tuple[Experiment, TestInfo, NDArray[np.float64]], ...] = ()
+    observer_gain: NDArray[np.float64] | None = None
 
     def summary(self) -> str:
         """A plain-text summary: tests, order and why, modes, fits."""
@@ -148,21 +152,26 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
     if not exps:
         raise DataError("no experiment given")
     infos = [analyze_experiment(e) for e in exps]
+    general = method == "okid" or (method == "auto" and any(i.kind == "general" for i in infos))
     for e, info in zip(exps, infos):
-        if info.kind == "general":
-            raise ExcitationError(
-                f"{e.source}: {info.describe(e)}. erakit identifies from step tests and impulse "
-                "(pulse/hammer) tests: each record moves one input, once, as a step it then holds or "
-                "as a short pulse")
-        if method != "auto" and info.kind != method:
+        if method in ("step", "impulse") and info.kind != method:
             raise ExcitationError(f"{e.source} is a{'n' if info.kind == 'impulse' else ''} {info.kind} test "
                                   f"({info.describe(e)}) but method={method!r} was asked for; use "
                                   "method='auto' or give only records of that kind")
-    est = markov_from_experiments(exps, infos)
+        if method == "era-dc" and info.kind == "general":
+            raise ExcitationError(f"{e.source}: {info.describe(e)}; ERA/DC needs step or impulse tests (one input "
+                                  "moving once per record); use method='okid' or 'auto' for general records")
+    okid_est = None
+    if general:
+        okid_est = okid(exps, infos)
+        est = okid_est.markov
+        infos = [t for _, t in est.tests]  # operating points estimated by the regression
+    else:
+        est = markov_from_experiments(exps, infos)
     prov: dict[str, Any] = {"erakit_version": __version__, "markov": est.method,
                             "input_files": [e.source for e in exps]}
     prov.update(provenance or {})
-    all_steps = all(i.kind == "step" for i in infos)
+    all_steps = not general and all(i.kind == "step" for i in infos)
     din = np.zeros(est.h.shape[2], dtype=np.int64)
     dout = np.zeros(est.h.shape[1], dtype=np.int64)
     est_raw = est
@@ -173,7 +182,19 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
             # remove the dead times so ERA spends no states on them; the model carries them
             h = remove_dead_times(est.h, din, dout)
             est = replace(est, h=h, noise_std=markov_noise_std(h))
-    first = era(est, order=order, rows=rows, cols=cols, svd=svd, max_order=max_order, provenance=prov)
+    if general:
+        # OKID's Markov parameters carry no sample noise to measure a floor on: size the Hankel
+        # matrix by the response's extent and let the records choose the order (BIC)
+        if rows is None or cols is None:
+            r_def = _extent(est.h) // 2
+            rows, cols = rows or r_def, cols or r_def
+        # the scan of refined models starts low and climbs while BIC falls
+        first = era(est, order=1 if order == "auto" else order, rows=rows, cols=cols, svd=svd, provenance=prov)
+        if order == "auto":
+            first = replace(first, order=replace(first.order, rule="bic", reason=(
+                f"OKID (observer order {okid_est.observer_order}) Markov parameters realized by ERA")))
+    else:
+        first = era(est, order=order, rows=rows, cols=cols, svd=svd, max_order=max_order, provenance=prov)
     noise_free = "noise-free" in first.order.reason
     deficit = None
     if refine and rows is None and cols is None and all_steps and not noise_free and noise_domain(est.h) == "raw":
@@ -183,10 +204,12 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
     def realize(n: int | str, delays: tuple[NDArray[np.int64], NDArray[np.int64]] = (din, dout)) -> EraResult:
         if deficit is not None:
             r = era_step_deficit(est, deficit, order=n, svd=svd, max_order=max_order, provenance=prov)
-        elif n == order:
+        elif n == order or n == first.order.order:
             r = first
         else:
             r = era(est, order=n, rows=first.rows, cols=first.cols, svd=svd, provenance=prov)
+        if method == "era-dc":
+            r = replace(r, model=era_dc(est, r.order.order, r.rows, r.cols, provenance=r.model.provenance))
         return replace(r, model=r.model.replace(input_delay_s=delays[0] * est.dt,
                                                 output_delay_s=delays[1] * est.dt))
 
@@ -195,7 +218,10 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
     warnings_extra: list[str] = []
     refinement = None
     if refine and not noise_free:
-        res, refinement, note = _refine_and_select(res, realize, exps, infos, auto=order == "auto", markov=est.h)
+        domain = "raw" if general else _fit_domain(est.h, infos)
+        res, refinement, note = _refine_and_select(res, realize, exps, infos, auto=order == "auto", markov=est.h,
+                                                   domain=domain, span=12 if general else 3,
+                                                   patience=2 if general else 1)
         if note:
             warnings_extra.append(note)
         if refinement is not None:
@@ -214,30 +240,54 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
         vi = analyze_experiment(e)
         held.append((e, vi, simulation_fit(model, e, u0=vi.u0, y0=vi.y0)))
     warnings = tuple(_warnings(model, res, est_raw, exps, infos, resid) + warnings_extra)
+    gain = None
+    if okid_est is not None and model.n_states:
+        gain = _observer_gain(model, okid_est)
     return Identification(model, res, est, tuple(exps), tuple(infos), fits, est.method, warnings, refinement,
-                          resid, tuple(held))
+                          resid, tuple(held), gain)
 
 
-def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, markov: NDArray[np.float64]):
+def _extent(h: NDArray[np.float64], energy: float = 0.999) -> int:
+    """Samples until ``energy`` of every channel's response energy has arrived, times two."""
+    e = np.cumsum((h[1:] ** 2).reshape(h.shape[0] - 1, -1), axis=0)
+    ends = [int(np.argmax(e[:, c] >= energy * e[-1, c])) + 1 for c in range(e.shape[1]) if e[-1, c] > 0]
+    return int(min(h.shape[0] - 1, max(2 * max(ends, default=10), 40)))
+
+
+def _observer_gain(model: StateSpaceModel, ok: OkidEstimate) -> NDArray[np.float64]:
+    """G with ``h_o[k] = C A^(k-1) G`` (least squares over the observer Markov parameters)."""
+    ell = max(ok.observer_order, model.n_states)
+    rows = [model.C]
+    for _ in range(ell - 1):
+        rows.append(rows[-1] @ model.A)
+    O = np.vstack(rows)
+    Ho = ok.observer_markov[1: ell + 1].reshape(-1, model.n_outputs)
+    return np.linalg.lstsq(O, Ho, rcond=None)[0]
+
+
+def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, markov: NDArray[np.float64],
+                       domain: str, span: int = 3, patience: int = 1):
     """Refine the ERA model; with an automatic order also try the next orders and keep the best BIC.
 
     Near the noise floor the singular values cannot tell a weak mode from noise;
     the likelihood can. BIC = sum_outputs N log(SSE/N) + k log(N_total), with
     k = n (p + q) + free D entries + p per experiment (identifiable parameters).
-    Orders are tried upwards from the noise-floor count until BIC rises.
+    Orders are tried upwards from the starting order (at most ``span`` more) until BIC
+    has risen ``patience`` times in a row.
     """
     n0 = res.order.order
     p, q = res.model.n_outputs, res.model.n_inputs
-    cap = min(res.rows * p, res.cols * q, n0 + 3)
+    cap = min(res.rows * p, res.cols * q, n0 + span)
     candidates = list(range(n0, cap + 1)) if auto else [n0]
     best = None
     notes = []
     tried = []
+    rises = 0
     for n in candidates:
         tried.append(n)
         r_n = res if n == n0 else realize(n)
         try:
-            ref = _refine_model(r_n.model, exps, infos, markov=markov, domain=_fit_domain(markov, infos))
+            ref = _refine_model(r_n.model, exps, infos, markov=markov, domain=domain)
         except ErakitError as exc:
             notes.append(f"order {n}: {exc}")
             continue
@@ -245,7 +295,11 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, mark
             continue
         bic = _bic(ref, n, p, q, len(exps))
         if best is not None and bic >= best[0]:
-            break  # BIC rose: higher orders only fit noise
+            rises += 1
+            if rises >= patience:
+                break  # BIC rose: higher orders only fit noise
+            continue
+        rises = 0
         best = (bic, n, r_n, ref)
     if best is None:
         return res, None, ("maximum-likelihood refinement did not improve on ERA; the ERA model is used"

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from .data import Experiment, TestInfo, analyze_experiment
 from .exceptions import DataError, ExcitationError
 
-__all__ = ["DeadTimes", "MarkovEstimate", "estimate_dead_times", "markov_from_experiments", "markov_noise_std",
+__all__ = ["DeadTimes", "MarkovEstimate", "OkidEstimate", "okid", "estimate_dead_times", "markov_from_experiments", "markov_noise_std",
            "remove_dead_times", "step_deficit", "tail_residual"]
 
 
@@ -284,6 +284,155 @@ def remove_dead_times(h: NDArray[np.float64], input_delay: NDArray[np.int64],
         for j in range(q):
             out[:, i, j] = h[d[i, j]: d[i, j] + n, i, j]
     return out
+
+
+@dataclass(frozen=True, eq=False)
+class OkidEstimate:
+    """System and observer Markov parameters identified by OKID from arbitrary records.
+
+    Attributes
+    ----------
+    markov : MarkovEstimate
+        System Markov parameters (``method = "okid"``), with the operating point
+        estimated from the regression's offsets.
+    observer_markov : ndarray, shape (L, p, p)
+        ``h_o[k] = C A^(k-1) G`` for k >= 1 (``h_o[0] = 0``), where ``A + G C`` is the
+        identified (deadbeat-like) observer: ``-G`` is a Kalman-type gain.
+    observer_order : int
+        The number of past samples ``l`` in the regression, chosen by BIC.
+    residual_std : ndarray, shape (p,)
+        One-step prediction error per output.
+    """
+
+    markov: MarkovEstimate
+    observer_markov: NDArray[np.float64]
+    observer_order: int
+    residual_std: NDArray[np.float64]
+
+
+def _okid_regression(exps, u0s, ell):
+    """Rows [u_k, v_(k-1) .. v_(k-l), one-hot offset] and targets y_k, v = [u; y] (deviations)."""
+    q, p = exps[0].u.shape[1], exps[0].y.shape[1]
+    blocks, targets = [], []
+    n_exp = len(exps)
+    for e_idx, (e, u0) in enumerate(zip(exps, u0s)):
+        du = e.u - u0
+        y = e.y
+        N = y.shape[0]
+        if N <= ell:
+            continue
+        rows = N - ell
+        cols = [du[ell:]]
+        v = np.hstack([du, y])
+        for i in range(1, ell + 1):
+            cols.append(v[ell - i: N - i])
+        one = np.zeros((rows, n_exp))
+        one[:, e_idx] = 1.0
+        cols.append(one)
+        blocks.append(np.hstack(cols))
+        targets.append(y[ell:])
+    return np.vstack(blocks), np.vstack(targets), q, p
+
+
+def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observer_order: int | None = None,
+         n_markov: int | None = None) -> OkidEstimate:
+    """Observer/Kalman filter identification (Juang, Phan, Horta & Longman 1993).
+
+    The outputs are regressed on the current input and ``l`` past inputs and
+    outputs, ``y_k = c_e + D u_k + sum_i Ybar_i [u_(k-i); y_(k-i)]``, with one offset
+    ``c_e`` per experiment (so no rest period is needed: the operating point is
+    estimated), then the system Markov parameters are recovered recursively::
+
+        Y_0 = D,  Y_k = Ybar1_k + sum_(i=1..k) M_i Y_(k-i)   (M_i: coefficients of y_(k-i))
+
+    (``Ybar1_k = 0`` beyond ``l``). ``l`` is chosen by BIC among 2, 4, 8, ... unless given.
+
+    Raises
+    ------
+    ExcitationError
+        An input that moves in no record, too few samples for the smallest
+        observer order, or a regression the inputs do not make well-posed.
+    """
+    exps = list(experiments)
+    q, p = exps[0].u.shape[1], exps[0].y.shape[1]
+    u0s = [i.u0 for i in infos]
+    moved = np.zeros(q, bool)
+    for i in infos:
+        moved[list(i.moving_inputs)] = True
+    if not moved.all():
+        names = ", ".join(exps[0].inputs[j] for j in np.nonzero(~moved)[0])
+        raise ExcitationError(f"input(s) {names} never move in any record: OKID cannot tell their effect; "
+                              "add a record that excites them")
+    n_total = sum(e.n_samples for e in exps)
+    if observer_order is None:
+        candidates = [2 ** k for k in range(1, 9)]
+    else:
+        candidates = [int(observer_order)]
+    results = []
+    for ell in candidates:
+        n_par = q + ell * (q + p) + len(exps)
+        n_rows = sum(max(e.n_samples - ell, 0) for e in exps)
+        if n_rows < 3 * n_par:
+            if not results:
+                raise ExcitationError(f"too few samples ({n_total} in all) for an observer of order {ell}: it "
+                                      f"needs at least {3 * n_par + ell} (3 x its {n_par} coefficients); record "
+                                      "longer" + (" or give a smaller observer order" if observer_order else ""))
+            break
+        Phi, Y, _, _ = _okid_regression(exps, u0s, ell)
+        scale = np.linalg.norm(Phi, axis=0)
+        scale[scale == 0] = 1.0
+        # persistent excitation: the input lags alone must be full rank (the output lags of
+        # noise-free data are collinear once l exceeds the minimal observer order; that is fine)
+        ucols = np.r_[np.arange(q), (q + np.arange(ell)[:, None] * (q + p) + np.arange(q)[None, :]).ravel()]
+        sv = np.linalg.svd((Phi / scale)[:, ucols], compute_uv=False)
+        coef, *_ = np.linalg.lstsq(Phi / scale, Y, rcond=1e-12)
+        if sv[-1] < 1e-8 * sv[0]:
+            if not results:
+                raise ExcitationError(f"the records do not excite the system enough for an observer of order "
+                                      f"{ell} (regression rank-deficient): use richer inputs (steps at "
+                                      "different times, a random binary sequence) or longer records")
+            break
+        coef = coef / scale[:, None]
+        R = Y - Phi @ coef
+        Sig = R.T @ R / R.shape[0]
+        sign, logdet = np.linalg.slogdet(Sig)
+        bic = R.shape[0] * logdet + p * n_par * math.log(R.shape[0])
+        results.append((bic, ell, coef, np.sqrt(np.diag(Sig))))
+        if len(results) >= 2 and results[-1][0] > results[-2][0] and observer_order is None:
+            break  # BIC rose
+    bic, ell, coef, rstd = min(results, key=lambda r: r[0])
+    coef = coef.T  # (p, n_par)
+    D = coef[:, :q]
+    Ybar1 = np.zeros((ell + 1, p, q))
+    M = np.zeros((ell + 1, p, p))
+    for i in range(1, ell + 1):
+        blk = coef[:, q + (i - 1) * (q + p): q + i * (q + p)]
+        Ybar1[i], M[i] = blk[:, :q], blk[:, q:]
+    offsets = coef[:, q + ell * (q + p):].T  # (n_exp, p)
+    N_max = max(e.n_samples for e in exps)
+    L = int(n_markov) if n_markov is not None else N_max
+    h = np.zeros((L, p, q))
+    h[0] = D
+    ho = np.zeros((L, p, p))
+    for k in range(1, L):
+        acc = Ybar1[k].copy() if k <= ell else np.zeros((p, q))
+        acc_o = -M[k].copy() if k <= ell else np.zeros((p, p))
+        for i in range(1, min(k, ell) + 1):
+            acc += M[i] @ h[k - i]
+            if i < k:
+                acc_o += M[i] @ ho[k - i]
+        h[k] = acc
+        ho[k] = acc_o
+        if k > 4 * ell and np.abs(h[k]).max() < 1e-12 * np.abs(h[:k]).max():
+            break
+    # operating point: y0 from the offsets at steady state, (I - sum M) y0 = c + (D + sum Ybar1) * 0
+    IminusM = np.eye(p) - M[1:].sum(axis=0)
+    y0s = np.array([np.linalg.solve(IminusM, c) for c in offsets])
+    u0 = np.mean(u0s, axis=0)
+    y0 = y0s.mean(axis=0)
+    tests = tuple((e.source, replace(i, y0=y0e)) for e, i, y0e in zip(exps, infos, y0s))
+    est = MarkovEstimate(h, exps[0].dt, exps[0].inputs, exps[0].outputs, u0, y0, np.zeros((p, q)), "okid", tests)
+    return OkidEstimate(est, ho, ell, rstd)
 
 
 def tail_residual(h: NDArray[np.float64], *, tail: float = 0.25) -> NDArray[np.float64]:

@@ -14,6 +14,8 @@ from .plant import (
     cooling_entries,
     cooling_plant,
     simulate_impulse_tests,
+    simulate_random_binary_test,
+    simulate_staggered_test,
     simulate_step_tests,
 )
 from .structure import STRUCTURE_DAMPING, STRUCTURE_FREQUENCIES_HZ, simulate_hammer_tests, structure_model
@@ -21,5 +23,6 @@ from .structure import STRUCTURE_DAMPING, STRUCTURE_FREQUENCIES_HZ, simulate_ham
 __all__ = sorted([
     "COOLING_INPUTS", "COOLING_OPERATING_POINT", "COOLING_OUTPUTS", "COOLING_TIME_CONSTANTS_S",
     "STRUCTURE_DAMPING", "STRUCTURE_FREQUENCIES_HZ", "cooling_entries", "cooling_plant",
-    "simulate_hammer_tests", "simulate_impulse_tests", "simulate_step_tests", "structure_model",
+    "simulate_hammer_tests", "simulate_impulse_tests", "simulate_random_binary_test", "simulate_staggered_test",
+    "simulate_step_tests", "structure_model",
 ])

@@ -36,7 +36,8 @@ from ..models import StateSpaceModel
 
 __all__ = [
     "COOLING_INPUTS", "COOLING_OUTPUTS", "COOLING_OPERATING_POINT", "COOLING_TIME_CONSTANTS_S",
-    "cooling_entries", "cooling_plant", "simulate_step_tests", "simulate_impulse_tests",
+    "cooling_entries", "cooling_plant", "simulate_impulse_tests", "simulate_random_binary_test",
+    "simulate_staggered_test", "simulate_step_tests",
 ]
 
 COOLING_INPUTS = ("valve", "speed")
@@ -252,6 +253,76 @@ def simulate_impulse_tests(*, noise: str = "none", level: float | None = None, s
         exps.append(Experiment(t, u, y, inputs=model.inputs, outputs=model.outputs,
                                source=f"impulse_{model.inputs[j]}"))
     return exps
+
+
+def simulate_staggered_test(*, level: float = 0.02, seed: int | None = 0, n_samples: int = 2400,
+                            step_times_s: Sequence[float] = (100.0, 1200.0), amplitudes: Sequence[float] = (2.0, 5.0),
+                            dt: float = 1.0, output_delay_s: ArrayLike = (0.0, 0.0),
+                            operating_point: tuple[Sequence[float], Sequence[float]] | None = None,
+                            plant: StateSpaceModel | None = None) -> Experiment:
+    """One record with a step on each input at its own time (valve at 100 s, speed at 1200 s).
+
+    Measurement noise of ``level`` x the largest steady step change of each output,
+    as for :func:`simulate_step_tests`.
+    """
+    model = _discrete_plant(plant, check_positive(dt, "dt"), output_delay_s, operating_point)
+    amps = _amplitudes(amplitudes, model.n_inputs, "amplitudes")
+    n_samples = check_int(n_samples, "n_samples", minimum=3)
+    u = np.tile(model.u0, (n_samples, 1))
+    for j, ts in enumerate(step_times_s):
+        k = int(round(ts / dt))
+        if not 1 <= k < n_samples:
+            raise ParameterError(f"step time {ts} s is outside the record of {n_samples} samples of {dt} s")
+        u[k:, j] += amps[j]
+    return _measured(model, u, amps, level, seed, "staggered_steps")
+
+
+def simulate_random_binary_test(*, level: float = 0.05, seed: int | None = 0, n_samples: int = 3000,
+                                dt: float = 2.0, hold_samples: tuple[int, int] = (5, 60),
+                                amplitudes: Sequence[float] = (2.0, 5.0), output_delay_s: ArrayLike = (0.0, 0.0),
+                                operating_point: tuple[Sequence[float], Sequence[float]] | None = None,
+                                plant: StateSpaceModel | None = None) -> Experiment:
+    """A random binary test on all inputs at once: each input switches between its rest level and
+    rest + amplitude, holding each level for a random number of samples in ``hold_samples``.
+
+    The plant rests at the operating point before the record starts. Measurement noise
+    of ``level`` x the largest steady change the amplitudes can cause on each output.
+    """
+    model = _discrete_plant(plant, check_positive(dt, "dt"), output_delay_s, operating_point)
+    amps = _amplitudes(amplitudes, model.n_inputs, "amplitudes")
+    n_samples = check_int(n_samples, "n_samples", minimum=3)
+    lo, hi = hold_samples
+    if not 1 <= lo <= hi:
+        raise ParameterError(f"hold_samples must be (min, max) with 1 <= min <= max; got {hold_samples}")
+    rng = np.random.default_rng(None if seed is None else seed + 7919)
+    u = np.tile(model.u0, (n_samples, 1))
+    for j in range(model.n_inputs):
+        k, high = int(rng.integers(lo, hi + 1)), True  # a first rest segment, then switching
+        while k < n_samples:
+            hold = int(rng.integers(lo, hi + 1))
+            if high:
+                u[k:k + hold, j] += amps[j]
+            high = not high
+            k += hold
+    return _measured(model, u, amps, level, seed, "random_binary")
+
+
+def _amplitudes(values: Sequence[float], q: int, name: str) -> NDArray[np.float64]:
+    amps = np.asarray(values, dtype=float)
+    if amps.shape != (q,) or np.any(amps == 0):
+        raise ParameterError(f"{name} must hold {q} nonzero values; got {list(values)}")
+    return amps
+
+
+def _measured(model: StateSpaceModel, u: NDArray[np.float64], amps: NDArray[np.float64], level: float,
+              seed: int | None, source: str) -> Experiment:
+    """Simulate and add measurement noise of ``level`` x each output's largest steady step change."""
+    level = check_positive(level, "level", allow_zero=True)
+    scale = np.max(np.abs(model.dc_gain() * amps[None, :]), axis=1)
+    y = model.simulate(u)
+    y = y + level * scale[None, :] * np.random.default_rng(seed).standard_normal(y.shape)
+    t = np.arange(u.shape[0]) * model.dt
+    return Experiment(t, u, y, inputs=model.inputs, outputs=model.outputs, source=source)
 
 
 def _discrete_plant(plant: StateSpaceModel | None, dt: float, output_delay_s: ArrayLike,
