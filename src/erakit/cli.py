@@ -67,8 +67,8 @@ def _build() -> _Parser:
     p.add_argument("--outputs", required=True, help="output column names, comma-separated")
     p.add_argument("--time", default="time", help="time column (seconds; default 'time')")
     p.add_argument("--order", default="auto", help="model order or 'auto' (default)")
-    p.add_argument("--method", default="auto", choices=["auto", "step", "impulse"],
-                   help="test kind; 'auto' recognises it from the data")
+    p.add_argument("--method", default="auto", choices=["auto", "step", "impulse", "okid", "era-dc"],
+                   help="identification path; 'auto' recognises each record's test kind (general records go to okid)")
     p.add_argument("--rows", type=int, help="Hankel block rows (default: from the data)")
     p.add_argument("--cols", type=int, help="Hankel block columns (default: from the data)")
     p.add_argument("--no-refine", action="store_true", help="skip the maximum-likelihood refinement")

@@ -388,7 +388,7 @@ def era_dc(markov: MarkovEstimate, order: int, rows: int, cols: int, *, xi: int 
     O = Un * np.sqrt(sn)[None, :]
     C = O[:p]
     B = (np.linalg.pinv(O[: rows * p]) @ H0)[:, :q]
-    prov = {"method": "era-dc", "hankel_rows": rows, "hankel_cols": cols, "xi": xi, "spacing": spacing}
-    prov.update(provenance or {})
+    prov = dict(provenance or {})
+    prov.update({"method": "era-dc", "hankel_rows": rows, "hankel_cols": cols, "xi": xi, "spacing": spacing})
     return StateSpaceModel(A, B, C, h[0], dt=markov.dt, inputs=markov.inputs, outputs=markov.outputs,
                            u0=markov.u0, y0=markov.y0, provenance=prov)

@@ -188,9 +188,13 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
         if rows is None or cols is None:
             r_def = _extent(est.h) // 2
             rows, cols = rows or r_def, cols or r_def
-        # the scan of refined models starts low and climbs while BIC falls
-        first = era(est, order=1 if order == "auto" else order, rows=rows, cols=cols, svd=svd, provenance=prov)
-        if order == "auto":
+        y_scale = max(float(np.max(np.std(np.vstack([e.y for e in exps]), axis=0))), 1e-300)
+        exact = float(okid_est.residual_std.max()) < 1e-8 * y_scale
+        # noise-free records: OKID is exact and the singular values show the order (a cliff);
+        # otherwise the scan of refined models starts low and climbs while BIC falls
+        first = era(est, order=order if (exact or order != "auto") else 1, rows=rows, cols=cols, svd=svd,
+                    max_order=max_order, provenance=prov)
+        if order == "auto" and not exact:
             first = replace(first, order=replace(first.order, rule="bic", reason=(
                 f"OKID (observer order {okid_est.observer_order}) Markov parameters realized by ERA")))
     else:

@@ -1,0 +1,75 @@
+"""OKID, ERA/DC and the general-record path."""
+
+import numpy as np
+import pytest
+
+from erakit import ExcitationError, Experiment, analyze_experiment, identify, markov_from_experiments, step_fit
+from erakit.benchmark import (cooling_plant, simulate_impulse_tests, simulate_random_binary_test,
+                              simulate_staggered_test, simulate_step_tests)
+from erakit.era import era_dc
+from erakit.markov import okid
+
+
+def test_okid_recovers_markov_parameters_on_clean_data():
+    e = simulate_random_binary_test(level=0.0, seed=0, dt=1.0)
+    plant = cooling_plant(dt=1.0)
+    est = okid([e], [analyze_experiment(e)])
+    ref = plant.markov_parameters(600)
+    np.testing.assert_allclose(est.markov.h[:600], ref, atol=1e-8)
+    np.testing.assert_allclose(est.markov.y0, [8.0, 1500.0], atol=1e-6)
+
+
+def test_okid_observer_markov_matches_the_observer_gain():
+    e = simulate_random_binary_test(level=0.0, seed=1, dt=1.0)
+    ident = identify([e])
+    G = ident.observer_gain
+    m = ident.model
+    assert G.shape == (m.n_states, m.n_outputs)
+    # the observer A + G C is what OKID identified: stable and faster than the plant
+    lam = np.abs(np.linalg.eigvals(m.A + G @ m.C))
+    assert lam.max() < 1.0
+
+
+def test_general_records_go_to_okid_and_fit():
+    e = simulate_staggered_test(level=0.02, seed=0)
+    ident = identify([e])
+    assert ident.method == "okid" and ident.refinement is not None
+    # 97 % is the issue's target on the 10-seed median (benchmarks/excitation.py); one seed, 1 point margin
+    assert step_fit(ident.model, cooling_plant(dt=1.0)).min() >= 96.0
+    assert ident.model.n_states <= 8
+
+
+def test_random_binary_keeps_its_sample_time():
+    ident = identify([simulate_random_binary_test(level=0.05, seed=0)])
+    assert ident.model.dt == 2.0
+    assert step_fit(ident.model, cooling_plant(dt=2.0)).min() >= 88.0  # target 90 on the median
+
+
+def test_era_dc_is_exact_on_clean_impulses():
+    plant = cooling_plant(dt=1.0)
+    m = era_dc(markov_from_experiments(simulate_impulse_tests()), 6, 150, 150)
+    np.testing.assert_allclose(m.markov_parameters(300), plant.markov_parameters(300), atol=1e-9)
+    ident = identify(simulate_impulse_tests(), method="era-dc")
+    assert ident.model.provenance["method"] == "era-dc"
+    np.testing.assert_allclose(np.sort(ident.model.poles().real), np.sort(plant.poles().real), rtol=1e-8)
+
+
+def test_mixed_steps_and_a_general_record():
+    tests = simulate_step_tests(noise="measurement", level=0.02, seed=3) + [simulate_staggered_test(seed=4)]
+    ident = identify(tests)
+    assert ident.method == "okid" and len(ident.fits) == 3
+    assert step_fit(ident.model, cooling_plant(dt=1.0)).min() > 95.0
+
+
+def test_okid_refusals():
+    t = np.arange(400.0)
+    u = np.c_[np.where((t > 50) & (t < 150), 42.0, 40.0) + np.where(t > 200, 1.0, 0.0), np.full(400, 55.0)]
+    e = Experiment(t, u, np.random.default_rng(0).normal(size=(400, 2)), inputs=["valve", "speed"])
+    with pytest.raises(ExcitationError, match="speed never move"):
+        identify([e])
+    short = Experiment(np.arange(12.0), np.c_[40 + (np.arange(12) % 3 == 0), 55 + (np.arange(12) % 2 == 0)],
+                       np.zeros((12, 2)))
+    with pytest.raises(ExcitationError, match="too few samples"):
+        identify([short])
+    with pytest.raises(ExcitationError, match="ERA/DC needs step or impulse"):
+        identify([simulate_staggered_test()], method="era-dc")
