@@ -88,24 +88,31 @@ class HankelOperator:
         # linear (not circular) convolution of g with a reversed block of either side's length
         self._n_fft = n_fft = sfft.next_fast_len(rows + cols - 2 + max(rows, cols), real=True)
         self._G = sfft.rfft(g, n=n_fft, axis=0)  # (F, p, q)
+        self._Gt: NDArray[np.complex128] | None = None  # (F, q, p), made on first use
+
+    def _apply(self, X: NDArray[np.float64], G: NDArray[np.complex128], n_in: int, n_out: int,
+               d_in: int, d_out: int) -> NDArray[np.float64]:
+        k = X.shape[1]
+        out = np.empty((n_out * d_out, k))
+        # vectors in chunks so the frequency-domain product (F, d_out, chunk) stays ~64 MiB
+        chunk = max(1, int(4e6 // max(1, G.shape[0] * d_out)))
+        for a in range(0, k, chunk):
+            b = min(k, a + chunk)
+            Xb = X[:, a:b].reshape(n_in, d_in, b - a)[::-1]
+            Xf = sfft.rfft(Xb, n=self._n_fft, axis=0)
+            Y = sfft.irfft(np.matmul(G, Xf), n=self._n_fft, axis=0)
+            out[:, a:b] = Y[n_in - 1: n_in - 1 + n_out].reshape(n_out * d_out, b - a)
+        return out
 
     def matmat(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
         """``H @ X`` for X of shape (cols q, k)."""
-        k = X.shape[1]
-        Xb = X.reshape(self.cols, self.q, k)[::-1]
-        Xf = sfft.rfft(Xb, n=self._n_fft, axis=0)
-        Yf = np.einsum("fpq,fqk->fpk", self._G, Xf)
-        Y = sfft.irfft(Yf, n=self._n_fft, axis=0)
-        return Y[self.cols - 1: self.cols - 1 + self.rows].reshape(self.rows * self.p, k)
+        return self._apply(X, self._G, self.cols, self.rows, self.q, self.p)
 
     def rmatmat(self, Y: NDArray[np.float64]) -> NDArray[np.float64]:
         """``H.T @ Y`` for Y of shape (rows p, k)."""
-        k = Y.shape[1]
-        Yb = Y.reshape(self.rows, self.p, k)[::-1]
-        Yf = sfft.rfft(Yb, n=self._n_fft, axis=0)
-        Xf = np.einsum("fpq,fpk->fqk", self._G, Yf)
-        X = sfft.irfft(Xf, n=self._n_fft, axis=0)
-        return X[self.rows - 1: self.rows - 1 + self.cols].reshape(self.cols * self.q, k)
+        if self._Gt is None:
+            self._Gt = np.ascontiguousarray(self._G.transpose(0, 2, 1))
+        return self._apply(Y, self._Gt, self.rows, self.cols, self.p, self.q)
 
 
 @dataclass(frozen=True, eq=False)

@@ -281,6 +281,53 @@ class StateSpaceModel:
         """Eigenvalues of A (z-plane for discrete, s-plane for continuous)."""
         return la.eigvals(self.A) if self.n_states else np.zeros(0, complex)
 
+    def zeros(self) -> NDArray[np.complex128]:
+        """Invariant (transmission) zeros: finite generalized eigenvalues of the Rosenbrock pencil.
+
+        Defined for square systems (p = q); for others the zeros of every channel
+        are pooled instead (see :meth:`channel_zeros`).
+        """
+        n, p, q = self.n_states, self.n_outputs, self.n_inputs
+        if n == 0:
+            return np.zeros(0, complex)
+        if p != q:
+            return np.concatenate([z for row in self.channel_zeros() for z in row]) if n else np.zeros(0, complex)
+        M = np.block([[self.A, self.B], [self.C, self.D]])
+        N = np.zeros_like(M)
+        N[:n, :n] = np.eye(n)
+        z = la.eigvals(M, N)
+        z = z[np.isfinite(z)]
+        return z[np.abs(z) < 1e8]
+
+    def channel_zeros(self) -> list[list[NDArray[np.complex128]]]:
+        """Zeros of each input-output channel (its minimal SISO part), ``[output][input]``."""
+        out = []
+        for i in range(self.n_outputs):
+            row = []
+            for j in range(self.n_inputs):
+                sub = StateSpaceModel(self.A, self.B[:, j:j + 1], self.C[i:i + 1], self.D[i:i + 1, j:j + 1],
+                                      dt=self.dt)
+                M = np.block([[sub.A, sub.B], [sub.C, sub.D]])
+                N = np.zeros_like(M)
+                N[: self.n_states, : self.n_states] = np.eye(self.n_states)
+                z = la.eigvals(M, N) if self.n_states else np.zeros(0, complex)
+                z = z[np.isfinite(z)]
+                # a SISO channel of a MIMO model keeps the other channels' poles as
+                # (near-)cancelled zeros: drop those that sit on a pole
+                lam = self.poles()
+                keep = [w for w in z[np.abs(z) < 1e8]
+                        if lam.size == 0 or np.min(np.abs(lam - w)) > 1e-6 * max(1.0, abs(w))]
+                row.append(np.array(keep, dtype=complex))
+            out.append(row)
+        return out
+
+    def is_minimum_phase(self) -> bool:
+        """Whether every invariant zero lies inside the stability region."""
+        z = self.zeros()
+        if not z.size:
+            return True
+        return bool(np.all(np.abs(z) < 1)) if self.is_discrete else bool(np.all(z.real < 0))
+
     def is_stable(self) -> bool:
         """Asymptotic stability of the state matrix."""
         lam = self.poles()

@@ -14,8 +14,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["figure", "figure_png", "plot_experiment", "plot_response_grid", "plot_singular_values",
-           "plot_stabilization"]
+__all__ = ["figure", "figure_png", "plot_experiment", "plot_frequency_response", "plot_poles_zeros",
+           "plot_response_grid", "plot_singular_values", "plot_stabilization"]
 
 _COLORS = ("#1f4e9c", "#d1495b", "#2e8b57", "#8e6c8a", "#e09f3e", "#555555")
 
@@ -174,3 +174,71 @@ def plot_stabilization(stab: Any, *, order: int | None = None, ax: Any = None) -
     ax.set_title("Stabilization diagram (triangles: real poles, circles: pairs; filled = settled)", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     return ax.figure
+
+
+def plot_poles_zeros(model: Any, *, ax: Any = None) -> Any:
+    """Poles (x) and invariant zeros (o) of a model; the unit circle for a discrete one.
+
+    Channel zeros (of each input-output pair) are drawn as small hollow squares.
+    """
+    if ax is None:
+        ax = figure(4.8, 4.4).add_subplot()
+    lam, z = model.poles(), model.zeros()
+    chz = [w for row in model.channel_zeros() for zz in row for w in zz]
+    if model.is_discrete:
+        th = np.linspace(0, 2 * np.pi, 400)
+        ax.plot(np.cos(th), np.sin(th), color=_COLORS[5], lw=0.8)
+    ax.plot(lam.real, lam.imag, "x", color=_COLORS[1], ms=8, mew=1.6, label="poles")
+    if z.size:
+        ax.plot(z.real, z.imag, "o", color=_COLORS[0], mfc="none", ms=8, label="invariant zeros")
+    if chz:
+        chz = np.array(chz)
+        ax.plot(chz.real, chz.imag, "s", color=_COLORS[2], mfc="none", ms=5, label="channel zeros")
+    pts = np.concatenate([lam, z, np.array(chz, dtype=complex).ravel()]) if lam.size else z
+    if model.is_discrete and pts.size and np.all(np.abs(pts - 1) < 0.2):
+        # thermal plants: everything crowds near z = 1; zoom so the pattern is visible
+        ax.set_xlim(min(pts.real.min(), 1.0) - 0.01, max(pts.real.max(), 1.0) + 0.01)
+        span = max(0.02, np.abs(pts.imag).max() * 1.3)
+        ax.set_ylim(-span, span)
+        ax.set_title("Poles and zeros (zoomed near z = 1)", fontsize=9)
+    else:
+        ax.set_title("Poles and zeros", fontsize=9)
+        ax.set_aspect("equal", adjustable="datalim")
+    ax.axvline(1.0 if model.is_discrete else 0.0, color=_COLORS[5], ls=":", lw=0.8)
+    ax.set_xlabel("real part")
+    ax.set_ylabel("imaginary part")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    return ax.figure
+
+
+def plot_frequency_response(models: Sequence[tuple[str, Any]], *, frequency_hz: NDArray[np.float64] | None = None,
+                            units: Mapping[str, str] | None = None, fig: Any = None) -> Any:
+    """Bode magnitude of every channel for one or more models (same inputs and outputs)."""
+    first = models[0][1]
+    p, q = first.n_outputs, first.n_inputs
+    if frequency_hz is None:
+        nyq = 0.5 / first.dt if first.is_discrete else 10.0
+        frequency_hz = np.logspace(np.log10(nyq) - 4, np.log10(nyq) - 0.001, 300)
+    if fig is None:
+        fig = figure(3.6 * q + 0.6, 2.4 * p + 0.6)
+    axes = fig.subplots(p, q, squeeze=False, sharex=True)
+    for c, (label, m) in enumerate(models):
+        G = m.frequency_response(frequency_hz)
+        for i in range(p):
+            for j in range(q):
+                axes[i, j].loglog(frequency_hz, np.abs(G[:, i, j]), lw=1.2, color=_COLORS[c % len(_COLORS)],
+                                  ls="-" if c == 0 else "--", label=label)
+    for i in range(p):
+        for j in range(q):
+            ax = axes[i, j]
+            per = f"{(units or {}).get(first.outputs[i], '')}/{(units or {}).get(first.inputs[j], '')}"
+            ax.set_title(f"{first.inputs[j]} -> {first.outputs[i]}", fontsize=9)
+            ax.set_ylabel("|G|" + (f" [{per}]" if per != "/" else ""), fontsize=8)
+            ax.grid(True, which="both", alpha=0.3)
+            ax.tick_params(labelsize=8)
+            if i == p - 1:
+                ax.set_xlabel("frequency [Hz]", fontsize=8)
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle("Frequency response (magnitude), up to the Nyquist frequency", fontsize=10)
+    return fig

@@ -16,14 +16,15 @@ import numpy as np
 from . import __version__
 from .identify import Identification
 from .models import StateSpaceModel
-from .plots import figure_png, plot_experiment, plot_response_grid, plot_singular_values, plot_stabilization
+from .plots import (figure_png, plot_experiment, plot_frequency_response, plot_poles_zeros, plot_response_grid,
+                    plot_singular_values, plot_stabilization)
 from .validation import step_fit
 
 __all__ = ["identification_report", "paper_report", "SECTIONS"]
 
 #: Section ids every identification report has (checked by the browser test).
 SECTIONS = ("data", "singular-values", "stabilization", "modes", "dead-times", "model-vs-data", "validation",
-            "step-responses", "warnings", "provenance")
+            "step-responses", "poles-zeros", "frequency-response", "warnings", "provenance")
 
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:2em auto;
@@ -38,6 +39,23 @@ margin:.4em 0}.ok{color:#2e7d32}.bad{color:#c62828}
 nav a{margin-right:1em}
 @media print{nav{display:none}h2{page-break-before:auto}img{page-break-inside:avoid}}
 """
+
+
+# The page checks itself once loaded (images decoded, script or resource errors, sections) and
+# writes the verdict into body[data-check], so a headless browser's DOM dump can be tested.
+_SELF_CHECK = """<script>
+window.__erakitErrors = [];
+window.addEventListener("error", function (e) {
+  window.__erakitErrors.push(String(e.message || (e.target && (e.target.src || e.target.tagName)) || e));
+}, true);
+window.addEventListener("load", function () {
+  var imgs = Array.prototype.slice.call(document.images);
+  var broken = imgs.filter(function (i) { return !(i.complete && i.naturalWidth > 0); }).length;
+  var ids = Array.prototype.map.call(document.querySelectorAll("section"), function (s) { return s.id; });
+  document.body.setAttribute("data-check", JSON.stringify(
+    {images: imgs.length, broken: broken, errors: window.__erakitErrors, sections: ids}));
+});
+</script>"""
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[Any]], *, left: int = 1) -> str:
@@ -60,7 +78,7 @@ def _page(title: str, sections: Sequence[tuple[str, str, str]], intro: str = "")
                    for sid, name, content in sections)
     return (f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">"
-            f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>"
+            f"<title>{html.escape(title)}</title><style>{_CSS}</style>{_SELF_CHECK}</head><body>"
             f"<h1>{html.escape(title)}</h1><p class=\"note\">erakit {__version__}</p>{intro}"
             f"<nav>{nav}</nav>{body}</body></html>\n")
 
@@ -201,6 +219,25 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
     step_html = (_img(fig, "step-response matrix") + ("<p class=\"note\">Shaded: 95 % confidence band.</p>"
                  if bands else "") + "<h3>DC gain</h3>" + _table(["output \\ input", *model.inputs], rows) + step_html)
     sections.append(("step-responses", "Step responses and DC gain", step_html))
+    chz = model.channel_zeros()
+    rows = [[model.outputs[i], *(", ".join(f"{w.real:.5f}" + (f"{w.imag:+.5f}j" if abs(w.imag) > 1e-12 else "")
+                                           for w in chz[i][j]) or "none" for j in range(model.n_inputs))]
+            for i in range(model.n_outputs)]
+    nmp = [f"{model.inputs[j]} -> {model.outputs[i]}" for i in range(model.n_outputs) for j in range(model.n_inputs)
+           if any(abs(w) > 1 for w in chz[i][j])]
+    pz_html = (_img(plot_poles_zeros(model), "poles and zeros") + "<h3>Channel zeros (z-plane)</h3>" +
+               _table(["output \\ input", *model.inputs], rows) +
+               ("<p>Non-minimum-phase channels (a zero outside the unit circle: the response first moves the "
+                f"wrong way): {html.escape(', '.join(nmp))}.</p>" if nmp else "<p>No channel is non-minimum phase.</p>") +
+               f"<p>The MIMO model is {'minimum' if model.is_minimum_phase() else '<b>non-minimum</b>'} phase "
+               "(invariant zeros).</p>")
+    sections.append(("poles-zeros", "Poles and zeros", pz_html))
+    fr_models = [("model", model)]
+    if truth is not None:
+        fr_models.insert(0, ("true plant", truth if truth.is_discrete else truth.c2d(model.dt)))
+    sections.append(("frequency-response", "Frequency response",
+                     _img(plot_frequency_response(fr_models, units=units), "frequency response") +
+                     "<p class=\"note\">Dead times included (they do not change the magnitude).</p>"))
     warn = "".join(f'<div class="warn">{html.escape(w)}</div>' for w in ident.warnings) or \
         '<p class="ok">No warnings.</p>'
     sections.append(("warnings", "Warnings", warn))
