@@ -10,16 +10,16 @@ SRC = Path(erakit.__file__).parent
 PUBLIC = [
     "DataError", "EraResult", "ErakitError", "ExcitationError", "Experiment", "HankelOperator",
     "Identification", "MarkovEstimate", "ModalTable", "Mode", "ModelError", "ModelFileError",
-    "OrderChoice", "ParameterError", "RealizationError", "StateSpaceModel", "TestInfo",
+    "OrderChoice", "ParameterError", "RealizationError", "StateSpaceModel", "TestInfo", "TestPlan",
     "__version__", "analyze_experiment", "block_hankel", "default_hankel_size", "era", "fit_percent",
-    "hankel_svd", "identify", "load_csv", "load_model", "markov_from_experiments", "select_order",
+    "hankel_svd", "identify", "load_csv", "load_model", "markov_from_experiments", "plan_test", "select_order",
     "simulation_fit", "step_fit",
 ]
 
 # each module may import only from modules of a lower layer number
 LAYERS = {
     "exceptions": 0, "_validation": 1, "data": 2, "models": 2, "markov": 3, "hankel": 3,
-    "indicators": 3, "order": 4, "era": 5, "refine": 5, "validation": 5, "identify": 6,
+    "indicators": 3, "planning": 3, "order": 4, "era": 5, "refine": 5, "validation": 5, "identify": 6,
     "benchmark": 7, "plots": 8, "report": 9, "cli": 10,
 }
 

@@ -34,13 +34,14 @@ from .identify import Identification, identify
 from .markov import MarkovEstimate, markov_from_experiments
 from .models import Mode, ModalTable, StateSpaceModel, load_model
 from .order import OrderChoice, select_order
+from .planning import TestPlan, plan_test
 from .validation import fit_percent, simulation_fit, step_fit
 
 __all__ = sorted([
     "DataError", "EraResult", "ErakitError", "ExcitationError", "Experiment", "HankelOperator",
     "Identification", "MarkovEstimate", "ModalTable", "Mode", "ModelError", "ModelFileError",
-    "OrderChoice", "ParameterError", "RealizationError", "StateSpaceModel", "TestInfo",
+    "OrderChoice", "ParameterError", "RealizationError", "StateSpaceModel", "TestInfo", "TestPlan",
     "__version__", "analyze_experiment", "block_hankel", "default_hankel_size", "era", "fit_percent",
-    "hankel_svd", "identify", "load_csv", "load_model", "markov_from_experiments", "select_order",
+    "hankel_svd", "identify", "load_csv", "load_model", "markov_from_experiments", "plan_test", "select_order",
     "simulation_fit", "step_fit",
 ])

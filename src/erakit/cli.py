@@ -1,6 +1,6 @@
 """The ``erakit`` command line: a thin layer over the library.
 
-Commands: ``identify``, ``simulate``, ``demo``. Every failure the user can fix
+Commands: ``identify``, ``simulate``, ``plan-test``, ``demo``. Every failure the user can fix
 ends with one line ``erakit: error: ...`` on stderr and exit status 2; nothing
 is written unless everything succeeded (files are written atomically, after
 all computation).
@@ -84,6 +84,15 @@ def _build() -> _Parser:
     p.add_argument("--time", default="time", help="time column (default 'time')")
     p.add_argument("-o", "--output", required=True, help="CSV file to write (time, inputs, simulated outputs)")
 
+    p = sub.add_parser("plan-test", help="recommend the next step test (sampling, length, step sizes)")
+    p.add_argument("--time-constants", help="rough time constants in seconds, comma-separated")
+    p.add_argument("--model", help="a first model (erakit-model/1) instead of time constants")
+    p.add_argument("--inputs", help="input names, comma-separated (default from the model)")
+    p.add_argument("--range", default="", help="input limits, e.g. valve=0:100,speed=0:100")
+    p.add_argument("--at", default="", help="operating point, e.g. valve=40,speed=55")
+    p.add_argument("--noise", default="", help="sensor noise std per output, e.g. superheat=0.1,power=5")
+    p.add_argument("--dead-time", type=float, default=0.0, help="longest dead time in seconds, if known")
+
     p = sub.add_parser("demo", help="the cooling benchmark end to end: tests, identification, report")
     p.add_argument("--out", default="demo-report", help="folder for report.html and model.json")
     p.add_argument("--seed", type=int, default=0, help="noise seed of the paper-noise tests")
@@ -134,6 +143,41 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pairs(text: str, what: str, *, ranges: bool = False) -> dict:
+    out = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        name, sep, val = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError
+            out[name.strip()] = tuple(float(v) for v in val.split(":")) if ranges else float(val)
+            if ranges and len(out[name.strip()]) != 2:
+                raise ValueError
+        except ValueError:
+            form = "name=low:high" if ranges else "name=value"
+            raise ParameterError(f"--{what} entries must look like {form}; got {item!r}") from None
+    return out
+
+
+def _plan(args: argparse.Namespace) -> int:
+    from .models import load_model
+    from .planning import plan_test
+
+    model = load_model(args.model) if args.model else None
+    taus = None
+    if args.time_constants:
+        try:
+            taus = [float(v) for v in args.time_constants.split(",") if v.strip()]
+        except ValueError:
+            raise ParameterError(f"--time-constants must be numbers in seconds; got {args.time_constants!r}") from None
+    inputs = _names(args.inputs, "inputs") if args.inputs else ()
+    plan = plan_test(time_constants_s=taus, model=model, inputs=inputs, input_ranges=_pairs(args.range, "range",
+                     ranges=True), operating_point=_pairs(args.at, "at"), noise_std=_pairs(args.noise, "noise"),
+                     dead_time_s=args.dead_time)
+    print(plan.table())
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     from .benchmark import COOLING_INPUTS, COOLING_OUTPUTS, cooling_plant, simulate_step_tests
     from .benchmark.paper import reproduce_paper
@@ -173,7 +217,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
-        return {"identify": _identify, "simulate": _simulate, "demo": _demo}[args.command](args)
+        return {"identify": _identify, "simulate": _simulate, "demo": _demo, "plan-test": _plan}[args.command](args)
     except ErakitError as exc:
         print(f"erakit: error: {exc}", file=sys.stderr)
         return 2
