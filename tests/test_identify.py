@@ -108,3 +108,37 @@ def test_warning_fast_mode_near_nyquist():
     from erakit.benchmark import simulate_hammer_tests, structure_model
     tests = simulate_hammer_tests(dt=0.05, model=structure_model(dt=0.05))
     assert "Nyquist" in _warnings_of(tests)
+
+
+def _siso_step(model, n=600, noise=0.0, seed=0):
+    t = np.arange(n, dtype=float)
+    u = np.where(t >= 20, 1.0, 0.0)[:, None]
+    y = model.simulate(u) + noise * np.random.default_rng(seed).standard_normal((n, 1))
+    return Experiment(t, u, y, source="siso")
+
+
+def test_warning_non_minimum_phase():
+    import scipy.signal as sig
+
+    from erakit import StateSpaceModel
+    # (1 - 10 s) / ((20 s + 1)(30 s + 1)): an inverse response
+    A, B, C, D = sig.tf2ss([-10.0, 1.0], np.polymul([20.0, 1.0], [30.0, 1.0]))
+    plant = StateSpaceModel(A, B, C, D, dt=0.0).c2d(1.0)
+    assert "non-minimum phase" in _warnings_of([_siso_step(plant)])
+
+
+def test_warning_unstable_model():
+    from erakit import StateSpaceModel
+    plant = StateSpaceModel([[1.01]], [[0.1]], [[1.0]], [[0.0]], dt=1.0)
+    assert "unstable" in _warnings_of([_siso_step(plant, n=200)])
+
+
+def test_warning_order_near_noise_floor():
+    n = 600
+    k = np.arange(n - 1)
+    h = np.r_[0.0, 0.9 ** k + 0.06 * 0.5 ** k]  # a strong mode and one not far above the noise
+    u = np.zeros(n)
+    u[20] = 1.0
+    y = np.r_[np.zeros(20), h[: n - 20]] + 0.003 * np.random.default_rng(0).standard_normal(n)
+    w = _warnings_of([Experiment(np.arange(n, dtype=float), u, y)], refine=False)
+    assert "within 2x the noise floor" in w

@@ -337,8 +337,8 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
 
     The step-response estimates are within a sample or two on noisy data and can
     be fooled by noise; the refined model, warm-started, tells which neighbour (or
-    zero) fits the records better. The parameter count does not change, so the
-    cost alone decides.
+    zero) fits the records better. The parameter count does not change, so costs
+    compare directly, with a 1 % likelihood-ratio margin in favour of no dead time.
     """
     model = ref.model
     # every trial is weighed with the incumbent's residual std, at which the incumbent's own
@@ -349,7 +349,7 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
     def delays(m: StateSpaceModel) -> list[NDArray[np.int64]]:
         return [m.output_delay.copy(), m.input_delay.copy()]
 
-    def attempt(d: list[NDArray[np.int64]]) -> bool:
+    def attempt(d: list[NDArray[np.int64]], margin: float) -> bool:
         nonlocal best, best_cost
         if min(d[0].min(initial=0), d[1].min(initial=0)) < 0:
             return False
@@ -358,22 +358,25 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
             trial = _refine_model(trial_model, exps, infos, markov=markov, domain=ref.domain, scale=scale)
         except ErakitError:
             return False
-        if trial.cost < best_cost:
+        if trial.cost < best_cost - margin:
             best, best_cost = trial, trial.cost
             return True
         return False
 
+    # a likelihood-ratio test at 1 % (chi-square, 1 degree of freedom: 6.63 in these normalised
+    # costs): a dead time must fit significantly better than none, and a move must be significant
+    lr = 6.63
     for side, count in ((0, model.n_outputs), (1, model.n_inputs)):
         for i in range(count):
             if delays(best.model)[side][i] > 0:
                 d = delays(best.model)
                 d[side][i] = 0
-                attempt(d)
+                attempt(d, -lr)
             for step in (-1, 1):
                 while True:
                     d = delays(best.model)
                     d[side][i] += step
-                    if not attempt(d):
+                    if not attempt(d, lr if d[side][i] > 0 else -lr):
                         break
     if best is not ref:
         # final weights and covariance at the settled dead times

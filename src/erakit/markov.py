@@ -205,6 +205,10 @@ def _fopdt_delay(s: NDArray[np.float64], max_delay: int) -> float:
         return float("nan")
     frac = s / s_inf
     k63 = int(np.argmax(frac >= 0.63)) if np.any(frac >= 0.63) else L - 1
+    # the response leaves zero (in either direction: an inverse response dips first) no later
+    # than here, so a dead time cannot be longer
+    moved = np.nonzero(np.abs(s) > max(4 * noise, 1e-9 * abs(s_inf)))[0]
+    max_delay = min(max_delay, int(moved[0]) - 1 if moved.size else max_delay)
     W = min(L, max(2 * k63 + 2, 10))
     k = np.arange(W)
     seg = s[:W]
