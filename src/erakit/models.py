@@ -291,7 +291,7 @@ class StateSpaceModel:
         if n == 0:
             return np.zeros(0, complex)
         if p != q:
-            return np.concatenate([z for row in self.channel_zeros() for z in row]) if n else np.zeros(0, complex)
+            return np.concatenate([z for row in self.channel_zeros() for z in row])
         M = np.block([[self.A, self.B], [self.C, self.D]])
         N = np.zeros_like(M)
         N[:n, :n] = np.eye(n)

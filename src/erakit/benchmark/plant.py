@@ -181,9 +181,7 @@ def simulate_step_tests(*, noise: str = "none", level: float | None = None, seed
     dt = check_positive(dt, "dt")
     model = _discrete_plant(plant, dt, output_delay_s, operating_point)
     q = model.n_inputs
-    amps = np.asarray(amplitudes, dtype=float)
-    if amps.shape != (q,) or np.any(amps == 0):
-        raise ParameterError(f"amplitudes must hold {q} nonzero step sizes; got {list(amplitudes)}")
+    amps = _amplitudes(amplitudes, q, "amplitudes")
     k0 = int(round(step_time_s / dt))
     if not 1 <= k0 < n_samples - 1:
         raise ParameterError(f"step_time_s={step_time_s} must leave rest samples before and after the step "
@@ -228,9 +226,7 @@ def simulate_impulse_tests(*, noise: str = "none", level: float | None = None, s
     dt = check_positive(dt, "dt")
     model = _discrete_plant(plant, dt, output_delay_s, operating_point)
     q = model.n_inputs
-    areas = np.asarray(areas, dtype=float)
-    if areas.shape != (q,) or np.any(areas == 0):
-        raise ParameterError(f"areas must hold {q} nonzero pulse areas; got {list(areas)}")
+    areas = _amplitudes(areas, q, "areas")
     k0 = int(round(pulse_time_s / dt))
     if not 1 <= k0 < n_samples - 1:
         raise ParameterError(f"pulse_time_s={pulse_time_s} must leave samples before and after the pulse")
