@@ -14,13 +14,17 @@ PUBLIC = [
     "__version__", "analyze_experiment", "block_hankel", "default_hankel_size", "era", "fit_percent",
     "hankel_svd", "identify", "load_csv", "load_model", "markov_from_experiments", "plan_test", "select_order",
     "simulation_fit", "step_fit",
+    # reduction and control
+    "ControlStudy", "HinfNorm", "Interaction", "Limits", "LinearController", "LoopResult", "MpcController",
+    "Reduction", "Scenario", "capacity_step", "control_study", "design_lqi", "design_mpc", "design_pi",
+    "hankel_singular_values", "hinf_norm", "interaction", "reduce", "simulate_loop",
 ]
 
 # each module may import only from modules of a lower layer number
 LAYERS = {
     "exceptions": 0, "_validation": 1, "data": 2, "models": 2, "markov": 3, "hankel": 3,
-    "indicators": 3, "planning": 3, "order": 4, "era": 5, "refine": 5, "validation": 5, "identify": 6,
-    "benchmark": 7, "plots": 8, "report": 9, "cli": 10,
+    "indicators": 3, "planning": 3, "reduction": 3, "order": 4, "era": 5, "refine": 5, "validation": 5, "identify": 6,
+    "control": 6, "closed_loop": 7, "benchmark": 7, "plots": 8, "report": 9, "cli": 10,
 }
 
 

@@ -160,3 +160,75 @@ def test_validate_file_with_wrong_columns(step_files, tmp_path, capsys):
     out = tmp_path / "m.json"
     code, _, err = run(["identify", *step_files, *IO, "-o", str(out), "--validate", str(bad)], capsys)
     one_line_error(code, out, err, "no column named 'superheat'")
+
+
+@pytest.fixture
+def plant_file(tmp_path, capsys):
+    path = tmp_path / "plant.json"
+    code, out, err = run(["benchmark", "plant", "--dead-times", "7,3", "-o", str(path)], capsys)
+    assert code == 0, err
+    return path
+
+
+def test_reduce_writes_a_discrete_model_of_the_asked_order(plant_file, tmp_path, capsys):
+    out = tmp_path / "rom.json"
+    code, stdout, err = run(["reduce", str(plant_file), "--order", "4", "--method", "dc-matched", "-o", str(out)],
+                            capsys)
+    assert code == 0, err
+    rom, full = load_model(out), load_model(plant_file)
+    assert rom.n_states == 4 and rom.dt == 1.0 and rom.output_delay_s.tolist() == [7.0, 3.0]
+    np.testing.assert_allclose(rom.dc_gain(), full.dc_gain(), rtol=1e-10)
+    assert "<= error <=" in stdout
+    assert json.loads(out.read_text())["provenance"]["reduction"]["method"] == "dc-matched"
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--order", "9"], "6 states"),
+    (["--order", "2", "--method", "hankel"], "invalid choice"),
+])
+def test_reduce_bad_requests(plant_file, tmp_path, capsys, args, match):
+    out = tmp_path / "rom.json"
+    code, _, err = run(["reduce", str(plant_file), *args, "-o", str(out)], capsys)
+    one_line_error(code, out, err, match)
+
+
+def test_reduce_refuses_an_unstable_model(tmp_path, capsys):
+    from erakit import StateSpaceModel
+
+    bad = StateSpaceModel([[1.01]], [[1.0]], [[1.0]], [[0.0]], dt=1.0).save(tmp_path / "bad.json")
+    out = tmp_path / "rom.json"
+    code, _, err = run(["reduce", str(bad), "--order", "0", "-o", str(out)], capsys)
+    one_line_error(code, out, err, "stable")
+
+
+def test_control_lqi_writes_result_controller_and_report(plant_file, tmp_path, capsys):
+    out, rep = tmp_path / "result.json", tmp_path / "control.html"
+    code, stdout, err = run(["control", str(plant_file), "--design", "lqi", "--reduce", "4", "--plant",
+                             str(plant_file), "-o", str(out), "--report", str(rep)], capsys)
+    assert code == 0, err
+    res = json.loads(out.read_text())
+    ctrl = res["controller"]
+    assert ctrl["format"] == "erakit-controller/1" and ctrl["dt"] == 1.0
+    assert ctrl["controller_inputs"] == ["r_superheat", "r_power", "y_superheat", "y_power"]
+    nk = len(ctrl["Ak"])
+    assert np.array(ctrl["Bk"]).shape == (nk, 4) and np.array(ctrl["Ck"]).shape == (2, nk)
+    assert res["stability"]["stable"] is True and res["design_model"]["order"] == 4
+    assert "superheat IAE" in stdout and "pi" in stdout
+    page = rep.read_text()
+    for sid in ("control-summary", "closed-loop", "reduction", "controller", "interaction"):
+        assert f'id="{sid}"' in page
+
+
+def test_control_bad_input(plant_file, tmp_path, capsys):
+    from erakit import StateSpaceModel
+
+    other = load_model(plant_file).replace(outputs=("superheat", "capacity")).save(tmp_path / "other.json")
+    out = tmp_path / "result.json"
+    code, _, err = run(["control", str(plant_file), "--plant", str(other), "-o", str(out)], capsys)
+    one_line_error(code, out, err, "signals")
+    three = StateSpaceModel(0.9 * np.eye(3), np.eye(3), np.eye(3), np.zeros((3, 3)), dt=1.0,
+                            y0=[1, 1, 1]).save(tmp_path / "three.json")
+    code, _, err = run(["control", str(three), "-o", str(out)], capsys)
+    one_line_error(code, out, err, "2 inputs")
+    code, _, err = run(["benchmark", "plant", "--dead-times", "7.5,3", "-o", str(out)], capsys)
+    one_line_error(code, out, err, "whole multiples")

@@ -1,6 +1,6 @@
 """The ``erakit`` command line: a thin layer over the library.
 
-Commands: ``identify``, ``simulate``, ``plan-test``, ``demo``. Every failure the user can fix
+Commands: ``identify``, ``simulate``, ``reduce``, ``control``, ``plan-test``, ``benchmark``, ``demo``. Every failure the user can fix
 ends with one line ``erakit: error: ...`` on stderr and exit status 2; nothing
 is written unless everything succeeded (files are written atomically, after
 all computation).
@@ -84,6 +84,31 @@ def _build() -> _Parser:
     p.add_argument("--time", default="time", help="time column (default 'time')")
     p.add_argument("-o", "--output", required=True, help="CSV file to write (time, inputs, simulated outputs)")
 
+    p = sub.add_parser("reduce", help="reduce a model with a proven error bound")
+    p.add_argument("model", help="model file (erakit-model/1), stable")
+    p.add_argument("--order", required=True, type=int, help="states to keep")
+    p.add_argument("--method", default="balanced", choices=["balanced", "dc-matched", "modal"],
+                   help="balanced truncation (default), balanced singular perturbation (DC gain kept), modal")
+    p.add_argument("-o", "--output", required=True, help="reduced model file to write")
+
+    p = sub.add_parser("control", help="design a controller on a (reduced) model and test it in closed loop")
+    p.add_argument("model", help="model file (erakit-model/1), e.g. from 'erakit identify'")
+    p.add_argument("--design", default="mpc", choices=["pi", "lqi", "mpc"], help="controller (default mpc)")
+    p.add_argument("--reduce", type=int, metavar="N", help="design on an N-state reduction of the model")
+    p.add_argument("--reduce-method", default="dc-matched", choices=["balanced", "dc-matched", "modal"],
+                   help="reduction method for --reduce (default dc-matched: the DC gain is kept)")
+    p.add_argument("--plant", help="plant model file to close the loop on (default: the model itself)")
+    p.add_argument("--scenario", default="capacity-step", choices=["capacity-step"], help="closed-loop test")
+    p.add_argument("--seed", type=int, default=0, help="measurement-noise seed of the scenario")
+    p.add_argument("-o", "--output", required=True, help="result file to write (JSON)")
+    p.add_argument("--report", help="also write an HTML report with the closed-loop plots")
+
+    p = sub.add_parser("benchmark", help="built-in benchmark material")
+    p.add_argument("what", choices=["plant"], help="'plant': write the true cooling plant as a model file")
+    p.add_argument("--dt", type=float, default=1.0, help="sample time of the plant file (default 1 s)")
+    p.add_argument("--dead-times", default="0,0", help="sensor dead times superheat,power in s (default 0,0)")
+    p.add_argument("-o", "--output", required=True, help="file to write")
+
     p = sub.add_parser("plan-test", help="recommend the next step test (sampling, length, step sizes)")
     p.add_argument("--time-constants", help="rough time constants in seconds, comma-separated")
     p.add_argument("--model", help="a first model (erakit-model/1) instead of time constants")
@@ -143,6 +168,65 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reduce(args: argparse.Namespace) -> int:
+    from .models import load_model
+    from .reduction import reduce
+
+    model = load_model(args.model)
+    out = _check_out(args.output)
+    red = reduce(model, args.order, method=args.method)
+    red.model.save(out)
+    hsv = ", ".join(f"{v:.4g}" for v in red.hankel_singular_values)
+    print(f"Hankel singular values: {hsv}")
+    print(str(red))
+    print(f"wrote {out}")
+    return 0
+
+
+def _control(args: argparse.Namespace) -> int:
+    import json
+
+    from ._validation import write_atomic
+    from .closed_loop import capacity_step, control_study
+    from .models import load_model
+
+    model = load_model(args.model)
+    plant = load_model(args.plant) if args.plant else model
+    out = _check_out(args.output)
+    rep = _check_out(args.report) if args.report else None
+    scenario = capacity_step(plant, seed=args.seed)
+    study = control_study(model, design=args.design, reduce_to=args.reduce, reduction_method=args.reduce_method,
+                          plant=plant, scenario=scenario)
+    html = None
+    if rep is not None:
+        from .report import control_report
+
+        html = control_report(study)
+    write_atomic(out, json.dumps(study.to_dict(), indent=1))
+    if rep is not None:
+        write_atomic(rep, html)
+    print(study.summary())
+    print(f"wrote {out}" + (f" and {rep}" if rep else ""))
+    return 0
+
+
+def _benchmark(args: argparse.Namespace) -> int:
+    from .benchmark import cooling_plant
+
+    out = _check_out(args.output)
+    try:
+        delays = [float(v) for v in args.dead_times.split(",")]
+    except ValueError:
+        raise ParameterError(f"--dead-times must be two numbers in seconds; got {args.dead_times!r}") from None
+    if len(delays) != 2:
+        raise ParameterError(f"--dead-times needs two values (superheat, power); got {args.dead_times!r}")
+    plant = cooling_plant(dt=args.dt, output_delay_s=delays)
+    plant.save(out)
+    print(f"wrote the cooling benchmark plant ({plant.n_states} states, dt = {plant.dt:g} s, dead times "
+          f"{delays[0]:g}/{delays[1]:g} s) to {out}")
+    return 0
+
+
 def _pairs(text: str, what: str, *, ranges: bool = False) -> dict:
     out = {}
     for item in filter(None, (t.strip() for t in text.split(","))):
@@ -180,7 +264,10 @@ def _plan(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace) -> int:
     from .benchmark import COOLING_INPUTS, COOLING_OUTPUTS, cooling_plant, simulate_step_tests
+    import json
+
     from .benchmark.paper import reproduce_paper
+    from .closed_loop import control_study
     from .identify import identify
     from ._validation import write_atomic
     from .report import paper_report
@@ -194,18 +281,24 @@ def _demo(args: argparse.Namespace) -> int:
     ident = identify(tests)
     repro = reproduce_paper(seed=args.seed)
     units = dict(zip(COOLING_INPUTS + COOLING_OUTPUTS, ("%", "%", "K", "W")))
-    html = paper_report(repro, ident, units=units)
+    # the chain goes on: reduce the identified model, design MPC on it, verify on the true plant
+    study = control_study(ident.model, design="mpc", reduce_to=min(4, ident.model.n_states),
+                          plant=cooling_plant(dt=1.0), scenario=None)
+    html = paper_report(repro, ident, units=units, control=study)
     out.mkdir(parents=True, exist_ok=True)
     for e in tests:
         e.to_csv(out / f"{e.source}.csv")
     ident.model.save(out / "model.json")
     write_atomic(out / "report.html", html)
+    write_atomic(out / "control.json", json.dumps(study.to_dict(), indent=1))
     fits = step_fit(ident.model, cooling_plant(dt=1.0))
     print(ident.summary())
     print(f"Table 1: " + ", ".join(f"{k} {v[0]:.4e} / {v[1]:.4e}" for k, v in repro.table1.items()))
     print(f"benchmark score (min unit-step fit): clean {fits.min():.4f} %, "
           f"paper noise {step_fit(repro.noisy.model, repro.plant).min():.2f} %")
-    print(f"wrote {out / 'report.html'}, {out / 'model.json'} and the test records ({time.perf_counter() - t0:.1f} s)")
+    print(study.summary())
+    print(f"wrote {out / 'report.html'}, {out / 'model.json'}, {out / 'control.json'} and the test records "
+          f"({time.perf_counter() - t0:.1f} s)")
     return 0
 
 
@@ -217,7 +310,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
-        return {"identify": _identify, "simulate": _simulate, "demo": _demo, "plan-test": _plan}[args.command](args)
+        commands = {"identify": _identify, "simulate": _simulate, "reduce": _reduce, "control": _control,
+                    "benchmark": _benchmark, "demo": _demo, "plan-test": _plan}
+        return commands[args.command](args)
     except ErakitError as exc:
         print(f"erakit: error: {exc}", file=sys.stderr)
         return 2

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["figure", "figure_png", "plot_experiment", "plot_frequency_response", "plot_poles_zeros",
+__all__ = ["figure", "figure_png", "plot_closed_loop", "plot_experiment", "plot_rga", "plot_frequency_response", "plot_poles_zeros",
            "plot_response_grid", "plot_singular_values", "plot_stabilization"]
 
 _COLORS = ("#1f4e9c", "#d1495b", "#2e8b57", "#8e6c8a", "#e09f3e", "#555555")
@@ -242,3 +242,60 @@ def plot_frequency_response(models: Sequence[tuple[str, Any]], *, frequency_hz: 
     axes[0, 0].legend(fontsize=7)
     fig.suptitle("Frequency response (magnitude), up to the Nyquist frequency", fontsize=10)
     return fig
+
+
+def plot_closed_loop(results: Sequence[Any], *, units: Mapping[str, str] | None = None,
+                     y_min: Sequence[float] | None = None, fig: Any = None) -> Any:
+    """Closed-loop runs side by side: each output with its reference, then each applied input.
+
+    ``results`` are :class:`erakit.closed_loop.LoopResult` objects of one scenario
+    (noise-free outputs drawn; the measured ones faint for the first run).
+    """
+    first = results[0]
+    p, q = first.y.shape[1], first.u.shape[1]
+    if fig is None:
+        fig = figure(7.5, 2.0 * (p + q) + 0.6)
+    axes = fig.subplots(p + q, 1, squeeze=False, sharex=True)[:, 0]
+    for i in range(p):
+        ax = axes[i]
+        ax.plot(first.t, first.y_measured[:, i], color="#bbbbbb", lw=0.5, label="measured (first)")
+        ax.plot(first.t, first.reference[:, i], "k--", lw=1.0, label="reference")
+        for c, r in enumerate(results):
+            ax.plot(r.t, r.y[:, i], color=_COLORS[c % len(_COLORS)], lw=1.3, label=r.design)
+        if y_min is not None and np.isfinite(y_min[i]):
+            ax.axhline(y_min[i], color="#d1495b", lw=0.8, ls=":", label="minimum")
+        ax.set_ylabel(_label(first.outputs[i], units), fontsize=8)
+        ax.grid(True, alpha=0.3)
+        ax.tick_params(labelsize=8)
+    for j in range(q):
+        ax = axes[p + j]
+        for c, r in enumerate(results):
+            ax.plot(r.t, r.u[:, j], color=_COLORS[c % len(_COLORS)], lw=1.2, label=r.design)
+        ax.set_ylabel(_label(first.inputs[j], units), fontsize=8)
+        ax.grid(True, alpha=0.3)
+        ax.tick_params(labelsize=8)
+    axes[-1].set_xlabel("time [s]", fontsize=8)
+    axes[0].legend(fontsize=7, ncol=3)
+    fig.suptitle("closed loop on the plant (noise-free outputs; inputs as applied)", fontsize=10)
+    return fig
+
+
+def plot_rga(ia: Any, *, inputs: Sequence[str], outputs: Sequence[str], ax: Any = None) -> Any:
+    """Magnitude of every relative gain over frequency (an :class:`~erakit.control.Interaction`)."""
+    if ax is None:
+        ax = figure(7.5, 3.2).subplots()
+    f = ia.frequency_hz
+    k = 0
+    for i, yo in enumerate(outputs):
+        for j, ui in enumerate(inputs):
+            ax.semilogx(f, np.abs(ia.rga[:, i, j]), color=_COLORS[k % len(_COLORS)], lw=1.3,
+                        ls="-" if ia.pairing[i] == j else "--", label=f"{ui} -> {yo}")
+            k += 1
+    ax.axhline(1.0, color="k", lw=0.6, alpha=0.5)
+    ax.set_xlabel("frequency [Hz]", fontsize=8)
+    ax.set_ylabel("|relative gain|", fontsize=8)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.tick_params(labelsize=8)
+    ax.legend(fontsize=7)
+    ax.set_title("RGA over frequency (solid: the recommended pairing)", fontsize=9)
+    return ax

@@ -16,15 +16,18 @@ import numpy as np
 from . import __version__
 from .identify import Identification
 from .models import StateSpaceModel
-from .plots import (figure_png, plot_experiment, plot_frequency_response, plot_poles_zeros, plot_response_grid,
-                    plot_singular_values, plot_stabilization)
+from .plots import (figure_png, plot_closed_loop, plot_experiment, plot_frequency_response, plot_poles_zeros,
+                    plot_response_grid, plot_rga, plot_singular_values, plot_stabilization)
 from .validation import step_fit
 
-__all__ = ["identification_report", "paper_report", "SECTIONS"]
+__all__ = ["CONTROL_SECTIONS", "control_report", "control_sections", "identification_report", "paper_report",
+           "SECTIONS"]
 
 #: Section ids every identification report has (checked by the browser test).
 SECTIONS = ("data", "singular-values", "stabilization", "modes", "dead-times", "model-vs-data", "validation",
-            "step-responses", "poles-zeros", "frequency-response", "warnings", "provenance")
+            "step-responses", "poles-zeros", "frequency-response", "interaction", "warnings", "provenance")
+#: Section ids of the control part (``erakit control --report`` and the demo).
+CONTROL_SECTIONS = ("control-summary", "closed-loop", "reduction", "controller")
 
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:2em auto;
@@ -238,6 +241,7 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
     sections.append(("frequency-response", "Frequency response",
                      _img(plot_frequency_response(fr_models, units=units), "frequency response") +
                      "<p class=\"note\">Dead times included (they do not change the magnitude).</p>"))
+    sections.append(("interaction", "Interaction and pairing (RGA)", _interaction_html(model)))
     warn = "".join(f'<div class="warn">{html.escape(w)}</div>' for w in ident.warnings) or \
         '<p class="ok">No warnings.</p>'
     sections.append(("warnings", "Warnings", warn))
@@ -248,8 +252,87 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
     return _page(title, sections)
 
 
-def paper_report(repro: Any, ident: Identification, *, units: Mapping[str, str]) -> str:
-    """The demo report: the identification of the realistic test plus the paper's tables and Figures 4-12."""
+def _interaction_html(model: StateSpaceModel) -> str:
+    from .control import interaction
+    from .exceptions import ErakitError
+
+    try:
+        ia = interaction(model)
+    except ErakitError as exc:
+        return f"<p>No interaction analysis: {html.escape(str(exc))}</p>"
+    rows = [[model.outputs[i], *(f"{ia.rga_dc[i, j]:.4f}" for j in range(model.n_inputs))]
+            for i in range(model.n_outputs)]
+    pairs = ", ".join(f"{model.inputs[j]} -> {model.outputs[i]}" for i, j in enumerate(ia.pairing))
+    dirs = (f"strongest input direction {np.round(ia.strong_input, 3).tolist()} (gain {ia.singular_values[0]:.4g}), "
+            f"weakest {np.round(ia.weak_input, 3).tolist()} (gain {ia.singular_values[-1]:.4g})")
+    return ("<h3>Relative gain array at DC</h3>" + _table(["output \\ input", *model.inputs], rows) +
+            f"<p>Recommended pairing for decentralized control: {html.escape(pairs)} (RGA number "
+            f"{ia.rga_number:.3f}; 0 would mean no interaction). Condition number of G(0): "
+            f"{ia.condition_number:.4g}; {html.escape(dirs)}. Relative gains far from 1 mean the loops fight: "
+            "a multivariable controller (lqi, mpc) pays off.</p>" +
+            _img(plot_rga(ia, inputs=model.inputs, outputs=model.outputs).figure, "RGA over frequency"))
+
+
+def control_sections(study: Any, *, units: Mapping[str, str] | None = None) -> list[tuple[str, str, str]]:
+    """The report sections of a :class:`~erakit.closed_loop.ControlStudy` (ids in CONTROL_SECTIONS)."""
+    sc, runs = study.scenario, study.runs()
+    names = [r.design for r in runs]
+    steps = "; ".join(f"at {t:g} s the {study.plant.outputs[i]} reference moves by {d:+g}"
+                      for t, i, d in sc.reference_steps)
+    lims = ", ".join(f"{u} {lo:g}..{hi:g} at most {r:g}/s" for u, lo, hi, r in
+                     zip(study.plant.inputs, sc.u_min, sc.u_max, sc.rate_max))
+    mins = ", ".join(f"{y} >= {v:g}" for y, v in zip(study.plant.outputs, sc.y_min) if np.isfinite(v))
+    noise = ", ".join(f"{y} {v:.3g}" for y, v in zip(study.plant.outputs, sc.noise_std))
+    intro = (f"<p>Scenario <b>{html.escape(sc.name)}</b>: {html.escape(steps)}; inputs {html.escape(lims)}; "
+             f"{html.escape(mins or 'no output limits')}; measurement noise std {html.escape(noise)}; "
+             f"{sc.duration_s:g} s. The controller ({html.escape(study.design)}) "
+             f"was designed on a {study.design_model.n_states}-state model and the loop closed on a "
+             f"{study.plant.n_states}-state plant (dead times {study.plant.output_delay_s.tolist()} s at the outputs). "
+             "Metrics use the noise-free outputs; IAE in output units x s.</p>")
+    summary = intro + _table(["metric", *names], study.table()) + (
+        "<p class=\"note\">Stability and margins are of the linear loop (for MPC: its unconstrained law). "
+        "Disk margin: balanced input disk, unstructured (a lower bound on loop-at-a-time margins). "
+        "Additive margin: any plant within that H-infinity distance of the design model is stabilized; "
+        "compare with the distance of the actual plant.</p>")
+    loop = _img(plot_closed_loop(runs, units=units, y_min=sc.y_min), "closed-loop responses")
+    if study.reduction is not None:
+        red = study.reduction
+        hsv = ", ".join(f"{v:.4g}" for v in red.hankel_singular_values)
+        red_html = (f"<p>{html.escape(red.method)} reduction {red.full_order} -> {red.order} states. Hankel singular "
+                    f"values: {hsv}.</p>" + _table(["quantity", "value"], [
+                        ["lower bound sigma_(r+1)", f"{red.lower_bound:.4g}"],
+                        ["actual ||G - Gr||_inf", f"{red.hinf_error.value:.4g} at {red.hinf_error.frequency_hz:.3g} Hz"],
+                        ["a-priori bound", f"{red.error_bound:.4g}"]], left=1))
+    else:
+        red_html = f"<p>No reduction: designed on the {study.model.n_states}-state model as given.</p>"
+    det = study.controller.details
+    ctrl_html = "<pre>" + html.escape(json_dumps(det)) + "</pre>"
+    if study.design in ("pi", "lqi"):
+        ctrl_html += ("<p class=\"note\">The controller is in the result file as a discrete state-space "
+                      "(erakit-controller/1): inputs the references then the measured outputs, output the plant "
+                      "inputs, all deviations from the operating point.</p>")
+    return [("control-summary", "Closed-loop metrics", summary), ("closed-loop", "Closed-loop responses", loop),
+            ("reduction", "Design model and reduction", red_html),
+            ("controller", "Controller", ctrl_html)]
+
+
+def json_dumps(obj: Any) -> str:
+    import json
+
+    return json.dumps(obj, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+
+
+def control_report(study: Any, *, units: Mapping[str, str] | None = None,
+                   title: str = "erakit control report") -> str:
+    """The HTML report of :func:`erakit.closed_loop.control_study`: metrics, plots, margins, RGA."""
+    secs = control_sections(study, units=units)
+    secs.insert(1, ("interaction", "Interaction and pairing (RGA)", _interaction_html(study.design_model)))
+    return _page(title, secs)
+
+
+def paper_report(repro: Any, ident: Identification, *, units: Mapping[str, str], control: Any = None) -> str:
+    """The demo report: the identification of the realistic test, the paper's tables and Figures 4-12,
+    and (``control``, a :class:`~erakit.closed_loop.ControlStudy`) the reduction and closed loop."""
     from .benchmark.paper import TABLE1_PAPER
 
     plant = repro.plant
@@ -319,6 +402,8 @@ def paper_report(repro: Any, ident: Identification, *, units: Mapping[str, str])
         _table(["data", "order", "min fit %"], score_rows) +
         f"<p>Time constants of the d2c clean model: {taus} s.</p>" + "".join(figs))
     extra = [("paper", "Paper reproduction: Table 1 and Figures 4-12", paper_html)]
+    if control is not None:
+        extra += control_sections(control, units=units)
     intro = ("<p>The built-in cooling benchmark (Machado 1996 plant; valve and compressor speed in, superheat and "
              "cooling power out) identified end to end from simulated step tests, and the founding paper's "
              "tables and figures reproduced.</p>")
