@@ -14,7 +14,7 @@ import subprocess
 import pytest
 
 from erakit.cli import main
-from erakit.report import SECTIONS
+from erakit.report import CONTROL_SECTIONS, SECTIONS
 
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
@@ -42,7 +42,7 @@ def test_demo_report_renders(tmp_path, capsys):
     assert m, "the page's self-check did not run (JavaScript error or no load event)"
     check = json.loads(html.unescape(m.group(1)))
     assert check["errors"] == [] and check["broken"] == 0 and check["images"] >= 15, check  # 9 paper figures and the report's own
-    for sid in (*SECTIONS, "paper"):
+    for sid in (*SECTIONS, "paper", *CONTROL_SECTIONS):
         assert sid in check["sections"], sid
     shot = tmp_path / "report.png"
     subprocess.run([exe, *FLAGS, f"--user-data-dir={profile}", "--window-size=1280,4000",

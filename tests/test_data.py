@@ -91,3 +91,24 @@ def test_csv_round_trip(tmp_path):
     back = load_csv(e.to_csv(tmp_path / "r.csv"), inputs=["a"], outputs=["b"])
     np.testing.assert_allclose(back.y, e.y) and np.testing.assert_allclose(back.time, t)
     assert back.dt == 0.5
+
+
+def test_a_frozen_sensor_is_refused_with_where_it_froze():
+    from erakit import DataError, analyze_experiment
+    from erakit.benchmark import simulate_step_tests
+
+    e = simulate_step_tests(noise="measurement", level=0.02, seed=1)[0]
+    y = e.y.copy()
+    y[900:, 0] = y[900, 0]
+    frozen = type(e)(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs, source="stuck")
+    with pytest.raises(DataError, match=r"'superheat' is frozen .* t = 900 s"):
+        analyze_experiment(frozen)
+    analyze_experiment(e)  # the same record, live
+
+
+def test_clean_records_at_rest_and_converged_are_not_frozen():
+    from erakit import analyze_experiment
+    from erakit.benchmark import simulate_step_tests
+
+    for e in simulate_step_tests(n_samples=3000, step_time_s=200.0):  # long rest, fully converged tail
+        assert analyze_experiment(e).kind == "step"

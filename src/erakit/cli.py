@@ -1,6 +1,7 @@
 """The ``erakit`` command line: a thin layer over the library.
 
-Commands: ``identify``, ``simulate``, ``reduce``, ``control``, ``plan-test``, ``benchmark``, ``demo``. Every failure the user can fix
+Commands: ``identify``, ``simulate``, ``reduce``, ``control``, ``fleet``, ``plan-test``, ``benchmark``,
+``demo``. Every failure the user can fix
 ends with one line ``erakit: error: ...`` on stderr and exit status 2; nothing
 is written unless everything succeeded (files are written atomically, after
 all computation).
@@ -103,11 +104,25 @@ def _build() -> _Parser:
     p.add_argument("-o", "--output", required=True, help="result file to write (JSON)")
     p.add_argument("--report", help="also write an HTML report with the closed-loop plots")
 
+    p = sub.add_parser("fleet", help="identify many machines in parallel on Dask (resumable)")
+    p.add_argument("manifest", help="CSV with columns unit, files (;-separated), inputs, outputs[, time]")
+    p.add_argument("-o", "--output", required=True, help="folder for models/, units/ and summary.parquet/.csv")
+    p.add_argument("--scheduler", help="address of an existing Dask scheduler (default: a local cluster)")
+    p.add_argument("--workers", type=int, default=2, help="local cluster worker processes (default 2)")
+    p.add_argument("--order", default="auto", help="model order or 'auto' (default), as for identify")
+    p.add_argument("--no-refine", action="store_true", help="skip the maximum-likelihood refinement")
+    p.add_argument("--no-dead-times", action="store_true", help="do not estimate dead times")
+    p.add_argument("--retry-failed", action="store_true", help="rerun units that failed before")
+
     p = sub.add_parser("benchmark", help="built-in benchmark material")
-    p.add_argument("what", choices=["plant"], help="'plant': write the true cooling plant as a model file")
-    p.add_argument("--dt", type=float, default=1.0, help="sample time of the plant file (default 1 s)")
-    p.add_argument("--dead-times", default="0,0", help="sensor dead times superheat,power in s (default 0,0)")
-    p.add_argument("-o", "--output", required=True, help="file to write")
+    p.add_argument("what", choices=["plant", "fleet"],
+                   help="'plant': the true cooling plant as a model file (-o FILE); 'fleet': generated machines' "
+                        "step tests with a manifest and the truth (-o FOLDER)")
+    p.add_argument("--dt", type=float, default=1.0, help="plant: sample time of the file (default 1 s)")
+    p.add_argument("--dead-times", default="0,0", help="plant: sensor dead times superheat,power in s (default 0,0)")
+    p.add_argument("--units", type=int, default=100, help="fleet: number of machines (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="fleet: random seed")
+    p.add_argument("-o", "--output", required=True, help="file (plant) or folder (fleet) to write")
 
     p = sub.add_parser("plan-test", help="recommend the next step test (sampling, length, step sizes)")
     p.add_argument("--time-constants", help="rough time constants in seconds, comma-separated")
@@ -210,9 +225,31 @@ def _control(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fleet(args: argparse.Namespace) -> int:
+    from .fleet import run_fleet
+
+    options = {"order": _order(args.order), "refine": not args.no_refine, "dead_times": not args.no_dead_times}
+    res = run_fleet(args.manifest, args.output, scheduler=args.scheduler, workers=args.workers, options=options,
+                    retry_failed=args.retry_failed)
+    print(res.describe())
+    print(f"wrote {res.summary_csv}" + (f" and {res.summary_parquet}" if res.summary_parquet else ""))
+    return 0
+
+
 def _benchmark(args: argparse.Namespace) -> int:
     from .benchmark import cooling_plant
 
+    if args.what == "fleet":
+        from .benchmark.fleet import make_fleet
+
+        out = Path(args.output)
+        if out.exists() and not out.is_dir():
+            raise ParameterError(f"-o {out} exists and is not a folder")
+        if args.units < 1:
+            raise ParameterError(f"--units must be at least 1; got {args.units}")
+        man = make_fleet(out, units=args.units, seed=args.seed)
+        print(f"wrote {args.units} units' step tests, {man} and {out / 'truth.json'}")
+        return 0
     out = _check_out(args.output)
     try:
         delays = [float(v) for v in args.dead_times.split(",")]
@@ -311,7 +348,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.print_help()
             return 2
         commands = {"identify": _identify, "simulate": _simulate, "reduce": _reduce, "control": _control,
-                    "benchmark": _benchmark, "demo": _demo, "plan-test": _plan}
+                    "fleet": _fleet, "benchmark": _benchmark, "demo": _demo, "plan-test": _plan}
         return commands[args.command](args)
     except ErakitError as exc:
         print(f"erakit: error: {exc}", file=sys.stderr)

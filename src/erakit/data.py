@@ -239,6 +239,39 @@ def _input_tolerance(x: NDArray[np.float64]) -> float:
     return max(1e-9 * scale, 5.0 * noise)
 
 
+def _check_frozen_outputs(exp: Experiment) -> None:
+    """Refuse an output that holds one exact value for a long run after moving like a live sensor.
+
+    A live sensor's reading changes from sample to sample; a stuck one (or a logger that
+    repeats its last value) does not. Clean simulated records also repeat values, at rest
+    (from the first sample) or once converged (after ever smaller changes), so a run counts
+    only if it starts after the first sample, the reading changed on at least 90 % of the
+    other samples, and the changes just before the run were not vanishing.
+    """
+    N = exp.n_samples
+    min_run = max(20, N // 20)
+    for i, name in enumerate(exp.outputs):
+        y = exp.y[:, i]
+        same = np.diff(y) == 0
+        if same.sum() < min_run:
+            continue
+        edges = np.diff(np.concatenate([[0], same.astype(np.int8), [0]]))
+        starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
+        k = int(np.argmax(ends - starts))
+        a, run = int(starts[k]), int(ends[k] - starts[k])
+        others = same.size - run
+        if run < min_run or a < 10 or others == 0 or (same.sum() - run) > 0.1 * others:
+            continue
+        before = np.abs(np.diff(y[max(0, a - 20):a + 1]))
+        spread = float(np.max(y) - np.min(y))
+        if np.median(before) <= 1e-6 * spread:
+            continue  # converging to a steady value, not stuck
+        t0, t1 = exp.time[a], exp.time[min(a + run, N - 1)]
+        raise DataError(f"{exp.source}: output {name!r} is frozen at {y[a]:.6g} from t = {t0:g} s to t = {t1:g} s "
+                        f"({run + 1} identical samples) while it is noisy elsewhere: a stuck sensor or a logger "
+                        "repeating its last value. Cut the record before the freeze or repeat the test.")
+
+
 def analyze_experiment(exp: Experiment) -> TestInfo:
     """Recognise the test kind of a record and measure its operating point.
 
@@ -252,6 +285,8 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
     ExcitationError
         If no input moves at all. (The first sample always counts as rest: a
         record must start before the test does.)
+    DataError
+        If an output is frozen (one exact value for a long run while it is noisy elsewhere).
     """
     N, q = exp.u.shape
     first = np.full(q, N)
@@ -266,6 +301,7 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
     if not moving:
         raise ExcitationError(f"{exp.source}: no input moves in this record ({', '.join(exp.inputs)} "
                               "are constant); a test needs a step, a pulse or another excitation")
+    _check_frozen_outputs(exp)
     start = int(first[list(moving)].min())
     u0 = exp.u[:start].mean(axis=0)
     y0 = exp.y[:start].mean(axis=0)

@@ -129,7 +129,9 @@ class Refinement:
         """Time constants (s) of the real modes, slowest first, and 95 % half-widths."""
         lay, dt = self._layout, self.model.dt
         idx = [i for i, k in enumerate(lay.kinds) if k == "real"]
-        return self._interval(lambda th: np.array([dt / math.exp(th[lay.offsets[i]]) for i in idx]))
+        # the same clamp as the model's own map (th > 6 is a pole at the origin, for all purposes)
+        return self._interval(lambda th: np.array([dt / math.exp(min(max(th[lay.offsets[i]], -700.0), 6.0))
+                                                   for i in idx]))
 
     def frequency_interval(self) -> tuple[NDArray[np.float64], NDArray[np.float64],
                                            NDArray[np.float64], NDArray[np.float64]]:
@@ -141,7 +143,7 @@ class Refinement:
             out = []
             for i in idx:
                 o = lay.offsets[i]
-                s = complex(-math.exp(th[o]), th[o + 1]) / dt
+                s = complex(-math.exp(min(max(th[o], -700.0), 6.0)), th[o + 1]) / dt
                 out.append((abs(s) / (2 * math.pi), -s.real / abs(s)))
             return np.array(out).reshape(-1, 2)
         val, half = self._interval(fz)

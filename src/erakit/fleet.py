@@ -1,0 +1,276 @@
+"""Identify a fleet of machines in parallel on Dask distributed: resumable, one summary table.
+
+A manifest (CSV) lists one unit per row: ``unit``, ``files`` (``;``-separated, relative to
+the manifest or absolute), ``inputs`` and ``outputs`` (``,``-separated column names),
+optionally ``time`` (the time column). Each unit runs :func:`erakit.identify` on a Dask
+worker, exactly as ``erakit identify`` would with the same options; a unit that fails
+(bad data, no excitation, ...) is recorded with its reason and never stops the others.
+
+Output folder::
+
+    models/<unit>.json     the model of each good unit (erakit-model/1)
+    units/<unit>.json      the summary row of each finished unit (what makes a rerun resumable)
+    summary.parquet        one row per unit (status, order, fit, time constants, DC gains,
+    summary.csv            dead times, error message, seconds)
+
+Input files must be readable by the workers (the local cluster, or shared storage for an
+existing cluster given by its scheduler address).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+import time
+import traceback
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._validation import write_atomic
+from .exceptions import DataError, ErakitError, ParameterError
+
+__all__ = ["FleetResult", "FleetUnit", "read_manifest", "run_fleet", "identify_unit"]
+
+
+@dataclass(frozen=True)
+class FleetUnit:
+    """One machine of the manifest."""
+
+    unit: str
+    files: tuple[str, ...]
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    time: str = "time"
+
+
+def read_manifest(path: str | os.PathLike[str]) -> list[FleetUnit]:
+    """Parse a fleet manifest; relative file names are taken from the manifest's folder.
+
+    Raises
+    ------
+    DataError
+        For a missing manifest, missing columns, empty or duplicate unit ids, or a row
+        without files, inputs or outputs. (Missing data files fail their unit only.)
+    """
+    path = Path(path)
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as fh:
+            rows = list(csv.DictReader(fh))
+            header = rows[0].keys() if rows else []
+    except FileNotFoundError:
+        raise DataError(f"manifest {path} does not exist") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise DataError(f"cannot read manifest {path}: {exc}") from None
+    need = ("unit", "files", "inputs", "outputs")
+    missing = [c for c in need if c not in header]
+    if not rows or missing:
+        raise DataError(f"manifest {path} needs a header with columns {', '.join(need)} (optional: time) and one "
+                        f"row per unit" + (f"; missing: {', '.join(missing)}" if rows else "; it has no rows"))
+    units, seen = [], set()
+    for k, r in enumerate(rows, start=2):
+        uid = (r["unit"] or "").strip()
+        if not uid or any(c in uid for c in "/\\") or uid in (".", ".."):
+            raise DataError(f"manifest {path}, line {k}: unit id {uid!r} must be a non-empty name without slashes")
+        if uid in seen:
+            raise DataError(f"manifest {path}, line {k}: unit id {uid!r} appears twice")
+        seen.add(uid)
+        files = [f.strip() for f in (r["files"] or "").split(";") if f.strip()]
+        inputs = [c.strip() for c in (r["inputs"] or "").split(",") if c.strip()]
+        outputs = [c.strip() for c in (r["outputs"] or "").split(",") if c.strip()]
+        if not files or not inputs or not outputs:
+            raise DataError(f"manifest {path}, line {k} (unit {uid}): files, inputs and outputs must not be empty")
+        files = [str(Path(f) if Path(f).is_absolute() else (path.parent / f).resolve()) for f in files]
+        units.append(FleetUnit(uid, tuple(files), tuple(inputs), tuple(outputs),
+                               (r.get("time") or "time").strip() or "time"))
+    return units
+
+
+def identify_unit(unit: FleetUnit, options: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Identify one unit; never raises. Returns ``{"row": summary row, "model": model dict or None}``."""
+    from .data import load_csv
+    from .identify import identify
+
+    t0 = time.perf_counter()
+    row: dict[str, Any] = {"unit": unit.unit, "status": "failed", "order": None, "fit_min_percent": None,
+                           "time_constants_s": [], "error": "", "seconds": 0.0}
+    try:
+        exps = [load_csv(f, inputs=unit.inputs, outputs=unit.outputs, time=unit.time) for f in unit.files]
+        ident = identify(exps, **dict(options or {}))
+        m = ident.model
+        g = m.dc_gain()
+        row.update(status="ok", order=m.n_states, fit_min_percent=float(np.min(ident.fits)),
+                   time_constants_s=[float(v) for v in m.modes().time_constants_s], warnings=len(ident.warnings))
+        for i, yo in enumerate(m.outputs):
+            row[f"dead_time_{yo}_s"] = float(m.output_delay_s[i])
+            for j, ui in enumerate(m.inputs):
+                row[f"dc_{yo}_{ui}"] = float(g[i, j])
+        model = m.to_dict()
+    except ErakitError as exc:
+        row["error"] = str(exc)
+        model = None
+    except Exception as exc:  # a bug must not stop the fleet: record it for the report
+        row["error"] = f"internal error {type(exc).__name__}: {exc} ({traceback.format_exc(limit=1).strip()})"
+        model = None
+    row["seconds"] = time.perf_counter() - t0
+    return {"row": row, "model": model}
+
+
+@dataclass(frozen=True, eq=False)
+class FleetResult:
+    """What a fleet run did."""
+
+    rows: list[dict[str, Any]]
+    n_done_now: int
+    n_skipped: int
+    seconds: float
+    summary_csv: Path
+    summary_parquet: Path | None
+
+    @property
+    def n_ok(self) -> int:
+        return sum(r["status"] == "ok" for r in self.rows)
+
+    @property
+    def n_failed(self) -> int:
+        return sum(r["status"] != "ok" for r in self.rows)
+
+    def describe(self) -> str:
+        lines = [f"{len(self.rows)} units: {self.n_ok} identified, {self.n_failed} failed "
+                 f"({self.n_done_now} run now, {self.n_skipped} already done) in {self.seconds:.1f} s"]
+        for r in self.rows:
+            if r["status"] != "ok":
+                lines.append(f"  {r['unit']}: {r['error']}")
+        return "\n".join(lines)
+
+
+def _progress(done: int, total: int, failed: int, t0: float, stream) -> None:
+    el = time.perf_counter() - t0
+    eta = el / done * (total - done) if done else float("nan")
+    bar = "#" * int(30 * done / max(total, 1))
+    stream.write(f"\rfleet [{bar:<30s}] {done}/{total} units, {failed} failed, {el:.0f} s"
+                 + (f", ETA {eta:.0f} s" if done and done < total else "") + " ")
+    stream.flush()
+
+
+def _client(scheduler: str | None, workers: int):
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise ParameterError("the fleet needs Dask distributed: pip install 'erakit[fleet]'") from None
+    if scheduler:
+        try:
+            return Client(scheduler, timeout="20s"), None
+        except (OSError, TimeoutError) as exc:
+            raise ParameterError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+    import logging
+
+    one = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # one core per worker
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                           silence_logs=logging.ERROR, env=one)
+    return Client(cluster), cluster
+
+
+def _write_summary(rows: list[dict[str, Any]], out: Path) -> tuple[Path, Path | None]:
+    cols: list[str] = []
+    for r in rows:
+        cols += [k for k in r if k not in cols]
+    csv_path = out / "summary.csv"
+    lines = [",".join(cols)]
+    for r in rows:
+        cells = []
+        for c in cols:
+            v = r.get(c)
+            v = ";".join(f"{x:.6g}" for x in v) if isinstance(v, list) else ("" if v is None else v)
+            text = f"{v:.6g}" if isinstance(v, float) else str(v)
+            cells.append('"' + text.replace('"', '""') + '"' if any(ch in text for ch in ',"\n') else text)
+        lines.append(",".join(cells))
+    write_atomic(csv_path, "\n".join(lines) + "\n")
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return csv_path, None
+    table = pa.Table.from_pylist([{c: r.get(c) for c in cols} for r in rows])
+    pq_path = out / "summary.parquet"
+    tmp = pq_path.with_name(pq_path.name + ".tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, pq_path)
+    return csv_path, pq_path
+
+
+def run_fleet(manifest: str | os.PathLike[str], out_dir: str | os.PathLike[str], *, scheduler: str | None = None,
+              workers: int = 2, options: Mapping[str, Any] | None = None, progress: bool = True,
+              retry_failed: bool = False, stream=None) -> FleetResult:
+    """Identify every unit of ``manifest`` on Dask and write models and the summary under ``out_dir``.
+
+    Parameters
+    ----------
+    manifest : path-like
+    out_dir : path-like
+        Created if needed. Units with a row in ``out_dir/units`` are skipped (a rerun
+        resumes), failed ones too unless ``retry_failed``.
+    scheduler : str, optional
+        Address of an existing Dask scheduler; default a local cluster of ``workers``
+        single-threaded processes.
+    options : mapping, optional
+        Keyword arguments of :func:`erakit.identify` (e.g. ``{"refine": False}``).
+    """
+    units = read_manifest(manifest)
+    if workers < 1:
+        raise ParameterError(f"--workers must be at least 1; got {workers}")
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ParameterError(f"output {out} exists and is not a folder")
+    (out / "models").mkdir(parents=True, exist_ok=True)
+    (out / "units").mkdir(exist_ok=True)
+    stream = sys.stderr if stream is None else stream
+    rows: dict[str, dict[str, Any]] = {}
+    todo = []
+    for u in units:
+        f = out / "units" / f"{u.unit}.json"
+        if f.exists():
+            try:
+                row = json.loads(f.read_text())
+            except (OSError, ValueError):
+                row = None
+            if row is not None and (row.get("status") == "ok" and (out / "models" / f"{u.unit}.json").exists()
+                                    or row.get("status") != "ok" and not retry_failed):
+                rows[u.unit] = row
+                continue
+        todo.append(u)
+    t0 = time.perf_counter()
+    skipped = len(units) - len(todo)
+    if todo:
+        from distributed import as_completed
+
+        client, cluster = _client(scheduler, workers)
+        try:
+            futures = client.map(identify_unit, todo, options=dict(options or {}), pure=False)
+            done = failed = 0
+            for fut in as_completed(futures):
+                res = fut.result()
+                row = res["row"]
+                if res["model"] is not None:
+                    write_atomic(out / "models" / f"{row['unit']}.json", json.dumps(res["model"], indent=1))
+                    row["model_file"] = f"models/{row['unit']}.json"
+                write_atomic(out / "units" / f"{row['unit']}.json", json.dumps(row))
+                rows[row["unit"]] = row
+                done += 1
+                failed += row["status"] != "ok"
+                if progress:
+                    _progress(done, len(todo), failed, t0, stream)
+            if progress:
+                stream.write("\n")
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    ordered = [rows[u.unit] for u in units]
+    csv_path, pq_path = _write_summary(ordered, out)
+    return FleetResult(ordered, len(todo), skipped, time.perf_counter() - t0, csv_path, pq_path)
