@@ -366,7 +366,7 @@ def design_pi(model: StateSpaceModel, *, pairing: Sequence[int] | None = None,
     unless given. The PI runs in velocity form,
     so a limited actuator does not wind it up.
     """
-    model = _check_discrete_square(model)
+    _design_model(model)  # the checks every design makes
     p = model.n_outputs
     pairing = tuple(interaction(model).pairing if pairing is None else pairing)
     if sorted(pairing) != list(range(p)):
@@ -396,11 +396,6 @@ def design_pi(model: StateSpaceModel, *, pairing: Sequence[int] | None = None,
     H = np.vstack([np.eye(q), np.zeros((p, q))])
     return LinearController("pi", model.dt, F, G, H, Ck, Dk, model.inputs, model.outputs, model.u0, model.y0,
                             {"pairing": list(pairing), "tuning": "SIMC on FOPDT fits", "loops": tunings})
-
-
-def _check_discrete_square(model: StateSpaceModel) -> StateSpaceModel:
-    _design_model(model)  # the same checks as every design
-    return model
 
 
 def _horizon(model: StateSpaceModel) -> int:
@@ -599,7 +594,7 @@ class MpcController:
         self.solve_times.append(time.perf_counter() - t0)
         if res.info.status_val not in (1, 2):  # solved / solved inaccurate
             self.failures += 1
-            return self.limits.clip(self.u_prev + 0.0, self.u_prev, self.dt)
+            return self.u_prev.copy()  # hold the input rather than act on a wrong solution
         return np.asarray(res.x[self.nx:self.nx + q])
 
     def commit(self, u_applied: NDArray) -> None:

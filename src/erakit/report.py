@@ -306,7 +306,7 @@ def control_sections(study: Any, *, units: Mapping[str, str] | None = None) -> l
     else:
         red_html = f"<p>No reduction: designed on the {study.model.n_states}-state model as given.</p>"
     det = study.controller.details
-    ctrl_html = "<pre>" + html.escape(json_dumps(det)) + "</pre>"
+    ctrl_html = "<pre>" + html.escape(_json(det)) + "</pre>"
     if study.design in ("pi", "lqi"):
         ctrl_html += ("<p class=\"note\">The controller is in the result file as a discrete state-space "
                       "(erakit-controller/1): inputs the references then the measured outputs, output the plant "
@@ -316,7 +316,7 @@ def control_sections(study: Any, *, units: Mapping[str, str] | None = None) -> l
             ("controller", "Controller", ctrl_html)]
 
 
-def json_dumps(obj: Any) -> str:
+def _json(obj: Any) -> str:
     import json
 
     return json.dumps(obj, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
