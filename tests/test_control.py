@@ -178,3 +178,15 @@ def test_control_study_result_file_is_json_and_complete(plant73):
     assert d["controller"]["format"] == "erakit-controller/1"
     assert set(d["baseline_pi"]["metrics"]) == {"superheat", "power", "valve", "speed"}
     assert "superheat IAE" in st.summary()
+
+
+def test_designs_refuse_a_mode_the_sampling_cannot_resolve():
+    import scipy.linalg as la
+
+    G = cooling_plant(dt=1.0)
+    r, th = 0.999, 2 * np.pi * 0.45  # a barely damped pair at 0.45 Hz, Nyquist 0.5 Hz: noise, not plant
+    A = la.block_diag(G.A, r * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]))
+    ghost = G.replace(A=A, B=np.vstack([G.B, 0.01 * np.ones((2, 2))]), C=np.hstack([G.C, 0.01 * np.ones((2, 2))]))
+    for design in (design_pi, design_lqi):
+        with pytest.raises(ModelError, match="cannot resolve .*0.45 Hz"):
+            design(ghost)

@@ -202,6 +202,14 @@ def _design_model(model: StateSpaceModel) -> _DesignModel:
     if not model.is_stable():
         raise ModelError("the design model is unstable; controllers here assume a stable plant model "
                          "(identify a lower order or reduce it first)")
+    ghosts = [m for m in model.modes().near_nyquist(model.dt) if m.kind != "real"]
+    if ghosts:
+        # an oscillation the sampling cannot resolve is noise or aliasing, and a controller that
+        # believes in it (it may dominate the Hankel values) puts its gain there
+        desc = ", ".join(m.describe() for m in ghosts)
+        raise ModelError(f"the design model has mode(s) the sampling cannot resolve ({desc}; Nyquist "
+                         f"{0.5 / model.dt:g} Hz): they are noise or aliasing, not plant dynamics. Identify with "
+                         "the automatic order (or a lower one) before designing a controller")
     # a sampled plant has no direct feedthrough (an identified D is noise), and a D-free
     # model lets the controller act on the sample it has just measured
     model = model.replace(D=np.zeros_like(model.D))

@@ -244,9 +244,11 @@ def _check_frozen_outputs(exp: Experiment) -> None:
 
     A live sensor's reading changes from sample to sample; a stuck one (or a logger that
     repeats its last value) does not. Clean simulated records also repeat values, at rest
-    (from the first sample) or once converged (after ever smaller changes), so a run counts
-    only if it starts after the first sample, the reading changed on at least 90 % of the
-    other samples, and the changes just before the run were not vanishing.
+    (from the first sample) or once converged (after ever smaller changes), and a saturated
+    sensor sits at its extreme (identify warns about that), so a run counts only if it starts
+    after the first samples, lies inside the record's range, is no longer than the live part,
+    the reading changed on at least 90 % of the other samples, and the changes just before
+    the run were not vanishing.
     """
     N = exp.n_samples
     min_run = max(20, N // 20)
@@ -260,8 +262,10 @@ def _check_frozen_outputs(exp: Experiment) -> None:
         k = int(np.argmax(ends - starts))
         a, run = int(starts[k]), int(ends[k] - starts[k])
         others = same.size - run
-        if run < min_run or a < 10 or others == 0 or (same.sum() - run) > 0.1 * others:
+        if run < min_run or a < 10 or others < run or (same.sum() - run) > 0.1 * others:
             continue
+        if y[a] >= np.max(y) or y[a] <= np.min(y):
+            continue  # held at the record's extreme: a saturated sensor, which identify warns about
         before = np.abs(np.diff(y[max(0, a - 20):a + 1]))
         spread = float(np.max(y) - np.min(y))
         if np.median(before) <= 1e-6 * spread:

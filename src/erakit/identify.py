@@ -408,8 +408,7 @@ def _warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate, exps:
     if taus and max(taus) * 5 > record_s:
         out.append(f"the record after the test ({record_s:.4g} s) is shorter than 5 x the slowest time constant "
                    f"({max(taus):.4g} s): the steady state is not reached; record longer")
-    fast = [m for m in modes if (m.kind == "real" and m.time_constant_s is not None and 0 < m.time_constant_s < 2 * dt)
-            or (m.kind == "complex" and m.frequency_hz > 0.2 / dt) or m.kind == "aliased"]
+    fast = modes.near_nyquist(dt)
     if fast:
         out.append(f"{len(fast)} mode(s) are within a factor 2.5 of the Nyquist limit or aliased (sampling "
                    f"{1 / dt:.4g} Hz): sample faster (at least 10 samples per fastest time constant or period) "

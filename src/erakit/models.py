@@ -112,6 +112,12 @@ class ModalTable(tuple):
             lines.append(f"{i:>3}  {m.kind:8} {tau:>18} {f:>10} {z:>8}  {ind}")
         return "\n".join(lines)
 
+    def near_nyquist(self, dt: float) -> list[Mode]:
+        """Modes the sampling cannot resolve: time constants under 2 dt, oscillations above
+        0.2 / dt (a factor 2.5 below the Nyquist frequency), or aliased (negative real) poles."""
+        return [m for m in self if (m.kind == "real" and m.time_constant_s is not None and 0 < m.time_constant_s < 2 * dt)
+                or (m.kind == "complex" and m.frequency_hz > 0.2 / dt) or m.kind == "aliased"]
+
     @property
     def time_constants_s(self) -> NDArray[np.float64]:
         """Time constants of the real modes, ascending."""

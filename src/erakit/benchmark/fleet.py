@@ -72,7 +72,8 @@ def make_fleet(out_dir: str | os.PathLike[str], *, units: int, seed: int = 0, le
     >>> from erakit.benchmark.fleet import make_fleet
     >>> with tempfile.TemporaryDirectory() as d:
     ...     man = make_fleet(d, units=3, n_samples=300)
-    ...     rows = list(csv.DictReader(open(man)))
+    ...     with open(man) as fh:
+    ...         rows = list(csv.DictReader(fh))
     >>> [r["unit"] for r in rows], rows[0]["inputs"]
     (['unit0000', 'unit0001', 'unit0002'], 'valve,speed')
     """
