@@ -5,7 +5,7 @@ factor in ``1 +- spread`` (default 30 %), sensor dead times of 0-8 s (superheat)
 (power), its own operating point, and measurement noise ``level`` (benchmark.md). About one
 unit in 25 is broken on purpose, in one of three ways a building operator meets:
 
-* ``frozen-sensor``: the superheat reading sticks at one value for the last 40 % of a test;
+* ``frozen-sensor``: the superheat reading sticks at one value from 40 % to 75 % of a test;
 * ``nan-gap``: a logging gap leaves empty cells in a test;
 * ``no-step``: the valve test never stepped (the input stays at rest).
 """
@@ -101,8 +101,8 @@ def make_fleet(out_dir: str | os.PathLike[str], *, units: int, seed: int = 0, le
         if kind == "frozen-sensor":
             e = tests[1]
             y = e.y.copy()
-            k = int(0.6 * n_samples)
-            y[k:, 0] = y[k, 0]
+            k1, k2 = int(0.4 * n_samples), int(0.75 * n_samples)
+            y[k1:k2, 0] = y[k1, 0]
             tests[1] = type(e)(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs, source=e.source)
         name = f"unit{i:04d}"
         files = []
