@@ -15,8 +15,6 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
-
 from . import __version__
 from .exceptions import ErakitError, ParameterError
 
@@ -330,7 +328,7 @@ def _demo(args: argparse.Namespace) -> int:
     write_atomic(out / "control.json", json.dumps(study.to_dict(), indent=1))
     fits = step_fit(ident.model, cooling_plant(dt=1.0))
     print(ident.summary())
-    print(f"Table 1: " + ", ".join(f"{k} {v[0]:.4e} / {v[1]:.4e}" for k, v in repro.table1.items()))
+    print("Table 1: " + ", ".join(f"{k} {v[0]:.4e} / {v[1]:.4e}" for k, v in repro.table1.items()))
     print(f"benchmark score (min unit-step fit): clean {fits.min():.4f} %, "
           f"paper noise {step_fit(repro.noisy.model, repro.plant).min():.2f} %")
     print(study.summary())

@@ -26,7 +26,7 @@ import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 from .control import Limits, LinearController, MpcController
-from .exceptions import ModelError, ParameterError
+from .exceptions import ModelError
 from .models import StateSpaceModel
 from .reduction import error_system, hinf_norm
 
@@ -201,7 +201,6 @@ def simulate_loop(controller: LinearController | MpcController, plant: StateSpac
 
 
 def _metrics(t, ref, Y, Uc, Ua, sc: Scenario, plant: StateSpaceModel, dt: float) -> dict[str, Any]:
-    p, q = Y.shape[1], Ua.shape[1]
     err = Y - ref
     t_step = min((s[0] for s in sc.reference_steps), default=0.0)
     after = t >= t_step
@@ -249,7 +248,7 @@ def _metrics(t, ref, Y, Uc, Ua, sc: Scenario, plant: StateSpaceModel, dt: float)
 
 def _feedback_loop(Ak, Bky, Ck, Dky, A, B, C):
     """Plant (A, B, C, D = 0) with u = K y + v; returns the state-space of v -> u and w -> u (y + w)."""
-    n, nk = A.shape[0], Ak.shape[0]
+    nk = Ak.shape[0]
     Acl = np.block([[A + B @ Dky @ C, B @ Ck], [Bky @ C, Ak]])
     Bv = np.vstack([B, np.zeros((nk, B.shape[1]))])
     Bw = np.vstack([B @ Dky, Bky])

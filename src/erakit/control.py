@@ -31,7 +31,7 @@ import scipy.linalg as la
 import scipy.optimize as opt
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_matrix, check_positive, write_atomic
+from ._validation import check_positive, write_atomic
 from .exceptions import ModelError, ParameterError
 from .models import StateSpaceModel
 
@@ -628,12 +628,7 @@ def design_mpc(model: StateSpaceModel, *, limits: Limits, y_scale: ArrayLike | N
         Prediction horizon in samples (default: the slowest time constant, at least
         30 samples plus the longest dead time, at most 200).
     """
-    try:
-        import osqp  # noqa: F401
-    except ImportError:  # pragma: no cover - the extra is part of the default install
-        raise ModelError("the MPC design needs the OSQP solver: pip install osqp") from None
     dm = _design_model(model)
-    q, p = model.n_inputs, model.n_outputs
     ys = _output_scales(model, y_scale)
     rs = _rate_scales(model, limits) / np.sqrt(move_weight)
     if horizon is None:
