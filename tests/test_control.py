@@ -118,14 +118,15 @@ def _free_scenario(plant, steps):
 
 
 @pytest.mark.parametrize("design", ["pi", "lqi"])
-def test_exported_controller_reproduces_the_simulated_loop(plant73, rom4, design):
+def test_exported_controller_reproduces_the_simulated_loop(plant73, rom4, design, tmp_path):
     sc = _free_scenario(plant73, ((20.0, 1, 50.0), (150.0, 0, -0.5)))
     ctrl = design_pi(rom4) if design == "pi" else design_lqi(rom4, y_scale=[0.3, 30])
     res = simulate_loop(ctrl, plant73, sc, margins=False)
     Y = _run_lti(ctrl, plant73, res.reference, res.t.size)
     np.testing.assert_allclose(Y, res.y, atol=1e-8 * 1500)
-    d = ctrl.to_dict()
+    d = json.loads(ctrl.save(tmp_path / "ctrl.json").read_text())
     assert d["format"] == "erakit-controller/1" and np.array(d["Bk"]).shape[1] == 4
+    np.testing.assert_array_equal(np.array(d["Ak"]), ctrl.Ak)
 
 
 def test_unconstrained_mpc_equals_its_linearization(plant73, rom4):

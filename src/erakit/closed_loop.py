@@ -431,7 +431,8 @@ def metric_table(runs: Sequence[LoopResult], scenario: Scenario) -> list[list[st
         else:
             rows.append([f"{name} worst |error|", *(_fmt(r.metrics[name]["max_abs_error"]) for r in runs)])
         if np.isfinite(scenario.y_min[i]):
-            rows.append([f"{name} minimum (limit {scenario.y_min[i]:g})", *(_fmt(r.metrics[name]["min"]) for r in runs)])
+            rows.append([f"{name} minimum (limit {scenario.y_min[i]:g})",
+                         *(_fmt(r.metrics[name]["min"]) for r in runs)])
             rows.append([f"{name} samples below limit", *(str(r.metrics[name]["violations"]) for r in runs)])
     for name in first.inputs:
         rows.append([f"{name} total variation", *(_fmt(r.metrics[name]["total_variation"]) for r in runs)])

@@ -356,7 +356,8 @@ def _fopdt(step: NDArray, dt: float) -> tuple[float, float, float]:
     def model(th):
         K, tau, theta = th
         return np.where(t > theta, K * (1 - np.exp(-(t - theta) / tau)), 0.0)
-    tau0 = max(dt, float(t[np.argmax(np.abs(y) >= 0.63 * abs(K0))]) if np.any(np.abs(y) >= 0.63 * abs(K0)) else t[-1] / 3)
+    rise = np.abs(y) >= 0.63 * abs(K0)
+    tau0 = max(dt, float(t[np.argmax(rise)]) if np.any(rise) else t[-1] / 3)
     res = opt.least_squares(lambda th: model(th) - y, [K0, tau0, dt],
                             bounds=([-np.inf, dt / 10, 0.0], [np.inf, 100 * t[-1] + dt, t[-1]]))
     K, tau, theta = res.x
@@ -480,7 +481,8 @@ def design_lqi(model: StateSpaceModel, *, limits: Limits | None = None, y_scale:
     H = np.vstack([dm.B, np.eye(q), np.zeros((2 * p, q))])
     cl = np.linalg.eigvals(Aa - Ba @ K)
     return LinearController("lqi", dt, F, G, H, Ck, Dk, model.inputs, model.outputs, model.u0, model.y0,
-                            {"y_scale": ys.tolist(), "move_scale": rs.tolist(), "integral_time_s": Ti, "reference_time_s": float(reference_time),
+                            {"y_scale": ys.tolist(), "move_scale": rs.tolist(), "integral_time_s": Ti,
+                             "reference_time_s": float(reference_time),
                              "noise_std": sig.tolist(), "design_states": int(n + q + p),
                              "state_feedback_spectral_radius": float(np.max(np.abs(cl)))})
 

@@ -115,7 +115,8 @@ class ModalTable(tuple):
     def near_nyquist(self, dt: float) -> list[Mode]:
         """Modes the sampling cannot resolve: time constants under 2 dt, oscillations above
         0.2 / dt (a factor 2.5 below the Nyquist frequency), or aliased (negative real) poles."""
-        return [m for m in self if (m.kind == "real" and m.time_constant_s is not None and 0 < m.time_constant_s < 2 * dt)
+        return [m for m in self
+                if (m.kind == "real" and m.time_constant_s is not None and 0 < m.time_constant_s < 2 * dt)
                 or (m.kind == "complex" and m.frequency_hz > 0.2 / dt) or m.kind == "aliased"]
 
     @property

@@ -277,12 +277,13 @@ def control_sections(study: Any, *, units: Mapping[str, str] | None = None) -> l
     """The report sections of a :class:`~erakit.closed_loop.ControlStudy` (ids in CONTROL_SECTIONS)."""
     sc, runs = study.scenario, study.runs()
     names = [r.design for r in runs]
-    steps = "; ".join(f"at {t:g} s the {study.plant.outputs[i]} reference moves by {d:+g}"
+    unit = lambda name: f" {(units or {}).get(name, '')}".rstrip()  # noqa: E731
+    steps = "; ".join(f"at {t:g} s the {study.plant.outputs[i]} reference moves by {d:+g}{unit(study.plant.outputs[i])}"
                       for t, i, d in sc.reference_steps)
-    lims = ", ".join(f"{u} {lo:g}..{hi:g} at most {r:g}/s" for u, lo, hi, r in
+    lims = ", ".join(f"{u} {lo:g}..{hi:g}{unit(u)} at most {r:g}{unit(u)}/s" for u, lo, hi, r in
                      zip(study.plant.inputs, sc.u_min, sc.u_max, sc.rate_max))
-    mins = ", ".join(f"{y} >= {v:g}" for y, v in zip(study.plant.outputs, sc.y_min) if np.isfinite(v))
-    noise = ", ".join(f"{y} {v:.3g}" for y, v in zip(study.plant.outputs, sc.noise_std))
+    mins = ", ".join(f"{y} >= {v:g}{unit(y)}" for y, v in zip(study.plant.outputs, sc.y_min) if np.isfinite(v))
+    noise = ", ".join(f"{y} {v:.3g}{unit(y)}" for y, v in zip(study.plant.outputs, sc.noise_std))
     intro = (f"<p>Scenario <b>{html.escape(sc.name)}</b>: {html.escape(steps)}; inputs {html.escape(lims)}; "
              f"{html.escape(mins or 'no output limits')}; measurement noise std {html.escape(noise)}; "
              f"{sc.duration_s:g} s. The controller ({html.escape(study.design)}) "
