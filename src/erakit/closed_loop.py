@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from .control import Limits, LinearController, MpcController
 from .exceptions import ModelError
-from .models import StateSpaceModel
+from .models import StateSpaceModel, _jsonable
 from .reduction import error_system, hinf_norm
 
 __all__ = ["ControlStudy", "DESIGNS", "LoopResult", "Scenario", "capacity_step", "control_study", "linearize_mpc",
@@ -406,7 +406,7 @@ class ControlStudy:
         else:
             out["controller"] = {"design": "mpc", "details": self.controller.details,
                                  "note": "MPC is not a linear map; the unconstrained law's margins are in stability"}
-        return _finite(out)
+        return _jsonable(out)  # JSON has no inf: limits that are absent are written as null
 
 
 def _fmt(v: Any, spec: str = ".4g") -> str:
@@ -451,21 +451,6 @@ def metric_table(runs: Sequence[LoopResult], scenario: Scenario) -> list[list[st
                      *(f"{r.metrics['qp_solve_ms_median']:.2f} / {r.metrics['qp_solve_ms_max']:.2f}"
                        if "qp_solve_ms_median" in r.metrics else "-" for r in runs)])
     return rows
-
-
-def _finite(obj: Any) -> Any:
-    """JSON has no inf/NaN: write them as null."""
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if np.isfinite(obj) else None
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
 
 
 def control_study(model: StateSpaceModel, *, design: str = "mpc", reduce_to: int | None = None,

@@ -20,6 +20,7 @@ existing cluster given by its scheduler address).
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import sys
@@ -181,16 +182,17 @@ def _write_summary(rows: list[dict[str, Any]], out: Path) -> tuple[Path, Path | 
     for r in rows:
         cols += [k for k in r if k not in cols]
     csv_path = out / "summary.csv"
-    lines = [",".join(cols)]
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(cols)
     for r in rows:
         cells = []
         for c in cols:
             v = r.get(c)
             v = ";".join(f"{x:.6g}" for x in v) if isinstance(v, list) else ("" if v is None else v)
-            text = f"{v:.6g}" if isinstance(v, float) else str(v)
-            cells.append('"' + text.replace('"', '""') + '"' if any(ch in text for ch in ',"\n') else text)
-        lines.append(",".join(cells))
-    write_atomic(csv_path, "\n".join(lines) + "\n")
+            cells.append(f"{v:.6g}" if isinstance(v, float) else str(v))
+        writer.writerow(cells)
+    write_atomic(csv_path, buf.getvalue())
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
