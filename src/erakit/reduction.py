@@ -244,8 +244,8 @@ def error_system(G: StateSpaceModel, Gr: StateSpaceModel) -> StateSpaceModel:
                            G.D - Gr.D, dt=G.dt)
 
 
-def _balanced_parts(model: StateSpaceModel, r: int, residualize: bool):
-    s, Lp, Lq, U, Vt = _balance(model)
+def _balanced_parts(model: StateSpaceModel, r: int, residualize: bool, balance):
+    s, Lp, Lq, U, Vt = balance
     k = int(np.sum(s > _MINIMAL_TOL * s[0])) if s.size and s[0] > 0 else 0
     if r > k:
         raise ModelError(f"order {r} exceeds the model's numerically minimal order {k} (Hankel singular "
@@ -262,7 +262,7 @@ def _balanced_parts(model: StateSpaceModel, r: int, residualize: bool):
         M = np.linalg.inv(np.eye(k - r) - A22) if model.is_discrete else np.linalg.inv(-A22)
         A, B = A11 + A12 @ M @ A21, B1 + A12 @ M @ B2
         C, D = C1 + C2 @ M @ A21, D + C2 @ M @ B2
-    return s, A[:r, :r], B[:r], C[:, :r], D
+    return A[:r, :r], B[:r], C[:, :r], D
 
 
 def _modal_parts(model: StateSpaceModel, r: int):
@@ -348,14 +348,15 @@ def reduce(model: StateSpaceModel, order: int, *, method: str = "balanced") -> R
     except Exception as exc:  # ParameterError: say it in model terms
         raise ModelError(f"{exc} (the model has {n} states)") from None
     base = _delay_free(model)
-    hsv = hankel_singular_values(base) if n else np.zeros(0)
+    balance = _balance(base) if n else None  # Gramians once: the values and the projections
+    hsv = balance[0] if n else np.zeros(0)
     tail = float(np.sum(hsv[order:]))
     if method == "modal":
         A, B, C, D, bound = _modal_parts(base, order) if order < n else (base.A, base.B, base.C, base.D, 0.0)
     elif order == n:
         A, B, C, D, bound = base.A, base.B, base.C, base.D, 0.0
     else:
-        _, A, B, C, D = _balanced_parts(base, order, residualize=method == "dc-matched")
+        A, B, C, D = _balanced_parts(base, order, method == "dc-matched", balance)
         bound = 2 * tail
     prov = dict(model.provenance)
     prov["reduction"] = {"method": method, "from_order": n, "error_bound": bound}

@@ -15,7 +15,7 @@ import numpy as np
 
 from . import __version__
 from .identify import Identification
-from .models import StateSpaceModel
+from .models import StateSpaceModel, _jsonable
 from .plots import (figure_png, plot_closed_loop, plot_experiment, plot_frequency_response, plot_poles_zeros,
                     plot_response_grid, plot_rga, plot_singular_values, plot_stabilization)
 from .validation import step_fit
@@ -252,12 +252,12 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
     return _page(title, sections)
 
 
-def _interaction_html(model: StateSpaceModel) -> str:
+def _interaction_html(model: StateSpaceModel, ia: Any = None) -> str:
     from .control import interaction
     from .exceptions import ErakitError
 
     try:
-        ia = interaction(model)
+        ia = interaction(model) if ia is None else ia
     except ErakitError as exc:
         return f"<p>No interaction analysis: {html.escape(str(exc))}</p>"
     rows = [[model.outputs[i], *(f"{ia.rga_dc[i, j]:.4f}" for j in range(model.n_inputs))]
@@ -320,14 +320,15 @@ def control_sections(study: Any, *, units: Mapping[str, str] | None = None) -> l
 def _json(obj: Any) -> str:
     import json
 
-    return json.dumps(obj, indent=1, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    return json.dumps(_jsonable(obj), indent=1)
 
 
 def control_report(study: Any, *, units: Mapping[str, str] | None = None,
                    title: str = "erakit control report") -> str:
     """The HTML report of :func:`erakit.closed_loop.control_study`: metrics, plots, margins, RGA."""
     secs = control_sections(study, units=units)
-    secs.insert(1, ("interaction", "Interaction and pairing (RGA)", _interaction_html(study.design_model)))
+    ia_html = _interaction_html(study.design_model, study.interaction)
+    secs.insert(1, ("interaction", "Interaction and pairing (RGA)", ia_html))
     return _page(title, secs)
 
 
