@@ -39,8 +39,12 @@ def random_stable(seed, n, p, q, discrete):
 
 
 def grid_hinf(m):
+    """max sigma over a log grid, then over a fine grid around the best point (a sharp peak falls between)."""
     f = np.concatenate([[0.0], np.geomspace(1e-5, 0.5 if m.is_discrete else 100.0, 4000)])
-    return max(np.linalg.norm(g, 2) for g in m.frequency_response(f))
+    sig = [np.linalg.norm(g, 2) for g in m.frequency_response(f)]
+    k = int(np.argmax(sig))
+    fine = np.linspace(f[max(k - 1, 0)], f[min(k + 1, f.size - 1)], 4001)
+    return max(max(sig), max(np.linalg.norm(g, 2) for g in m.frequency_response(fine)))
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -64,9 +68,12 @@ def test_balanced_bounds_hold_on_random_models(seed, n, p, q, discrete, method, 
 @given(seed=st.integers(0, 10_000), n=st.integers(1, 7), discrete=st.booleans())
 def test_hinf_norm_matches_a_dense_grid_and_is_never_below_it(seed, n, discrete):
     G = random_stable(seed, n, 2, 2, discrete)
-    h, g = hinf_norm(G).value, grid_hinf(G)
+    hn = hinf_norm(G)
+    h, g = hn.value, grid_hinf(G)
     assert h >= g * (1 - 1e-9)
     assert h == pytest.approx(g, rel=2e-3)  # the grid can only miss a sharp peak by a little
+    peak = np.linalg.norm(G.frequency_response([hn.frequency_hz])[0], 2) if np.isfinite(hn.frequency_hz) else h
+    assert peak == pytest.approx(h, rel=1e-9)  # and the norm is attained where it says
 
 
 def test_hinf_peak_frequency_of_a_resonance():
