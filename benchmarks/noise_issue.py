@@ -73,7 +73,8 @@ def main() -> None:
     score([0.02, 0.10], args.seeds)
     score([0.02], args.seeds, delays=(7.0, 3.0))
     paper(args.seeds)
-    coverage(args.coverage_seeds)
+    if args.coverage_seeds:
+        coverage(args.coverage_seeds)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ from .exceptions import DataError, ErakitError, ExcitationError
 from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, markov_from_experiments,
                      markov_noise_std, okid, remove_dead_times, step_deficit)
 from .models import StateSpaceModel
-from .refine import Refinement, noise_domain, refine as _refine_model
+from .refine import Refinement, extend, noise_domain, refine as _refine_model
 from .validation import ResidualTests, residual_tests, simulation_fit
 
 __all__ = ["Identification", "identify", "METHODS"]
@@ -290,10 +290,21 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, mark
     for n in candidates:
         tried.append(n)
         r_n = res if n == n0 else realize(n)
-        try:
-            ref = _refine_model(r_n.model, exps, infos, markov=markov, domain=domain)
-        except ErakitError as exc:
-            notes.append(f"order {n}: {exc}")
+        starts = [r_n.model]
+        if best is not None and best[1] == n - 1:
+            # also grow the best lower-order model by one mode: ERA's next state may sit on noise
+            starts.append(extend(best[3], exps, infos, markov=markov)
+                          .replace(provenance=r_n.model.provenance))
+        ref = None
+        for start in starts:
+            try:
+                trial = _refine_model(start, exps, infos, markov=markov, domain=domain)
+            except ErakitError as exc:
+                notes.append(f"order {n}: {exc}")
+                continue
+            if ref is None or np.sum(np.log(trial.noise_std)) < np.sum(np.log(ref.noise_std)):
+                ref = trial
+        if ref is None:
             continue
         if ref.cost > ref.initial_cost:
             continue

@@ -47,7 +47,7 @@ from .exceptions import ParameterError
 from .markov import markov_noise_std, tail_residual
 from .models import StateSpaceModel
 
-__all__ = ["Refinement", "refine", "noise_domain"]
+__all__ = ["Refinement", "refine", "extend", "noise_domain"]
 
 Z95 = 1.959963984540054
 
@@ -326,14 +326,88 @@ def _to_model(th, lay, template: StateSpaceModel) -> StateSpaceModel:
     return template.replace(A=A, B=np.vstack(Bs), C=np.hstack(Cs), D=_D(th, lay))
 
 
-def _conv(h_cols: NDArray[np.float64], du: NDArray[np.float64], N: int, n_fft: int) -> NDArray[np.float64]:
-    """y[k] = sum_j sum_i h[i, :, j] du[k - i, j] for k < N (zero initial state)."""
-    Hf = sfft.rfft(h_cols, n=n_fft, axis=0)          # (F, p, q)
-    Uf = sfft.rfft(du, n=n_fft, axis=0)              # (F, q)
-    Yf = sum(Hf[:, :, j] * Uf[:, j, None] for j in range(du.shape[1]) if np.any(du[:, j]))
-    if isinstance(Yf, int):  # no input moves in this record
-        return np.zeros((N, h_cols.shape[1]))
-    return sfft.irfft(Yf, n=n_fft, axis=0)[:N]
+class _Response:
+    """The zero-state response of one record's input deviations, for any batch of Markov sequences.
+
+    Piecewise-constant inputs with few changes (step tests, staircases) are a sum of
+    shifted, scaled step responses: ``y[k] = sum_c S[k - k_c] du_c`` with ``S`` the cumulative
+    Markov sequence, O(N) per change and exact. Anything else goes through one FFT convolution.
+    """
+
+    # a change costs about one pass over the sequence; an FFT convolution about a dozen
+    MAX_CHANGES = 12
+
+    def __init__(self, du: NDArray[np.float64], n_fft: int):
+        self.N, self.q = du.shape
+        jumps = np.diff(du, axis=0, prepend=np.zeros((1, self.q)))
+        at = np.flatnonzero(np.any(jumps != 0, axis=1))
+        self.changes = [(int(k), jumps[k]) for k in at] if at.size <= self.MAX_CHANGES else None
+        self.n_fft = n_fft
+        self.moving = [j for j in range(self.q) if np.any(du[:, j])]
+        if self.changes is None:
+            self.Uf = sfft.rfft(du, n=n_fft, axis=0)     # (F, q)
+
+    def __call__(self, h: NDArray[np.float64]) -> NDArray[np.float64]:
+        """h of shape (..., n >= N, p, q) -> responses (..., N, p)."""
+        N = self.N
+        lead = h.shape[:-3]
+        if not self.moving:
+            return np.zeros((*lead, N, h.shape[-2]))
+        h = h[..., :N, :, :]
+        if self.changes is not None:
+            y = np.zeros((*lead, N, h.shape[-2]))
+            for j in self.moving:
+                S = np.cumsum(h[..., j], axis=-2)         # step response of input j, (..., N, p)
+                for k, jump in self.changes:
+                    if jump[j]:
+                        y[..., k:, :] += jump[j] * S[..., : N - k, :]
+            return y
+        Hf = sfft.rfft(h, n=self.n_fft, axis=-3)           # (..., F, p, q)
+        Yf = sum(Hf[..., j] * self.Uf[:, j, None] for j in self.moving)
+        return sfft.irfft(Yf, n=self.n_fft, axis=-2)[..., :N, :]
+
+
+def extend(ref: Refinement, experiments: Sequence[Experiment], tests: Sequence[TestInfo], *,
+           markov: NDArray[np.float64] | None = None, n_candidates: int = 6) -> StateSpaceModel:
+    """A starting model one real mode larger than ``ref.model``, for the next order's refinement.
+
+    ERA's realization of the next order on noisy data can put its extra state on noise (a
+    pair near Nyquist) and lead the refinement into a poor minimum; growing the refined
+    model keeps what the data already support. The new pole is the best of
+    ``n_candidates`` time constants, log-spaced from 2 samples to a third of the record,
+    each judged by the cost after its output vector is solved (variable projection).
+    """
+    m = ref.model
+    exps = list(experiments)
+    dt = m.dt
+    longest = max(e.n_samples for e in exps) * dt
+    taus = np.geomspace(2 * dt, max(longest / 3, 4 * dt), n_candidates)
+    b_new = np.ones((1, m.n_inputs))
+    best, best_cost = None, np.inf
+    for tau in taus:
+        z = math.exp(-dt / tau)
+        trial = m.replace(A=np.block([[m.A, np.zeros((m.n_states, 1))], [np.zeros((1, m.n_states)), np.array([[z]])]]),
+                          B=np.vstack([m.B, b_new]), C=np.hstack([m.C, np.zeros((m.n_outputs, 1))]))
+        cost = refine(trial, exps, tests, domain=ref.domain, markov=markov, scale=ref.noise_std, max_nfev=1).cost
+        if cost < best_cost:
+            best, best_cost = trial, cost
+    return best
+
+
+def _linear_columns(lay: _Layout, n_exp_offsets: int) -> list[NDArray[np.int64]]:
+    """Per output, the parameters its response is linear in: output vectors, D row, offsets."""
+    p, q = lay.p, lay.q
+    d_idx = np.flatnonzero(lay.d_mask.ravel())      # free D entries, row-major like theta
+    cols = []
+    for a in range(p):
+        c = []
+        for kind, o in zip(lay.kinds, lay.offsets):
+            c += [o + 1 + a] if kind == "real" else [o + 2 + a, o + 2 + p + a]
+        c += [lay.n_modal + m for m, flat_ in enumerate(d_idx) if flat_ // q == a]
+        n_d = d_idx.size
+        c += [lay.n_modal + n_d + e * p + a for e in range(n_exp_offsets)]
+        cols.append(np.array(c, dtype=np.int64))
+    return cols
 
 
 def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Sequence[TestInfo], *,
@@ -406,26 +480,23 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     def y0_of(th):
         return th[th.size - n_y0:].reshape(len(exps), p) if raw else y0_init
 
+    responses = [_Response(du, n_fft) for du in dus]
+
     def fun_raw(th):
         h = shift(_markov(th, lay, nh, dt))
         out = []
-        for du, y0, y in zip(dus, y0_of(th), ys):
-            r = y - y0 - _conv(h[: y.shape[0]], du, y.shape[0], n_fft)
+        for resp, y0, y in zip(responses, y0_of(th), ys):
+            r = y - y0 - resp(h)
             out.append(r if raw else np.diff(r, axis=0))
         return out
 
     def jac_raw(th):
         Jh = shift(_markov_jacobian(th, lay, nh))        # (P, nh, p, q)
-        P = Jh.shape[0]
-        Hf = sfft.rfft(Jh, n=n_fft, axis=1)               # (P, F, p, q)
         blocks = []
-        for e, (du, y) in enumerate(zip(dus, ys)):
-            N = y.shape[0]
-            Uf = sfft.rfft(du, n=n_fft, axis=0)
-            Gf = sum(Hf[..., j] * Uf[None, :, j, None] for j in range(q) if np.any(du[:, j]))
-            G = -sfft.irfft(Gf, n=n_fft, axis=1)[:, :N] if not isinstance(Gf, int) else np.zeros((P, N, p))
+        for e, (resp, y) in enumerate(zip(responses, ys)):
+            G = -resp(Jh)                                 # (P, N, p)
             if raw:
-                Gy = np.zeros((n_y0, N, p))
+                Gy = np.zeros((n_y0, y.shape[0], p))
                 for a in range(p):
                     Gy[e * p + a, :, a] = -1.0
                 G = np.concatenate([G, Gy], axis=0)
@@ -444,23 +515,72 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     theta_start = theta0.copy()
     free = np.ones(theta0.size, bool)
     free[: fixed_modal.size] = ~fixed_modal
+    # Variable projection (Golub & Pereyra): given the poles and input vectors, the outputs are
+    # linear in the output vectors, D and the offsets, and each output's share is solved exactly
+    # by least squares; the solver moves only the nonlinear parameters. For sums of close
+    # exponentials (thermal plants) this removes the ill-conditioned directions that make a
+    # joint fit crawl, and the minimizers are those of the joint problem.
+    lin_cols = _linear_columns(lay, n_y0 // p if raw else 0)
+    lin = np.zeros(theta0.size, bool)
+    for cols in lin_cols:
+        lin[cols] = True
+    nonlin = free & ~lin
+    sizes = [y.shape[0] - (0 if raw else 1) for y in ys]
+    starts = np.cumsum([0] + [n * p for n in sizes[:-1]])
+    out_rows = [np.concatenate([s0 + np.arange(n) * p + a for s0, n in zip(starts, sizes)]) for a in range(p)]
 
-    def full(x):
-        th = theta0.copy()
-        th[free] = x
-        return th
+    class _Projection:
+        """The linear solve at one set of nonlinear parameters (cached between fun and jac)."""
+
+        def __init__(self, x, th_prev, scale, Y):
+            th = th_prev.copy()
+            th[nonlin] = x
+            J = flat_jac(jac_raw(th), scale)
+            self.bases = []
+            for rows, cols in zip(out_rows, lin_cols):
+                Phi = -J[np.ix_(rows, cols)]
+                U, sv, Vt = np.linalg.svd(Phi, full_matrices=False)
+                keep = sv > sv[0] * 1e-10 if sv.size and sv[0] > 0 else np.zeros(sv.size, bool)
+                U, sv, Vt = U[:, keep], sv[keep], Vt[keep]
+                th[cols] = Vt.T @ ((U.T @ Y[rows]) / sv)
+                self.bases.append(U)
+            self.x, self.th = x.copy(), th
 
     fixed_scale = scale is not None
     scale = np.ones(p) if scale is None else np.asarray(scale, dtype=float)
+    n_eval = 0
     for pass_ in ([1] if fixed_scale else [0, 1]):
         # the first pass (equal weights) only needs to find the basin; the second converges
-        sol = least_squares(lambda x: flat(fun_raw(full(x)), scale), theta0[free],
-                            jac=lambda x: flat_jac(jac_raw(full(x)), scale)[:, free], method="trf",
-                            x_scale="jac", max_nfev=max_nfev if pass_ else max(10, max_nfev // 4),
-                            # a relative cost change of 1e-7 is far below one unit of the
-                            # normalised cost (N residuals): statistically converged
-                            xtol=1e-7, ftol=1e-7, gtol=1e-8)
-        theta0 = full(sol.x)
+        zero = theta0.copy()
+        zero[lin] = 0.0
+        Y = flat(fun_raw(zero), scale)          # the measured records (deviations), as fitted
+        cache: dict[str, _Projection] = {}
+
+        def at(x, scale=scale, Y=Y, cache=cache):
+            if "p" not in cache or not np.array_equal(cache["p"].x, x):
+                cache["p"] = _Projection(x, cache["p"].th if "p" in cache else theta0, scale, Y)
+            return cache["p"]
+
+        def fun(x, scale=scale):
+            return flat(fun_raw(at(x).th), scale)
+
+        def jac(x, scale=scale):
+            proj = at(x)
+            Ja = flat_jac(jac_raw(proj.th), scale)[:, nonlin]
+            for rows, U in zip(out_rows, proj.bases):
+                Ja[rows] -= U @ (U.T @ Ja[rows])   # Kaufman's approximation of the projected Jacobian
+            return Ja
+
+        if nonlin.any():
+            sol = least_squares(fun, theta0[nonlin], jac=jac, method="trf", x_scale="jac",
+                                max_nfev=max_nfev if pass_ else max(10, max_nfev // 4),
+                                # a relative cost change of 1e-7 is far below one unit of the
+                                # normalised cost (N residuals): statistically converged
+                                xtol=1e-7, ftol=1e-7, gtol=1e-8)
+            theta0 = at(sol.x).th
+            n_eval += int(sol.nfev)
+        else:
+            theta0 = at(np.zeros(0)).th
         R = np.vstack(fun_raw(theta0))
         new_scale = np.sqrt(np.mean(R ** 2, axis=0))
         new_scale = np.where(new_scale > 0, new_scale, 1.0)
@@ -471,8 +591,9 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
         new_scale = scale
     r0 = flat(fun_raw(theta_start), scale)
     initial_cost = float(r0 @ r0)
-    J = np.zeros((sol.jac.shape[0], theta0.size))
-    J[:, free] = sol.jac
+    r_final = flat(fun_raw(theta0), scale)
+    J = flat_jac(jac_raw(theta0), scale)
+    J[:, ~free] = 0.0
     # covariance of theta for residuals normalised by their std: (J^T J)^+ (fixed entries get 0)
     cov = np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True)
     th = theta0
@@ -480,11 +601,10 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     if not raw:
         # offsets cancel in differences: estimate them from the levels, given the dynamics
         h = shift(_markov(th, lay, nh, dt))
-        y0s = np.array([(y - _conv(h[: y.shape[0]], du, y.shape[0], n_fft)).mean(axis=0)
-                        for du, y in zip(dus, ys)])
+        y0s = np.array([(y - resp(h)).mean(axis=0) for resp, y in zip(responses, ys)])
     refined = _to_model(th, lay, model).replace(y0=y0s.mean(axis=0))
     prov = dict(refined.provenance)
-    prov.update({"refinement": f"output-error ({domain} records), {sol.nfev} evaluations"})
+    prov.update({"refinement": f"output-error ({domain} records, variable projection), {n_eval} evaluations"})
     refined = refined.replace(provenance=prov, mode_indicators=model.mode_indicators)
-    return Refinement(refined, initial_cost, float(sol.cost * 2), domain, new_scale, cov, y0s,
-                      int(sol.nfev), int(sol.fun.size), th, lay)
+    return Refinement(refined, initial_cost, float(r_final @ r_final), domain, new_scale, cov, y0s,
+                      n_eval, int(r_final.size), th, lay)
