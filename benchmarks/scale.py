@@ -3,8 +3,8 @@
 Run: python3 benchmarks/scale.py [--big-blocks 100000] [--skip-control-big]
 
 Each case runs in this process one after the other; time is wall clock (best of
-`--repeat`), peak memory is tracemalloc's peak of the allocations made during the call
-(numpy reports its buffers to tracemalloc). python-control's `eigensys_realization`
+`--repeat` untraced runs), peak memory is tracemalloc's peak of the allocations made
+during one more, traced, run (numpy reports its buffers to tracemalloc). python-control's `eigensys_realization`
 forms the dense Hankel matrix and takes a full SVD; it is only run where it fits.
 """
 
@@ -21,18 +21,20 @@ from erakit.benchmark import cooling_plant
 
 
 def measure(fn, repeat=1):
+    """Best wall time of ``repeat`` untraced runs, then the peak of one traced run.
+
+    tracemalloc slows every allocation, so time and memory come from separate runs.
+    """
     best = np.inf
-    peak = 0
     out = None
     for _ in range(repeat):
-        tracemalloc.start()
         t0 = time.perf_counter()
         out = fn()
-        el = time.perf_counter() - t0
-        _, pk = tracemalloc.get_traced_memory()
-        tracemalloc.stop()
-        best = min(best, el)
-        peak = max(peak, pk)
+        best = min(best, time.perf_counter() - t0)
+    tracemalloc.start()
+    fn()
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
     return out, best, peak / 2 ** 20
 
 

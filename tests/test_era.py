@@ -61,6 +61,40 @@ def test_randomized_and_dense_agree(plant_d):
     np.testing.assert_allclose(np.sort(r.model.poles().real), np.sort(d.model.poles().real), rtol=1e-9)
 
 
+@pytest.mark.parametrize("fftw", [True, False])
+def test_long_operator_products_with_and_without_fftw(fftw, rng, monkeypatch):
+    # long enough for planned FFTW transforms (and several threads); rows picked at random
+    import erakit.hankel as hk
+    if not fftw:
+        monkeypatch.setattr(hk, "_FFTW", None)
+    elif hk._FFTW is None:
+        pytest.skip("pyfftw is not installed")
+    nb, p, q = 20_000, 2, 3
+    h = rng.normal(size=(2 * nb + 1, p, q))
+    op = HankelOperator(h, nb, nb)
+    X, Y = rng.normal(size=(nb * q, 2)), rng.normal(size=(nb * p, 1))
+    HX, HtY = op.matmat(X), op.rmatmat(Y)
+    for i in rng.integers(0, nb, 3):
+        row = np.concatenate([h[1 + i + j] for j in range(nb)], axis=1)       # block row i, (p, nb q)
+        np.testing.assert_allclose(HX[i * p:(i + 1) * p], row @ X, atol=1e-9)
+        col = np.concatenate([h[1 + i + j] for j in range(nb)], axis=0)       # block column i, (nb p, q)
+        np.testing.assert_allclose(HtY[i * q:(i + 1) * q], col.T @ Y, atol=1e-9)
+
+
+def test_noisy_spectrum_goes_to_lanczos_and_agrees_with_dense(plant_d, rng):
+    # a flat noise spectrum: the subspace iteration hands over to PROPACK's Lanczos
+    h = plant_d.markov_parameters(1201) + 0.05 * rng.normal(size=(1201, 2, 2))
+    dense = hankel_svd(h, 600, 600, 12, method="dense")
+    fast = hankel_svd(h, 600, 600, 12, method="randomized")
+    assert fast.method == "lanczos" and fast.residual < 1e-10
+    np.testing.assert_allclose(fast.s, dense.s[:12], rtol=1e-10)
+    # singular vectors agree up to sign where the values are separated
+    sep = np.r_[np.inf, np.diff(-dense.s[:12])] > 1e-6 * dense.s[0]
+    sep &= np.r_[np.diff(-dense.s[:12]), np.inf] > 1e-6 * dense.s[0]
+    dots = np.abs(np.sum(fast.U * dense.U, axis=0))
+    assert np.all(dots[sep] > 1 - 1e-8)
+
+
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 10_000), n=st.integers(1, 6), p=st.integers(1, 3), q=st.integers(1, 3))
 def test_exact_data_gives_exactly_n_singular_values(seed, n, p, q):

@@ -76,7 +76,8 @@ class EraResult:
 
     @property
     def noise_floor(self) -> float:
-        """Estimated noise floor of the singular values."""
+        """Estimated noise floor of the singular values (NaN where the order was given: it
+        is measured only to choose one; :func:`~erakit.order.hankel_noise_floor` measures it)."""
         return self.order.noise_floor
 
 
@@ -122,7 +123,7 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
         operating point.
     order : int or "auto"
         Model order, or ``"auto"`` to count the singular values above the
-        measured noise floor.
+        measured noise floor (measured only then).
     rows, cols : int, optional
         Block rows / columns of the Hankel matrix (default
         :func:`default_hankel_size`). ``rows + cols + 1 <= L`` is required.
@@ -200,9 +201,10 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
                                    f"matrix can have with {p} output(s) and {q} input(s); use more rows/cols "
                                    "or a lower order")
         want = order
-    # a few extra triplets show the spectrum beyond the chosen order
-    sv = hankel_svd(h, rows, cols, min(rank_cap, want + 10), method=svd)
-    floor = hankel_noise_floor(h, rows, cols)
+    # extra triplets show the spectrum beyond the order: ten to choose one, two past a given one
+    sv = hankel_svd(h, rows, cols, min(rank_cap, want + (10 if auto else 2)), method=svd)
+    # the floor is what the automatic choice needs; a given order skips its bootstrap
+    floor = hankel_noise_floor(h, rows, cols) if auto else float("nan")
     choice = select_order(sv.spectrum, noise_floor=floor, max_order=want,
                           order=None if auto else int(order))
     n = choice.order

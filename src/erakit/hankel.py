@@ -13,6 +13,11 @@ The SVD step is one replaceable piece, :func:`hankel_svd`, with two engines:
   (O(L log L) per vector), and a randomized range finder with subspace
   (power) iterations (Halko, Martinsson & Tropp 2011) computes the leading
   singular triplets, iterating until their residuals pass an accuracy check.
+  Where they have not after :data:`LANCZOS_AFTER` sweeps (a flat, noisy
+  spectrum, on which subspace iteration crawls), the same operator goes to
+  PROPACK's Lanczos bidiagonalization (scipy's ``svds``), reported as
+  ``"lanczos"``; exactly low-rank matrices, on which Lanczos breaks down, stay
+  with the subspace iteration.
 
 ``"auto"`` picks dense when the smaller Hankel dimension is at most
 :data:`DENSE_MAX`.
@@ -20,7 +25,10 @@ The SVD step is one replaceable piece, :func:`hankel_svd`, with two engines:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import contextlib
+import os
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import scipy.linalg as la
@@ -34,6 +42,26 @@ __all__ = ["DENSE_MAX", "HankelOperator", "HankelSVD", "block_hankel", "hankel_s
 
 #: Largest smaller-dimension of a Hankel matrix the ``"auto"`` engine factors densely.
 DENSE_MAX = 400
+
+_WORKERS = os.cpu_count() or 1
+
+try:  # FFTW (the "fast" extra) runs the long transforms several times faster than pocketfft
+    import pyfftw
+    import pyfftw.interfaces.scipy_fft as _FFTW
+
+    pyfftw.interfaces.cache.enable()
+except ImportError:  # pragma: no cover - depends on the install
+    _FFTW = None
+
+
+def _fft_backend():
+    """scipy.fft's backend for the Hankel products: FFTW where installed."""
+    return sfft.set_backend(_FFTW) if _FFTW is not None else contextlib.nullcontext()
+
+#: Subspace-iteration sweeps after which an unconverged randomized SVD hands over to Lanczos.
+LANCZOS_AFTER = 1
+#: Smaller Hankel dimension from which Lanczos is tried before any subspace iteration.
+LANCZOS_FIRST = 20_000
 
 
 def block_hankel(h: NDArray[np.float64], rows: int, cols: int, shift: int = 0) -> NDArray[np.float64]:
@@ -85,24 +113,74 @@ class HankelOperator:
         self.rows, self.cols, self.p, self.q = rows, cols, p, q
         self.shape = (rows * p, cols * q)
         g = h[shift + 1: shift + rows + cols]  # length rows+cols-1
-        # linear (not circular) convolution of g with a reversed block of either side's length
-        self._n_fft = n_fft = sfft.next_fast_len(rows + cols - 2 + max(rows, cols), real=True)
-        self._G = sfft.rfft(g, n=n_fft, axis=0)  # (F, p, q)
-        self._Gt: NDArray[np.complex128] | None = None  # (F, q, p), made on first use
+        # a circular convolution of length >= len(g) leaves the outputs we keep (the "valid" part
+        # of the correlation) free of wrap-around
+        self._n_fft = n_fft = sfft.next_fast_len(rows + cols - 1, real=True)
+        # transforms along the last axis (contiguous): (p, q, F) for H, (q, p, F) for H^T
+        with _fft_backend():
+            self._G = np.ascontiguousarray(sfft.rfft(g, n=n_fft, axis=0).transpose(1, 2, 0))
+        self._Gt: NDArray[np.complex128] | None = None  # made on first use
+        self._plans: dict[tuple[int, int, int], Any] = {}
 
     def _apply(self, X: NDArray[np.float64], G: NDArray[np.complex128], n_in: int, n_out: int,
                d_in: int, d_out: int) -> NDArray[np.float64]:
         k = X.shape[1]
+        F = G.shape[-1]
         out = np.empty((n_out * d_out, k))
-        # vectors in chunks so the frequency-domain product (F, d_out, chunk) stays ~64 MiB
-        chunk = max(1, int(4e6 // max(1, G.shape[0] * d_out)))
-        for a in range(0, k, chunk):
-            b = min(k, a + chunk)
-            Xb = X[:, a:b].reshape(n_in, d_in, b - a)[::-1]
-            Xf = sfft.rfft(Xb, n=self._n_fft, axis=0)
-            Y = sfft.irfft(np.matmul(G, Xf), n=self._n_fft, axis=0)
-            out[:, a:b] = Y[n_in - 1: n_in - 1 + n_out].reshape(n_out * d_out, b - a)
+        # vectors in chunks so the frequency-domain block (d_in + d_out, chunk, F) stays ~64 MiB
+        chunk = max(1, int(4e6 // max(1, F * (d_in + d_out))))
+        with _fft_backend():
+            for a in range(0, k, chunk):
+                b = min(k, a + chunk)
+                Xb = X[:, a:b].reshape(n_in, d_in, b - a)[::-1].transpose(1, 2, 0)   # (d_in, m, n_in)
+                # long transforms use every core (one transform per signal and vector)
+                workers = _WORKERS if F * d_in * (b - a) > 2 ** 17 else 1
+                plan = self._plan(d_in, d_out, b - a, workers) if _FFTW is not None else None
+                if plan is not None:
+                    return_ = self._planned(plan, Xb, G, n_in, n_out, d_in)
+                    out[:, a:b] = return_.transpose(2, 0, 1).reshape(n_out * d_out, b - a)
+                    continue
+                Xf = sfft.rfft(Xb, n=self._n_fft, axis=-1, workers=workers)           # (d_in, m, F)
+                if d_in * d_out <= 16:
+                    Yf = G[:, 0, None, :] * Xf[None, 0]
+                    for j in range(1, d_in):
+                        Yf += G[:, j, None, :] * Xf[None, j]
+                else:  # many signals: one batched product per frequency
+                    Yf = np.matmul(G.transpose(2, 0, 1), Xf.transpose(2, 0, 1)).transpose(1, 2, 0)
+                Y = sfft.irfft(Yf, n=self._n_fft, axis=-1, workers=workers)[..., n_in - 1: n_in - 1 + n_out]
+                out[:, a:b] = Y.transpose(2, 0, 1).reshape(n_out * d_out, b - a)
         return out
+
+    def _plan(self, d_in: int, d_out: int, m: int, workers: int):
+        """FFTW plans (and their aligned buffers) for blocks of m vectors, made once per shape.
+
+        Only long transforms are planned: short ones cost less than the bookkeeping.
+        """
+        if self._n_fft * d_in * m < 2 ** 16:
+            return None
+        key = (d_in, d_out, m)
+        if key not in self._plans:
+            n, F = self._n_fft, self._n_fft // 2 + 1
+            a_in = pyfftw.zeros_aligned((d_in, m, n), dtype="float64")
+            a_out = pyfftw.empty_aligned((d_in, m, F), dtype="complex128")
+            b_in = pyfftw.empty_aligned((d_out, m, F), dtype="complex128")
+            b_out = pyfftw.empty_aligned((d_out, m, n), dtype="float64")
+            fwd = pyfftw.FFTW(a_in, a_out, axes=(-1,), flags=("FFTW_ESTIMATE",), threads=workers)
+            bwd = pyfftw.FFTW(b_in, b_out, axes=(-1,), direction="FFTW_BACKWARD",
+                              flags=("FFTW_ESTIMATE", "FFTW_DESTROY_INPUT"), threads=workers)
+            self._plans[key] = (fwd, bwd)
+        return self._plans[key]
+
+    @staticmethod
+    def _planned(plan, Xb, G, n_in: int, n_out: int, d_in: int) -> NDArray[np.float64]:
+        fwd, bwd = plan
+        fwd.input_array[..., :n_in] = Xb          # the zero padding stays from the first call
+        Xf = fwd()
+        Yf = bwd.input_array
+        np.multiply(G[:, 0, None, :], Xf[None, 0], out=Yf)
+        for j in range(1, d_in):
+            Yf += G[:, j, None, :] * Xf[None, j]
+        return bwd()[..., n_in - 1: n_in - 1 + n_out]
 
     def matmat(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
         """``H @ X`` for X of shape (cols q, k)."""
@@ -111,7 +189,7 @@ class HankelOperator:
     def rmatmat(self, Y: NDArray[np.float64]) -> NDArray[np.float64]:
         """``H.T @ Y`` for Y of shape (rows p, k)."""
         if self._Gt is None:
-            self._Gt = np.ascontiguousarray(self._G.transpose(0, 2, 1))
+            self._Gt = np.ascontiguousarray(self._G.transpose(1, 0, 2))
         return self._apply(Y, self._Gt, self.rows, self.cols, self.p, self.q)
 
 
@@ -186,6 +264,12 @@ def hankel_svd(h: NDArray[np.float64], rows: int, cols: int, rank: int, *, metho
         res = _residual(lambda X: H @ X, U, s[:rank], V)
         return HankelSVD(U, s[:rank], V, s, "dense", res)
     op = HankelOperator(h, rows, cols)
+    if min(M1, M2) >= LANCZOS_FIRST:
+        # at this size even one sweep of block products is seconds: Lanczos first, and the
+        # subspace iteration only where it breaks down (exactly low-rank data)
+        lz = _lanczos_svd(op, rank, None, seed)
+        if lz is not None and lz.residual <= max(tol, 1e-10):
+            return lz
     return _randomized_svd(op, rank, tol=tol, seed=seed)
 
 
@@ -201,27 +285,62 @@ def _randomized_svd(op: HankelOperator, rank: int, *, tol: float, seed: int,
     M1, M2 = op.shape
     ell = min(rank + max(10, rank // 2), M1, M2)
     rng = np.random.default_rng(seed)
-    Q, _ = la.qr(op.matmat(rng.standard_normal((M2, ell))), mode="economic")
+    Y = op.matmat(rng.standard_normal((M2, ell)))
     res = np.inf
     for it in range(max_iter):
-        Z, _ = la.qr(op.rmatmat(Q), mode="economic")  # basis of the row space
-        Y = op.matmat(Z)
-        Q, R = la.qr(Y, mode="economic")
-        # H Z = Q R  =>  the SVD of R gives the Ritz triplets of H on span(Z)
-        Ur, s, Vrt = la.svd(R)
-        U, V = Q @ Ur[:, :rank], Z @ Vrt[:rank].T
-        s_k = s[:rank]
-        if s_k[0] == 0:
+        # subspace iteration Q <- orth(H H^T Q), two products per sweep: with B = Q^T H = W^T,
+        # the SVD of B gives the Ritz triplets, and H V (the next sweep's start) is also the
+        # right residual H v_i - s_i u_i, so the accuracy check costs no extra product
+        Q, _ = la.qr(Y, mode="economic", check_finite=False)
+        W = op.rmatmat(Q)                                   # H^T Q, (M2, ell)
+        Qw, Rw = la.qr(W, mode="economic", check_finite=False)
+        Ub, s, Vrt = la.svd(Rw.T, check_finite=False)       # B = Rw^T Qw^T
+        V_all = Qw @ Vrt.T
+        Y = op.matmat(V_all)
+        if s[0] == 0:
             raise RealizationError("the Hankel matrix is zero: the Markov parameters carry no response "
                                    "(is the test data all zero?)")
-        # left residual ||H^T u_i - s_i v_i|| measures convergence (H v_i = s_i u_i holds by construction)
-        R2 = op.rmatmat(U) - V * s_k
-        err = np.linalg.norm(R2, axis=0) / s_k[0]
+        U_all = Q @ Ub
+        err = np.linalg.norm(Y[:, :rank] - U_all[:, :rank] * s[:rank], axis=0) / s[0]
         # Triplets inside a flat (noise) part of the spectrum converge arbitrarily slowly and
         # need not be accurate; those well above the smallest Ritz value converge at rate
         # (s_ell / s_i)^2 per iteration and must pass the check.
+        s_k = s[:rank]
+        # An empty set is no convergence: early sweeps of a large noisy matrix underestimate
+        # every value alike (the dominant directions have not emerged yet).
         significant = s_k > max(1e-9 * s_k[0], 2.0 * s[-1])
-        res = float(np.max(err[significant])) if significant.any() else 0.0
-        if res <= tol:
+        res = float(np.max(err[significant])) if significant.any() else float(np.max(err))
+        if res <= tol and significant.any():
             break
-    return HankelSVD(U, s_k, V, s, "randomized", res)
+        if it + 1 == LANCZOS_AFTER and min(M1, M2) > 2 * ell:
+            # a flat (noisy) spectrum: subspace iteration would crawl at (s_ell / s_i)^2 per sweep;
+            # Lanczos bidiagonalization converges far faster there
+            lz = _lanczos_svd(op, rank, U_all[:, 0], seed)
+            if lz is not None and lz.residual <= max(tol, float(np.max(err))):
+                return replace(lz, spectrum=np.concatenate([lz.s, s[rank:]]))
+    return HankelSVD(U_all[:, :rank], s_k, V_all[:, :rank], s, "randomized", res)
+
+
+def _lanczos_svd(op: HankelOperator, rank: int, v0: NDArray[np.float64] | None, seed: int) -> HankelSVD | None:
+    """PROPACK (Lanczos bidiagonalization with partial reorthogonalization) through scipy's svds.
+
+    Returns None where it breaks down (an exactly low-rank matrix exhausts its Krylov space);
+    the caller keeps its own triplets then.
+    """
+    from scipy.sparse.linalg import LinearOperator, svds
+
+    lin = LinearOperator(op.shape, dtype=float, matvec=lambda x: op.matmat(x.reshape(-1, 1)).ravel(),
+                         rmatvec=lambda y: op.rmatmat(y.reshape(-1, 1)).ravel(),
+                         matmat=op.matmat, rmatmat=op.rmatmat)
+    try:
+        # PROPACK's own stopping test is on the singular values (1e-8 relative here); the
+        # triplets' residual, checked below, is what is reported and judged
+        U, s, Vt = svds(lin, k=rank, solver="propack", v0=v0, random_state=seed, tol=1e-4)
+    except (np.linalg.LinAlgError, ValueError, RuntimeError):
+        return None
+    order = np.argsort(-s)
+    U, s, V = U[:, order], s[order], Vt[order].T
+    if not s.size or s[0] <= 0:
+        return None
+    res = _residual(op.matmat, U, s, V)
+    return HankelSVD(U, s, V, s, "lanczos", res)

@@ -323,7 +323,7 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, mark
     if auto and n != n0:
         reason = (f"{res.order.reason}; refined models of orders {', '.join(map(str, tried))} compared by "
                   f"BIC (maximum likelihood): order {n} is best")
-        r_n = replace(r_n, order=replace(r_n.order, rule="bic", reason=reason))
+        r_n = replace(r_n, order=replace(r_n.order, rule="bic", reason=reason, noise_floor=res.order.noise_floor))
         ref = replace(ref, model=ref.model.replace(provenance={**ref.model.provenance, "order_rule": "bic",
                                                                "order_reason": reason}))
     return r_n, ref, None

@@ -142,9 +142,10 @@ def select_order(singular_values: NDArray[np.float64], *, noise_floor: float,
     level = max(FLOOR_MARGIN * noise_floor, NUMERICAL_FLOOR * s1)
     if order is not None:
         rel = s[order - 1] / s1 if order <= s.size and s1 else float("nan")
-        above = int(np.sum(s > level))
-        reason = (f"order {order} given by the user; s_{order}/s_1 = {rel:.3g}; {above} singular value(s) "
-                  f"lie above the estimated noise floor {noise_floor:.3g}")
+        reason = f"order {order} given by the user; s_{order}/s_1 = {rel:.3g}"
+        if math.isfinite(noise_floor):
+            reason += (f"; {int(np.sum(s > level))} singular value(s) lie above the estimated noise floor "
+                       f"{noise_floor:.3g}")
         return OrderChoice(order, "user", reason, noise_floor, gap_order)
     count = int(np.sum(s > level))
     ratios = s_pos[1:] / s_pos[:-1]

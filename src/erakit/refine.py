@@ -592,9 +592,10 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     r0 = flat(fun_raw(theta_start), scale)
     initial_cost = float(r0 @ r0)
     r_final = flat(fun_raw(theta0), scale)
-    J = flat_jac(jac_raw(theta0), scale)
+    # covariance of theta for residuals normalised by the std they have at the optimum:
+    # (J^T J)^+ (fixed entries get 0)
+    J = flat_jac(jac_raw(theta0), new_scale)
     J[:, ~free] = 0.0
-    # covariance of theta for residuals normalised by their std: (J^T J)^+ (fixed entries get 0)
     cov = np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True)
     th = theta0
     y0s = y0_of(th)

@@ -16,6 +16,7 @@ import numpy as np
 from . import __version__
 from .identify import Identification
 from .models import StateSpaceModel, _jsonable
+from .order import hankel_noise_floor
 from .plots import (figure_png, plot_closed_loop, plot_experiment, plot_frequency_response, plot_poles_zeros,
                     plot_response_grid, plot_rga, plot_singular_values, plot_stabilization)
 from .validation import step_fit
@@ -148,7 +149,8 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
     sections.append(("data", "Data and detected tests", data_html))
     # singular values
     er = ident.era
-    fig_sv = plot_singular_values(er.singular_values, order=er.order.order, noise_floor=er.noise_floor,
+    floor = er.noise_floor if np.isfinite(er.noise_floor) else hankel_noise_floor(er.markov, er.rows, er.cols)
+    fig_sv = plot_singular_values(er.singular_values, order=er.order.order, noise_floor=floor,
                                   title=f"H(0), {er.rows} x {er.cols} blocks ({er.svd_method} SVD)")
     sv_html = (_img(fig_sv.figure, "Hankel singular values") +
                f"<p><b>Order {er.order.order}</b> ({html.escape(er.order.rule)}): {html.escape(er.order.reason)}.</p>")
