@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from scipy import fft as sfft
+from scipy.linalg import solve_triangular
 from scipy.optimize import least_squares
 
 from .data import Experiment, TestInfo
@@ -102,6 +103,8 @@ class Refinement:
     n_residuals: int
     _theta: NDArray[np.float64]
     _layout: _Layout
+    _null: NDArray[np.float64]       # directions of theta the data do not determine
+    _cov_sqrt: NDArray[np.float64]   # covariance = _cov_sqrt @ _cov_sqrt.T
 
     def _jac_of(self, fun, eps: float = 1e-6) -> NDArray[np.float64]:
         th = self._theta
@@ -117,8 +120,12 @@ class Refinement:
     def _interval(self, fun) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         f0 = np.asarray(fun(self._theta), dtype=float)
         J = self._jac_of(fun)
-        var = np.einsum("ij,jk,ik->i", J, self.covariance, J)
-        return f0, Z95 * np.sqrt(np.maximum(var, 0)).reshape(f0.shape)
+        half = Z95 * np.linalg.norm(J @ self._cov_sqrt, axis=1)
+        if self._null.shape[1] and J.size:
+            # a quantity that moves along a direction the data do not determine has no finite interval
+            along = np.linalg.norm(J @ self._null, axis=1)
+            half[along > 1e-8 * np.maximum(np.linalg.norm(J, axis=1), 1e-300)] = np.inf
+        return f0, half.reshape(f0.shape)
 
     def dc_gain_interval(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """DC gain (p, q) and the half-width of its 95 % interval."""
@@ -203,7 +210,7 @@ def _layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int):
                 i, z = j, lam[j]
             s = np.log(z)
             r = math.log(max(-s.real, 1e-4))  # unstable pairs start just inside the unit circle
-            c, b = Cm[:, i], Bm[i]
+            c, b = _balanced(Cm[:, i], Bm[i])
             theta += [r, s.imag, *c.real, *c.imag, *b.real, *b.imag]
             kinds.append("pair")
             offsets.append(pos)
@@ -213,7 +220,7 @@ def _layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int):
             # the parameterization keeps it there and the fit decides where it goes
             zr = float(np.clip(abs(z.real), 1e-3, 1 - 1e-4))
             r = math.log(-math.log(zr))
-            c, b = Cm[:, i].real, Bm[i].real
+            c, b = _balanced(Cm[:, i].real, Bm[i].real)
             theta += [r, *c, *b]
             kinds.append("real")
             offsets.append(pos)
@@ -233,6 +240,15 @@ def _layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int):
             j = int(np.argmax(mag))
             fixed[jb + j] = fixed[jb + q + j] = True
     return lay, theta, fixed
+
+
+def _balanced(c, b):
+    """c and b scaled to equal largest magnitudes (their product, the residue, unchanged)."""
+    mc, mb = np.abs(c).max(initial=0), np.abs(b).max(initial=0)
+    if mc > 0 and mb > 0:
+        a = math.sqrt(mb / mc)
+        return c * a, b / a
+    return c, b
 
 
 def _modes(th: NDArray[np.float64], lay: _Layout):
@@ -392,6 +408,29 @@ def extend(ref: Refinement, experiments: Sequence[Experiment], tests: Sequence[T
         if cost < best_cost:
             best, best_cost = trial, cost
     return best
+
+
+def _inverse_normal(J: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A square root S of (J^T J)^-1 = S S^T through the QR factors of J (the condition
+    number is not squared; variances ||S^T g||^2 cannot come out negative by round-off).
+
+    A nearly unidentifiable direction (two almost equal poles with large, opposite residues)
+    then gets the large variance it has, where a truncated pseudo-inverse of J^T J would drop
+    it and report a falsely narrow interval. A singular J gives the pseudo-inverse and a
+    basis of its null space.
+    """
+    P = J.shape[1]
+    if P == 0:
+        return np.zeros((0, 0)), np.zeros((0, 0))
+    R = np.linalg.qr(J, mode="r")
+    d = np.abs(np.diag(R))
+    if d.min() > 1e-13 * d.max():
+        return solve_triangular(R, np.eye(P)), np.zeros((P, 0))
+    # singular: the data say nothing along the null directions (a mode with no output, a pole
+    # at the origin); what depends on them gets no finite interval (see Refinement._interval)
+    _, s, Vt = np.linalg.svd(J, full_matrices=False)
+    keep = s > 1e-10 * s[0]
+    return Vt[keep].T / s[keep], Vt[~keep].T
 
 
 def _linear_columns(lay: _Layout, n_exp_offsets: int) -> list[NDArray[np.int64]]:
@@ -593,10 +632,14 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     initial_cost = float(r0 @ r0)
     r_final = flat(fun_raw(theta0), scale)
     # covariance of theta for residuals normalised by the std they have at the optimum:
-    # (J^T J)^+ (fixed entries get 0)
+    # (J^T J)^-1 over the free parameters (fixed entries get 0)
     J = flat_jac(jac_raw(theta0), new_scale)
-    J[:, ~free] = 0.0
-    cov = np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True)
+    sqrt_free, null_free = _inverse_normal(J[:, free])
+    cov_sqrt = np.zeros((theta0.size, sqrt_free.shape[1]))
+    cov_sqrt[free] = sqrt_free
+    cov = cov_sqrt @ cov_sqrt.T
+    null = np.zeros((theta0.size, null_free.shape[1]))
+    null[free] = null_free
     th = theta0
     y0s = y0_of(th)
     if not raw:
@@ -608,4 +651,4 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     prov.update({"refinement": f"output-error ({domain} records, variable projection), {n_eval} evaluations"})
     refined = refined.replace(provenance=prov, mode_indicators=model.mode_indicators)
     return Refinement(refined, initial_cost, float(r_final @ r_final), domain, new_scale, cov, y0s,
-                      n_eval, int(r_final.size), th, lay)
+                      n_eval, int(r_final.size), th, lay, null, cov_sqrt)
