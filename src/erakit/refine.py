@@ -137,7 +137,7 @@ class Refinement:
         lay, dt = self._layout, self.model.dt
         idx = [i for i, k in enumerate(lay.kinds) if k == "real"]
         # the same clamp as the model's own map (th > 6 is a pole at the origin, for all purposes)
-        return self._interval(lambda th: np.array([dt / math.exp(min(max(th[lay.offsets[i]], -700.0), 6.0))
+        return self._interval(lambda th: np.array([dt / math.exp(_clamp(th[lay.offsets[i]]))
                                                    for i in idx]))
 
     def frequency_interval(self) -> tuple[NDArray[np.float64], NDArray[np.float64],
@@ -150,7 +150,7 @@ class Refinement:
             out = []
             for i in idx:
                 o = lay.offsets[i]
-                s = complex(-math.exp(min(max(th[o], -700.0), 6.0)), th[o + 1]) / dt
+                s = complex(-math.exp(_clamp(th[o])), th[o + 1]) / dt
                 out.append((abs(s) / (2 * math.pi), -s.real / abs(s)))
             return np.array(out).reshape(-1, 2)
         val, half = self._interval(fz)
@@ -242,6 +242,12 @@ def _layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int):
     return lay, theta, fixed
 
 
+def _clamp(r: float) -> float:
+    """The pole parameter's usable range: above 6 the pole is at the origin for all purposes,
+    below -30 it is an integrator for all purposes (tau = 1e13 samples) but still 1 - z > 0."""
+    return min(max(r, -30.0), 6.0)
+
+
 def _balanced(c, b):
     """c and b scaled to equal largest magnitudes (their product, the residue, unchanged)."""
     mc, mb = np.abs(c).max(initial=0), np.abs(b).max(initial=0)
@@ -255,10 +261,10 @@ def _modes(th: NDArray[np.float64], lay: _Layout):
     p, q = lay.p, lay.q
     for kind, o in zip(lay.kinds, lay.offsets):
         if kind == "real":
-            z = math.exp(-math.exp(min(th[o], 6.0)))
+            z = math.exp(-math.exp(_clamp(th[o])))
             yield kind, z, th[o + 1: o + 1 + p], th[o + 1 + p: o + 1 + p + q]
         else:
-            z = np.exp(complex(-math.exp(min(th[o], 6.0)), th[o + 1]))
+            z = np.exp(complex(-math.exp(_clamp(th[o])), th[o + 1]))
             c = th[o + 2: o + 2 + p] + 1j * th[o + 2 + p: o + 2 + 2 * p]
             b = th[o + 2 + 2 * p: o + 2 + 2 * p + q] + 1j * th[o + 2 + 2 * p + q: o + 2 + 2 * p + 2 * q]
             yield kind, z, c, b
@@ -294,7 +300,7 @@ def _markov_jacobian(th: NDArray[np.float64], lay: _Layout, n: int) -> NDArray[n
     for (kind, z, c, b), o in zip(_modes(th, lay), lay.offsets):
         zk = z ** k
         R = np.outer(c, b)
-        rate = -math.exp(min(th[o], 6.0))  # dz/dr = rate z
+        rate = -math.exp(_clamp(th[o]))  # dz/dr = rate z
         if kind == "real":
             J[o, 1:] = (k * zk * rate)[:, None, None] * R[None]
             J[o + 1: o + 1 + p, 1:] = zk[None, :, None, None] * (eye_p[:, :, None] * b[None, None, :])[:, None]
