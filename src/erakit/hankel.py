@@ -55,7 +55,7 @@ except ImportError:  # pragma: no cover - depends on the install
 
 
 def _fft_backend():
-    """scipy.fft's backend for the Hankel products: FFTW where installed."""
+    """scipy.fft's backend for a long one-off transform: FFTW where installed."""
     return sfft.set_backend(_FFTW) if _FFTW is not None else contextlib.nullcontext()
 
 #: Subspace-iteration sweeps after which an unconverged randomized SVD hands over to Lanczos.
@@ -117,7 +117,8 @@ class HankelOperator:
         # of the correlation) free of wrap-around
         self._n_fft = n_fft = sfft.next_fast_len(rows + cols - 1, real=True)
         # transforms along the last axis (contiguous): (p, q, F) for H, (q, p, F) for H^T
-        with _fft_backend():
+        # FFTW's scipy interface costs ~1 ms a call: worth it only on a long transform
+        with _fft_backend() if n_fft * p * q >= 2 ** 16 else contextlib.nullcontext():
             self._G = np.ascontiguousarray(sfft.rfft(g, n=n_fft, axis=0).transpose(1, 2, 0))
         self._Gt: NDArray[np.complex128] | None = None  # made on first use
         self._plans: dict[tuple[int, int, int], Any] = {}
@@ -129,17 +130,15 @@ class HankelOperator:
         out = np.empty((n_out * d_out, k))
         # vectors in chunks so the frequency-domain block (d_in + d_out, chunk, F) stays ~64 MiB
         chunk = max(1, int(4e6 // max(1, F * (d_in + d_out))))
-        with _fft_backend():
-            for a in range(0, k, chunk):
-                b = min(k, a + chunk)
-                Xb = X[:, a:b].reshape(n_in, d_in, b - a)[::-1].transpose(1, 2, 0)   # (d_in, m, n_in)
-                # long transforms use every core (one transform per signal and vector)
-                workers = _WORKERS if F * d_in * (b - a) > 2 ** 17 else 1
-                plan = self._plan(d_in, d_out, b - a, workers) if _FFTW is not None else None
-                if plan is not None:
-                    return_ = self._planned(plan, Xb, G, n_in, n_out, d_in)
-                    out[:, a:b] = return_.transpose(2, 0, 1).reshape(n_out * d_out, b - a)
-                    continue
+        for a in range(0, k, chunk):
+            b = min(k, a + chunk)
+            Xb = X[:, a:b].reshape(n_in, d_in, b - a)[::-1].transpose(1, 2, 0)   # (d_in, m, n_in)
+            # long transforms use every core (one transform per signal and vector)
+            workers = _WORKERS if F * d_in * (b - a) > 2 ** 17 else 1
+            plan = self._plan(d_in, d_out, b - a, workers) if _FFTW is not None else None
+            if plan is not None:
+                Y = self._planned(plan, Xb, G, n_in, n_out, d_in)
+            else:
                 Xf = sfft.rfft(Xb, n=self._n_fft, axis=-1, workers=workers)           # (d_in, m, F)
                 if d_in * d_out <= 16:
                     Yf = G[:, 0, None, :] * Xf[None, 0]
@@ -148,7 +147,7 @@ class HankelOperator:
                 else:  # many signals: one batched product per frequency
                     Yf = np.matmul(G.transpose(2, 0, 1), Xf.transpose(2, 0, 1)).transpose(1, 2, 0)
                 Y = sfft.irfft(Yf, n=self._n_fft, axis=-1, workers=workers)[..., n_in - 1: n_in - 1 + n_out]
-                out[:, a:b] = Y.transpose(2, 0, 1).reshape(n_out * d_out, b - a)
+            out[:, a:b] = Y.transpose(2, 0, 1).reshape(n_out * d_out, b - a)
         return out
 
     def _plan(self, d_in: int, d_out: int, m: int, workers: int):
