@@ -155,11 +155,16 @@ def _identify(args: argparse.Namespace) -> int:
 
         html = identification_report(ident)
     ident.model.save(out)
+    return _finish(out, rep, html, ident.summary())
+
+
+def _finish(out, rep, html: str | None, summary: str) -> int:
+    """After the main file is written: the report (if asked for), the summary, what was written."""
     if rep is not None:
         from ._validation import write_atomic
 
         write_atomic(rep, html)
-    print(ident.summary())
+    print(summary)
     print(f"wrote {out}" + (f" and {rep}" if rep else ""))
     return 0
 
@@ -216,11 +221,7 @@ def _control(args: argparse.Namespace) -> int:
 
         html = control_report(study)
     write_atomic(out, json.dumps(study.to_dict(), indent=1))
-    if rep is not None:
-        write_atomic(rep, html)
-    print(study.summary())
-    print(f"wrote {out}" + (f" and {rep}" if rep else ""))
-    return 0
+    return _finish(out, rep, html, study.summary())
 
 
 def _fleet(args: argparse.Namespace) -> int:

@@ -443,13 +443,13 @@ def _linear_columns(lay: _Layout, n_exp_offsets: int) -> list[NDArray[np.int64]]
     """Per output, the parameters its response is linear in: output vectors, D row, offsets."""
     p, q = lay.p, lay.q
     d_idx = np.flatnonzero(lay.d_mask.ravel())      # free D entries, row-major like theta
+    n_d = d_idx.size
     cols = []
     for a in range(p):
         c = []
         for kind, o in zip(lay.kinds, lay.offsets):
             c += [o + 1 + a] if kind == "real" else [o + 2 + a, o + 2 + p + a]
         c += [lay.n_modal + m for m, flat_ in enumerate(d_idx) if flat_ // q == a]
-        n_d = d_idx.size
         c += [lay.n_modal + n_d + e * p + a for e in range(n_exp_offsets)]
         cols.append(np.array(c, dtype=np.int64))
     return cols
@@ -626,7 +626,8 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
             n_eval += int(sol.nfev)
         else:
             theta0 = at(np.zeros(0)).th
-        R = np.vstack(fun_raw(theta0))
+        blocks = fun_raw(theta0)
+        R = np.vstack(blocks)
         new_scale = np.sqrt(np.mean(R ** 2, axis=0))
         new_scale = np.where(new_scale > 0, new_scale, 1.0)
         if pass_ == 0:
@@ -636,7 +637,7 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
         new_scale = scale
     r0 = flat(fun_raw(theta_start), scale)
     initial_cost = float(r0 @ r0)
-    r_final = flat(fun_raw(theta0), scale)
+    r_final = flat(blocks, scale)            # the last pass's residuals at the optimum
     # covariance of theta for residuals normalised by the std they have at the optimum:
     # (J^T J)^-1 over the free parameters (fixed entries get 0)
     J = flat_jac(jac_raw(theta0), new_scale)
