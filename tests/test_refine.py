@@ -83,3 +83,41 @@ def test_measurement_noise_steps_take_the_deficit_path(plant_d):
     assert ident.model.provenance["markov"] == "step deficit"
     # one seed; the 10-seed medians are measured by benchmarks/measurement_noise.py
     assert step_fit(ident.model, plant_d).min() > 90.0
+
+
+def _simulator_case(raw, general):
+    """Two records of a 2x2 model with a real mode, a pair, D and dead times (step or random inputs)."""
+    from erakit.refine import _layout_from, _Simulator
+
+    A = np.array([[0.9, 0, 0], [0, 0.8, -0.3], [0, 0.3, 0.8]])
+    B = np.array([[1.0, 0.5], [0.4, -0.2], [0.1, 0.3]])
+    C = np.array([[1.0, 0.5, -0.3], [0.2, 1.0, 0.7]])
+    m = StateSpaceModel(A, B, C, [[0.1, 0], [0, 0]], dt=1.0, input_delay_s=[2.0, 0.0], output_delay_s=[0.0, 3.0])
+    rng = np.random.default_rng(1)
+    n = 120
+    if general:
+        us = [rng.standard_normal((n, 2)), rng.standard_normal((n - 20, 2))]
+    else:
+        us = [np.outer(np.arange(n) >= 10, [1.0, 0]), np.outer(np.arange(n - 20) >= 5, [0, 2.0])]
+    ys = [m.simulate(u, deviation=True) + [1.0, -2.0] for u in us]
+    lay, th, _ = _layout_from(m, np.array([[True, False], [False, False]]), 2)
+    if raw:
+        th = np.concatenate([th, [1.0, -2.0, 1.0, -2.0]])
+    return _Simulator(lay, us, ys, 512, m.input_delay, m.output_delay, raw), th
+
+
+@pytest.mark.parametrize("raw", [True, False])
+@pytest.mark.parametrize("general", [True, False])
+def test_simulator_reproduces_the_model_and_its_jacobian(raw, general):
+    sim, th = _simulator_case(raw, general)
+    # the modal parameters of the true model (and its offsets): the records are reproduced exactly
+    assert np.abs(sim.residuals(th)).max() < 1e-10
+    # the analytic Jacobian against central differences (the error of which is O(h^2))
+    at = th + 0.01
+    J = sim.jacobian(at)
+    h = 1e-6
+    for k in range(th.size):
+        step = np.zeros(th.size)
+        step[k] = h
+        fd = (sim.residuals(at + step) - sim.residuals(at - step)) / (2 * h)
+        assert np.abs(fd - J[:, :, k]).max() <= 1e-6 * max(1.0, np.abs(J[:, :, k]).max()), k

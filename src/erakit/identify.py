@@ -375,8 +375,10 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
         return False
 
     # a likelihood-ratio test at 1 % (chi-square, 1 degree of freedom: 6.63 in these normalised
-    # costs): a dead time must fit significantly better than none, and a move must be significant
-    lr = 6.63
+    # costs): a dead time must fit significantly better than none. A move between non-zero dead
+    # times compares models of the same size: the better likelihood wins by a ratio of at least
+    # e (2 in these costs), which keeps the walk off noise without holding on to the first guess
+    lr, move = 6.63, 2.0
     for side, count in ((0, model.n_outputs), (1, model.n_inputs)):
         for i in range(count):
             if delays(best.model)[side][i] > 0:
@@ -387,7 +389,8 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
                 while True:
                     d = delays(best.model)
                     d[side][i] += step
-                    if not attempt(d, lr if d[side][i] > 0 else -lr):
+                    new = d[side][i]
+                    if not attempt(d, -lr if new == 0 else (lr if new - step == 0 else move)):
                         break
     if best is not ref:
         # final weights and covariance at the settled dead times

@@ -290,39 +290,6 @@ def _markov(th: NDArray[np.float64], lay: _Layout, n: int, dt: float) -> NDArray
     return h
 
 
-def _markov_jacobian(th: NDArray[np.float64], lay: _Layout, n: int) -> NDArray[np.float64]:
-    """d h / d theta for the modal and D parameters, shape (n_modal + n_D, n, p, q)."""
-    p, q = lay.p, lay.q
-    nd = int(lay.d_mask.sum())
-    J = np.zeros((lay.n_modal + nd, n, p, q))
-    k = np.arange(n - 1)
-    eye_p, eye_q = np.eye(p), np.eye(q)
-    for (kind, z, c, b), o in zip(_modes(th, lay), lay.offsets):
-        zk = z ** k
-        R = np.outer(c, b)
-        rate = -math.exp(_clamp(th[o]))  # dz/dr = rate z
-        if kind == "real":
-            J[o, 1:] = (k * zk * rate)[:, None, None] * R[None]
-            J[o + 1: o + 1 + p, 1:] = zk[None, :, None, None] * (eye_p[:, :, None] * b[None, None, :])[:, None]
-            J[o + 1 + p: o + 1 + p + q, 1:] = zk[None, :, None, None] * (c[None, :, None] * eye_q[:, None, :])[:, None]
-        else:
-            kz = k * zk
-            J[o, 1:] = 2 * np.real((kz * rate)[:, None, None] * R[None])
-            J[o + 1, 1:] = 2 * np.real((1j * kz)[:, None, None] * R[None])
-            dc = eye_p[:, :, None] * b[None, None, :]          # (p, p, q): d(c b^T)/dc_a
-            db = c[None, :, None] * eye_q[:, None, :]          # (q, p, q)
-            base = o + 2
-            J[base: base + p, 1:] = 2 * np.real(zk[None, :, None, None] * dc[:, None])
-            J[base + p: base + 2 * p, 1:] = 2 * np.real(1j * zk[None, :, None, None] * dc[:, None])
-            base += 2 * p
-            J[base: base + q, 1:] = 2 * np.real(zk[None, :, None, None] * db[:, None])
-            J[base + q: base + 2 * q, 1:] = 2 * np.real(1j * zk[None, :, None, None] * db[:, None])
-    idx = np.argwhere(lay.d_mask)
-    for m, (a, b_) in enumerate(idx):
-        J[lay.n_modal + m, 0, a, b_] = 1.0
-    return J
-
-
 def _dc_gain(th, lay):
     G = _D(th, lay).astype(complex)
     for kind, z, c, b in _modes(th, lay):
@@ -349,14 +316,14 @@ def _to_model(th, lay, template: StateSpaceModel) -> StateSpaceModel:
 
 
 class _Response:
-    """The zero-state response of one record's input deviations, for any batch of Markov sequences.
+    """Zero-state responses of one record's input deviations to a batch of scalar sequences.
 
     Piecewise-constant inputs with few changes (step tests, staircases) are a sum of
-    shifted, scaled step responses: ``y[k] = sum_c S[k - k_c] du_c`` with ``S`` the cumulative
-    Markov sequence, O(N) per change and exact. Anything else goes through one FFT convolution.
+    shifted, scaled step responses: ``x[k] = sum_c S[k - k_c] du_c`` with ``S`` the cumulative
+    sequence, O(N) per change and exact. Anything else goes through one FFT convolution.
     """
 
-    # a change costs about one pass over the sequence; an FFT convolution about a dozen
+    # a change costs about one pass over the sequences; an FFT convolution about a dozen
     MAX_CHANGES = 12
 
     def __init__(self, du: NDArray[np.float64], n_fft: int):
@@ -367,26 +334,189 @@ class _Response:
         self.n_fft = n_fft
         self.moving = [j for j in range(self.q) if np.any(du[:, j])]
         if self.changes is None:
-            self.Uf = sfft.rfft(du, n=n_fft, axis=0)     # (F, q)
+            self.Uf = sfft.rfft(du, n=n_fft, axis=0).T     # (q, F)
 
-    def __call__(self, h: NDArray[np.float64]) -> NDArray[np.float64]:
-        """h of shape (..., n >= N, p, q) -> responses (..., N, p)."""
+    def __call__(self, g: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Sequences g of shape (S, n >= N) -> each input's response, (S, q, N)."""
         N = self.N
-        lead = h.shape[:-3]
+        x = np.zeros((g.shape[0], self.q, N))
         if not self.moving:
-            return np.zeros((*lead, N, h.shape[-2]))
-        h = h[..., :N, :, :]
+            return x
+        g = g[:, :N]
         if self.changes is not None:
-            y = np.zeros((*lead, N, h.shape[-2]))
-            for j in self.moving:
-                S = np.cumsum(h[..., j], axis=-2)         # step response of input j, (..., N, p)
-                for k, jump in self.changes:
+            S = np.cumsum(g, axis=1)
+            for k, jump in self.changes:
+                for j in self.moving:
                     if jump[j]:
-                        y[..., k:, :] += jump[j] * S[..., : N - k, :]
-            return y
-        Hf = sfft.rfft(h, n=self.n_fft, axis=-3)           # (..., F, p, q)
-        Yf = sum(Hf[..., j] * self.Uf[:, j, None] for j in self.moving)
-        return sfft.irfft(Yf, n=self.n_fft, axis=-2)[..., :N, :]
+                        x[:, j, k:] += jump[j] * S[:, : N - k]
+            return x
+        Gf = sfft.rfft(g, n=self.n_fft, axis=1)
+        for j in self.moving:
+            x[:, j] = sfft.irfft(Gf * self.Uf[j], n=self.n_fft, axis=1)[:, :N]
+        return x
+
+
+class _Simulator:
+    """The modal model's outputs on all records and their derivatives, from a few scalar responses.
+
+    Each channel of a mode is ``c_a b_j`` times input j's response through the mode's filter
+    ``1 / (q - z)``, and its derivative in the pole is the response through ``1 / (q - z)^2``.
+    With every input's responses to the sequences ``z^(k-1)`` and ``(k-1) z^(k-2)`` (real and
+    imaginary parts for a pair), the outputs and the whole Jacobian are products and sums of
+    those: O(N) per mode and input, however many outputs. Dead times shift each
+    (output, input) channel within its record.
+
+    The records are stacked in time and fitted as measured (``raw``) or differenced within
+    each record. Each output is linear in its own parameters ``lin_cols[a]`` (output vectors,
+    D row, offsets): ``model_a = Phi_a(theta_nonlin) theta[lin_cols[a]]``, residual ``Y - model``.
+    """
+
+    def __init__(self, lay: _Layout, dus, ys, n_fft: int, din, dout, raw: bool):
+        self.lay, self.raw = lay, raw
+        p = lay.p
+        self.responses = [_Response(du, n_fft) for du in dus]
+        sizes = [du.shape[0] for du in dus]
+        self.n_seq = max(sizes) + 1
+        start = np.cumsum([0] + sizes)
+        self.n_rows = int(start[-1])
+        n_d = int(lay.d_mask.sum())
+        self.n_params = lay.n_modal + n_d + (len(dus) * p if raw else 0)
+        # dead times as a gather per output: sample k of input j is seen at k + din[j] + dout[a]
+        # in the same record; before that, the sentinel (an appended zero)
+        d = np.asarray(din, dtype=np.int64)[None, :] + np.asarray(dout, dtype=np.int64)[:, None]   # (p, q)
+        self.gather = None
+        if d.any():
+            k = np.arange(self.n_rows)
+            src = k[None, None, :] - d[:, :, None]
+            self.gather = np.where(src >= np.repeat(start[:-1], sizes), src, self.n_rows)  # (p, q, rows)
+        # differencing within records: the difference across a record boundary is dropped
+        self.keep = None if raw else np.setdiff1d(np.arange(self.n_rows - 1), start[1:-1] - 1)
+        self.Y = self._domain(np.concatenate(ys, axis=0))
+        self.sizes = [n if raw else n - 1 for n in sizes]
+        self.lin_cols = _linear_columns(lay, len(dus) if raw else 0)
+        self.lin = np.zeros(self.n_params, bool)
+        for cols in self.lin_cols:
+            self.lin[cols] = True
+        # the constant columns of each output: its D entries (the delayed input) and offsets
+        du_seen = self._seen(np.concatenate(dus, axis=0).T[None])[:, 0]    # (p, q, rows)
+        self.const = []
+        for a in range(p):
+            cols = [du_seen[a, j] for a_, j in np.argwhere(lay.d_mask) if a_ == a]
+            if raw:
+                cols += [np.repeat(np.eye(len(dus))[e], sizes) for e in range(len(dus))]
+            self.const.append(self._domain(np.array(cols).reshape(-1, self.n_rows).T))
+        real = [i for i, k in enumerate(lay.kinds) if k == "real"]
+        pair = [i for i, k in enumerate(lay.kinds) if k == "pair"]
+        seq = np.cumsum([0] + [2 if k == "real" else 4 for k in lay.kinds])[:-1]
+        pos = np.cumsum([0] + [1 if k == "real" else 2 for k in lay.kinds])
+        self.n_lin_modal = int(pos[-1])
+        self.r_off = np.array([lay.offsets[i] for i in real], dtype=np.int64)
+        self.p_off = np.array([lay.offsets[i] for i in pair], dtype=np.int64)
+        self.r_seq, self.p_seq = seq[real], seq[pair]
+        self.r_pos, self.p_pos = pos[:-1][real], pos[:-1][pair]
+        self._key: tuple | None = None
+        self._cache = np.zeros(0)
+
+    def _domain(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Stacked raw rows (first axis) -> the fitted rows."""
+        return x if self.keep is None else np.diff(x, axis=0)[self.keep]
+
+    def _seen(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Responses (S, q, rows) -> (p, S, q, rows) as each output sees them (dead times applied)."""
+        p = self.lay.p
+        if self.gather is None:
+            return np.broadcast_to(x[None], (p, *x.shape))
+        xp = np.concatenate([x, np.zeros((*x.shape[:-1], 1))], axis=-1)
+        jj = np.arange(x.shape[1])[:, None]
+        return np.stack([xp[:, jj, self.gather[a]] for a in range(p)])
+
+    def _basis(self, th) -> NDArray[np.float64]:
+        """The responses of the modes' sequences as the outputs see them, (p, S, q, rows); cached on the poles."""
+        lay = self.lay
+        key = tuple(float(v) for k, o in zip(lay.kinds, lay.offsets) for v in th[o: o + (1 if k == "real" else 2)])
+        if key == self._key:
+            return self._cache
+        n = self.n_seq
+        k = np.arange(1, n - 1)
+        rows = []
+        for kind, z, _, _ in _modes(th, lay):
+            zk = z ** np.arange(n - 1)
+            g = np.zeros(n, dtype=zk.dtype)
+            gp = np.zeros(n, dtype=zk.dtype)
+            g[1:] = zk
+            gp[2:] = k * zk[:-1]
+            rows += [g, gp] if kind == "real" else [g.real, g.imag, gp.real, gp.imag]
+        seqs = np.array(rows, dtype=float) if rows else np.zeros((0, n))
+        X = np.concatenate([resp(seqs) for resp in self.responses], axis=-1)
+        self._key, self._cache = key, self._seen(X)
+        return self._cache
+
+    def _vectors(self, th):
+        p, q = self.lay.p, self.lay.q
+        ro, po = self.r_off, self.p_off
+        cr = th[ro[:, None] + 1 + np.arange(p)].T                                   # (p, R)
+        br = th[ro[:, None] + 1 + p + np.arange(q)]                                 # (R, q)
+        cp = (th[po[:, None] + 2 + np.arange(p)] + 1j * th[po[:, None] + 2 + p + np.arange(p)]).T
+        bp = th[po[:, None] + 2 + 2 * p + np.arange(q)] + 1j * th[po[:, None] + 2 + 2 * p + q + np.arange(q)]
+        return cr, br, cp, bp
+
+    def linear(self, th) -> list[NDArray[np.float64]]:
+        """Per output a, ``Phi_a = d model_a / d theta[lin_cols[a]]`` (fitted rows, len(lin_cols[a]))."""
+        p = self.lay.p
+        X = self._basis(th)
+        _, br, _, bp = self._vectors(th)
+        M = np.empty((p, self.n_rows, self.n_lin_modal))
+        if self.r_off.size:
+            M[:, :, self.r_pos] = np.einsum("rj,arjn->anr", br, X[:, self.r_seq])
+        if self.p_off.size:
+            w = np.einsum("rj,arjn->anr", bp, X[:, self.p_seq] + 1j * X[:, self.p_seq + 1])
+            M[:, :, self.p_pos] = 2 * w.real
+            M[:, :, self.p_pos + 1] = -2 * w.imag
+        return [np.hstack([self._domain(M[a]), self.const[a]]) for a in range(p)]
+
+    def nonlinear(self, th, cols: NDArray[np.int64]) -> NDArray[np.float64]:
+        """``d model / d theta[cols]`` for modal columns ``cols`` (poles, input vectors): (rows, p, len(cols))."""
+        lay, p, q = self.lay, self.lay.p, self.lay.q
+        X = self._basis(th)
+        cr, br, cp, bp = self._vectors(th)
+        G = np.zeros((self.n_rows, p, lay.n_modal))
+        A = np.arange(p)[:, None]
+        ro, po = self.r_off, self.p_off
+        if ro.size:
+            rate = -np.exp(np.clip(th[ro], -30.0, 6.0))
+            G[:, A, ro] = (cr * rate * np.exp(rate)) * np.einsum("rj,arjn->nar", br, X[:, self.r_seq + 1])
+            G[:, A[:, :, None], (ro[:, None] + 1 + p + np.arange(q))[None]] = \
+                np.moveaxis(cr[:, :, None, None] * X[:, self.r_seq], -1, 0)
+        if po.size:
+            rate = -np.exp(np.clip(th[po], -30.0, 6.0))
+            zp = np.exp(rate + 1j * th[po + 1])
+            Xp = X[:, self.p_seq + 2] + 1j * X[:, self.p_seq + 3]
+            dp = (cp * zp) * np.einsum("rj,arjn->nar", bp, Xp)
+            G[:, A, po] = 2 * (rate * dp).real
+            G[:, A, po + 1] = -2 * dp.imag
+            cx = np.moveaxis(cp[:, :, None, None] * (X[:, self.p_seq] + 1j * X[:, self.p_seq + 1]), -1, 0)
+            jb = (po[:, None] + 2 + 2 * p + np.arange(q))[None]
+            G[:, A[:, :, None], jb] = 2 * cx.real
+            G[:, A[:, :, None], jb + q] = -2 * cx.imag
+        return self._domain(G[:, :, cols])
+
+    def residuals(self, th, phis: list[NDArray[np.float64]] | None = None) -> NDArray[np.float64]:
+        """``Y - model`` (fitted rows, p); ``phis`` may be :meth:`linear` at ``th``."""
+        phis = self.linear(th) if phis is None else phis
+        return self.Y - np.column_stack([P @ th[c] for P, c in zip(phis, self.lin_cols)])
+
+    def jacobian(self, th) -> NDArray[np.float64]:
+        """``d residual / d theta``, (fitted rows, p, n_params)."""
+        J = np.zeros((self.Y.shape[0], self.lay.p, self.n_params))
+        for a, (P, c) in enumerate(zip(self.linear(th), self.lin_cols)):
+            J[:, a, c] = -P
+        modal = np.flatnonzero(~self.lin[: self.lay.n_modal])
+        J[:, :, modal] = -self.nonlinear(th, modal)
+        return J
+
+    def split(self, r: NDArray[np.float64]) -> list[NDArray[np.float64]]:
+        """Stacked rows -> one array per record."""
+        return np.split(r, np.cumsum(self.sizes)[:-1])
 
 
 def extend(ref: Refinement, experiments: Sequence[Experiment], tests: Sequence[TestInfo], *,
@@ -503,60 +633,10 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     y0_init = np.array([i.y0 for i in tests])
     theta0 = np.concatenate([th0_modal, y0_init.ravel()])
     ys = [np.asarray(e.y, dtype=float) for e in exps]
-    dmax = int(max(din.max(initial=0) + dout.max(initial=0), 0))
-    nh = N_max + dmax
-
     raw = domain == "raw"
-    n_y0 = len(exps) * p if raw else 0
     if not raw:
         theta0 = theta0[: theta0.size - len(exps) * p]  # offsets cancel in differences
-
-    def shift(h):
-        # delays move every channel's sequence right; works on (..., n, p, q)
-        if not (din.any() or dout.any()):
-            return h
-        out = np.zeros_like(h)
-        for a in range(p):
-            for b in range(q):
-                d = int(dout[a] + din[b])
-                out[..., d:, a, b] = h[..., : h.shape[-3] - d, a, b]
-        return out
-
-    def y0_of(th):
-        return th[th.size - n_y0:].reshape(len(exps), p) if raw else y0_init
-
-    responses = [_Response(du, n_fft) for du in dus]
-
-    def fun_raw(th):
-        h = shift(_markov(th, lay, nh, dt))
-        out = []
-        for resp, y0, y in zip(responses, y0_of(th), ys):
-            r = y - y0 - resp(h)
-            out.append(r if raw else np.diff(r, axis=0))
-        return out
-
-    def jac_raw(th):
-        Jh = shift(_markov_jacobian(th, lay, nh))        # (P, nh, p, q)
-        blocks = []
-        for e, (resp, y) in enumerate(zip(responses, ys)):
-            G = -resp(Jh)                                 # (P, N, p)
-            if raw:
-                Gy = np.zeros((n_y0, y.shape[0], p))
-                for a in range(p):
-                    Gy[e * p + a, :, a] = -1.0
-                G = np.concatenate([G, Gy], axis=0)
-            else:
-                G = np.diff(G, axis=1)
-            blocks.append(G)
-        return blocks
-
-    def flat(blocks_r, scale):
-        return np.concatenate([(r / scale).ravel() for r in blocks_r])
-
-    def flat_jac(blocks_j, scale):
-        # rows ordered like flat(): sample-major, then output
-        return np.concatenate([(G / scale[None, None, :]).reshape(G.shape[0], -1).T for G in blocks_j], axis=0)
-
+    sim = _Simulator(lay, dus, ys, n_fft, din, dout, raw)
     theta_start = theta0.copy()
     free = np.ones(theta0.size, bool)
     free[: fixed_modal.size] = ~fixed_modal
@@ -565,69 +645,58 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     # by least squares; the solver moves only the nonlinear parameters. For sums of close
     # exponentials (thermal plants) this removes the ill-conditioned directions that make a
     # joint fit crawl, and the minimizers are those of the joint problem.
-    lin_cols = _linear_columns(lay, n_y0 // p if raw else 0)
-    lin = np.zeros(theta0.size, bool)
-    for cols in lin_cols:
-        lin[cols] = True
-    nonlin = free & ~lin
-    sizes = [y.shape[0] - (0 if raw else 1) for y in ys]
-    starts = np.cumsum([0] + [n * p for n in sizes[:-1]])
-    out_rows = [np.concatenate([s0 + np.arange(n) * p + a for s0, n in zip(starts, sizes)]) for a in range(p)]
+    nonlin = np.flatnonzero(free & ~sim.lin)
 
     class _Projection:
         """The linear solve at one set of nonlinear parameters (cached between fun and jac)."""
 
-        def __init__(self, x, th_prev, scale, Y):
+        def __init__(self, x, th_prev, scale):
             th = th_prev.copy()
             th[nonlin] = x
-            J = flat_jac(jac_raw(th), scale)
+            self.phis = sim.linear(th)
             self.bases = []
-            for rows, cols in zip(out_rows, lin_cols):
-                Phi = -J[np.ix_(rows, cols)]
+            for a, (Phi, cols) in enumerate(zip(self.phis, sim.lin_cols)):
                 U, sv, Vt = np.linalg.svd(Phi, full_matrices=False)
                 keep = sv > sv[0] * 1e-10 if sv.size and sv[0] > 0 else np.zeros(sv.size, bool)
                 U, sv, Vt = U[:, keep], sv[keep], Vt[keep]
-                th[cols] = Vt.T @ ((U.T @ Y[rows]) / sv)
+                th[cols] = Vt.T @ ((U.T @ sim.Y[:, a]) / sv)
                 self.bases.append(U)
             self.x, self.th = x.copy(), th
+            self.r = sim.residuals(th, self.phis)
 
     fixed_scale = scale is not None
     scale = np.ones(p) if scale is None else np.asarray(scale, dtype=float)
     n_eval = 0
     for pass_ in ([1] if fixed_scale else [0, 1]):
         # the first pass (equal weights) only needs to find the basin; the second converges
-        zero = theta0.copy()
-        zero[lin] = 0.0
-        Y = flat(fun_raw(zero), scale)          # the measured records (deviations), as fitted
         cache: dict[str, _Projection] = {}
 
-        def at(x, scale=scale, Y=Y, cache=cache):
+        def at(x, cache=cache):
             if "p" not in cache or not np.array_equal(cache["p"].x, x):
-                cache["p"] = _Projection(x, cache["p"].th if "p" in cache else theta0, scale, Y)
+                cache["p"] = _Projection(x, cache["p"].th if "p" in cache else theta0, scale)
             return cache["p"]
 
         def fun(x, scale=scale):
-            return flat(fun_raw(at(x).th), scale)
+            return (at(x).r / scale).ravel()
 
         def jac(x, scale=scale):
             proj = at(x)
-            Ja = flat_jac(jac_raw(proj.th), scale)[:, nonlin]
-            for rows, U in zip(out_rows, proj.bases):
-                Ja[rows] -= U @ (U.T @ Ja[rows])   # Kaufman's approximation of the projected Jacobian
-            return Ja
+            Ja = -sim.nonlinear(proj.th, nonlin)
+            for a, U in enumerate(proj.bases):
+                Ja[:, a] -= U @ (U.T @ Ja[:, a])   # Kaufman's approximation of the projected Jacobian
+            return (Ja / scale[:, None]).reshape(-1, nonlin.size)
 
-        if nonlin.any():
+        if nonlin.size:
             sol = least_squares(fun, theta0[nonlin], jac=jac, method="trf", x_scale="jac",
-                                max_nfev=max_nfev if pass_ else max(10, max_nfev // 4),
-                                # a relative cost change of 1e-7 is far below one unit of the
-                                # normalised cost (N residuals): statistically converged
-                                xtol=1e-7, ftol=1e-7, gtol=1e-8)
-            theta0 = at(sol.x).th
+                                max_nfev=max_nfev if pass_ else min(10, max_nfev),
+                                # a cost change below 0.1 of one unit of the normalised cost (N
+                                # residuals, each ~1) is statistically nothing: converged
+                                xtol=1e-5, ftol=min(1e-5, 0.1 / sim.Y.size), gtol=1e-8)
+            proj = at(sol.x)
             n_eval += int(sol.nfev)
         else:
-            theta0 = at(np.zeros(0)).th
-        blocks = fun_raw(theta0)
-        R = np.vstack(blocks)
+            proj = at(np.zeros(0))
+        theta0, R = proj.th, proj.r
         new_scale = np.sqrt(np.mean(R ** 2, axis=0))
         new_scale = np.where(new_scale > 0, new_scale, 1.0)
         if pass_ == 0:
@@ -635,12 +704,12 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
             scale = new_scale
     if fixed_scale:
         new_scale = scale
-    r0 = flat(fun_raw(theta_start), scale)
+    r0 = (sim.residuals(theta_start) / scale).ravel()
     initial_cost = float(r0 @ r0)
-    r_final = flat(blocks, scale)            # the last pass's residuals at the optimum
+    r_final = (R / scale).ravel()            # the last pass's residuals at the optimum
     # covariance of theta for residuals normalised by the std they have at the optimum:
     # (J^T J)^-1 over the free parameters (fixed entries get 0)
-    J = flat_jac(jac_raw(theta0), new_scale)
+    J = (sim.jacobian(theta0) / new_scale[:, None]).reshape(-1, theta0.size)
     sqrt_free, null_free = _inverse_normal(J[:, free])
     cov_sqrt = np.zeros((theta0.size, sqrt_free.shape[1]))
     cov_sqrt[free] = sqrt_free
@@ -648,11 +717,13 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     null = np.zeros((theta0.size, null_free.shape[1]))
     null[free] = null_free
     th = theta0
-    y0s = y0_of(th)
-    if not raw:
+    if raw:
+        y0s = th[th.size - len(exps) * p:].reshape(len(exps), p)
+    else:
         # offsets cancel in differences: estimate them from the levels, given the dynamics
-        h = shift(_markov(th, lay, nh, dt))
-        y0s = np.array([(y - resp(h)).mean(axis=0) for resp, y in zip(responses, ys)])
+        levels = _Simulator(lay, dus, ys, n_fft, din, dout, raw=True)
+        r_lev = levels.residuals(np.concatenate([th, np.zeros(len(exps) * p)]))
+        y0s = np.array([r.mean(axis=0) for r in levels.split(r_lev)])
     refined = _to_model(th, lay, model).replace(y0=y0s.mean(axis=0))
     prov = dict(refined.provenance)
     prov.update({"refinement": f"output-error ({domain} records, variable projection), {n_eval} evaluations"})
