@@ -171,9 +171,17 @@ def _client(scheduler: str | None, workers: int):
             raise ParameterError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
     import logging
 
-    one = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}  # one core per worker
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                           silence_logs=logging.ERROR, env=one)
+    import dask
+
+    # one core per worker; and glibc's own heap trimming, not Dask's default of trimming above
+    # 64 KiB, which returns every freed array to the OS and makes the numerical work of each unit
+    # page-fault its way through fresh memory (measured 1.6x slower)
+    environ = {"OMP_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1, "MKL_NUM_THREADS": 1}
+    # the workers' statistical profiler samples every running task's stack: not wanted here
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ,
+                          "distributed.worker.profile.enabled": False}):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
 

@@ -253,6 +253,31 @@ def hankel_svd(h: NDArray[np.float64], rows: int, cols: int, rank: int, *, metho
     rank = min(rank, M1, M2)
     if method == "auto":
         method = "dense" if min(M1, M2) <= DENSE_MAX else "randomized"
+    # an order scan asks for the same matrix's triplets again and again: the leading ones of a
+    # larger request answer a smaller one (kept for a few small matrices only)
+    key = None
+    if M1 + M2 <= _CACHE_MAX:
+        key = (hash(np.ascontiguousarray(h).tobytes()), h.shape, rows, cols, method, tol, seed)
+        hit = _CACHE.get(key)
+        if hit is not None and hit.s.size >= rank:
+            return replace(hit, U=hit.U[:, :rank], s=hit.s[:rank], V=hit.V[:, :rank])
+    out = _hankel_svd(h, rows, cols, rank, method, tol, seed)
+    if key is not None:
+        for a in (out.U, out.s, out.V, out.spectrum):
+            a.setflags(write=False)      # shared with later callers: nobody may change it
+        _CACHE[key] = out
+        while len(_CACHE) > 4:
+            _CACHE.pop(next(iter(_CACHE)))
+    return out
+
+
+_CACHE: dict[tuple, HankelSVD] = {}
+_CACHE_MAX = 20_000
+
+
+def _hankel_svd(h, rows, cols, rank, method, tol, seed) -> HankelSVD:
+    L, p, q = h.shape
+    M1, M2 = rows * p, cols * q
     if method == "dense":
         H = block_hankel(h, rows, cols)
         try:

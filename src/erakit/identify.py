@@ -366,7 +366,10 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
             return False
         trial_model = best.model.replace(output_delay_s=d[0] * model.dt, input_delay_s=d[1] * model.dt)
         try:
-            trial = _refine_model(trial_model, exps, infos, markov=markov, domain=ref.domain, scale=scale)
+            # warm-started next to the optimum, a better dead time shows within a few Gauss-Newton
+            # steps; the settled one is refined to convergence at the end
+            trial = _refine_model(trial_model, exps, infos, markov=markov, domain=ref.domain, scale=scale,
+                                  max_nfev=15)
         except ErakitError:
             return False
         if trial.cost < best_cost - margin:

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from scipy import fft as sfft
+import scipy.linalg as la
 from scipy.linalg import solve_triangular
 from scipy.optimize import least_squares
 
@@ -366,9 +367,10 @@ class _Simulator:
     those: O(N) per mode and input, however many outputs. Dead times shift each
     (output, input) channel within its record.
 
-    The records are stacked in time and fitted as measured (``raw``) or differenced within
-    each record. Each output is linear in its own parameters ``lin_cols[a]`` (output vectors,
-    D row, offsets): ``model_a = Phi_a(theta_nonlin) theta[lin_cols[a]]``, residual ``Y - model``.
+    The records are stacked in time (the last axis of every array, so that each output's
+    sequence is contiguous) and fitted as measured (``raw``) or differenced within each
+    record. Each output is linear in its own parameters ``lin_cols[a]`` (output vectors,
+    D row, offsets): ``model_a = theta[lin_cols[a]] @ Phi_a(theta_nonlin)``, residual ``Y - model``.
     """
 
     def __init__(self, lay: _Layout, dus, ys, n_fft: int, din, dout, raw: bool):
@@ -391,7 +393,7 @@ class _Simulator:
             self.gather = np.where(src >= np.repeat(start[:-1], sizes), src, self.n_rows)  # (p, q, rows)
         # differencing within records: the difference across a record boundary is dropped
         self.keep = None if raw else np.setdiff1d(np.arange(self.n_rows - 1), start[1:-1] - 1)
-        self.Y = self._domain(np.concatenate(ys, axis=0))
+        self.Y = self._domain(np.concatenate(ys, axis=0).T)              # (p, fitted rows)
         self.sizes = [n if raw else n - 1 for n in sizes]
         self.lin_cols = _linear_columns(lay, len(dus) if raw else 0)
         self.lin = np.zeros(self.n_params, bool)
@@ -404,7 +406,7 @@ class _Simulator:
             cols = [du_seen[a, j] for a_, j in np.argwhere(lay.d_mask) if a_ == a]
             if raw:
                 cols += [np.repeat(np.eye(len(dus))[e], sizes) for e in range(len(dus))]
-            self.const.append(self._domain(np.array(cols).reshape(-1, self.n_rows).T))
+            self.const.append(self._domain(np.array(cols).reshape(-1, self.n_rows)))
         real = [i for i, k in enumerate(lay.kinds) if k == "real"]
         pair = [i for i, k in enumerate(lay.kinds) if k == "pair"]
         seq = np.cumsum([0] + [2 if k == "real" else 4 for k in lay.kinds])[:-1]
@@ -418,8 +420,8 @@ class _Simulator:
         self._cache = np.zeros(0)
 
     def _domain(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Stacked raw rows (first axis) -> the fitted rows."""
-        return x if self.keep is None else np.diff(x, axis=0)[self.keep]
+        """Stacked raw rows (last axis) -> the fitted rows."""
+        return x if self.keep is None else np.diff(x, axis=-1)[..., self.keep]
 
     def _seen(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         """Responses (S, q, rows) -> (p, S, q, rows) as each output sees them (dead times applied)."""
@@ -461,62 +463,62 @@ class _Simulator:
         return cr, br, cp, bp
 
     def linear(self, th) -> list[NDArray[np.float64]]:
-        """Per output a, ``Phi_a = d model_a / d theta[lin_cols[a]]`` (fitted rows, len(lin_cols[a]))."""
+        """Per output a, ``d model_a / d theta[lin_cols[a]]`` transposed: (len(lin_cols[a]), fitted rows)."""
         p = self.lay.p
         X = self._basis(th)
         _, br, _, bp = self._vectors(th)
-        M = np.empty((p, self.n_rows, self.n_lin_modal))
+        M = np.empty((p, self.n_lin_modal, self.n_rows))
         if self.r_off.size:
-            M[:, :, self.r_pos] = np.einsum("rj,arjn->anr", br, X[:, self.r_seq])
+            M[:, self.r_pos] = np.einsum("rj,arjn->arn", br, X[:, self.r_seq])
         if self.p_off.size:
-            w = np.einsum("rj,arjn->anr", bp, X[:, self.p_seq] + 1j * X[:, self.p_seq + 1])
-            M[:, :, self.p_pos] = 2 * w.real
-            M[:, :, self.p_pos + 1] = -2 * w.imag
-        return [np.hstack([self._domain(M[a]), self.const[a]]) for a in range(p)]
+            w = np.einsum("rj,arjn->arn", bp, X[:, self.p_seq] + 1j * X[:, self.p_seq + 1])
+            M[:, self.p_pos] = 2 * w.real
+            M[:, self.p_pos + 1] = -2 * w.imag
+        M = self._domain(M)
+        return [np.vstack([M[a], self.const[a]]) for a in range(p)]
 
     def nonlinear(self, th, cols: NDArray[np.int64]) -> NDArray[np.float64]:
-        """``d model / d theta[cols]`` for modal columns ``cols`` (poles, input vectors): (rows, p, len(cols))."""
+        """``d model / d theta[cols]`` for modal columns ``cols`` (poles, input vectors): (len(cols), p, rows)."""
         lay, p, q = self.lay, self.lay.p, self.lay.q
         X = self._basis(th)
         cr, br, cp, bp = self._vectors(th)
-        G = np.zeros((self.n_rows, p, lay.n_modal))
-        A = np.arange(p)[:, None]
+        G = np.zeros((lay.n_modal, p, self.n_rows))
         ro, po = self.r_off, self.p_off
         if ro.size:
             rate = -np.exp(np.clip(th[ro], -30.0, 6.0))
-            G[:, A, ro] = (cr * rate * np.exp(rate)) * np.einsum("rj,arjn->nar", br, X[:, self.r_seq + 1])
-            G[:, A[:, :, None], (ro[:, None] + 1 + p + np.arange(q))[None]] = \
-                np.moveaxis(cr[:, :, None, None] * X[:, self.r_seq], -1, 0)
+            G[ro] = (cr.T * (rate * np.exp(rate))[:, None])[:, :, None] * \
+                np.einsum("rj,arjn->ran", br, X[:, self.r_seq + 1])
+            G[ro[:, None] + 1 + p + np.arange(q)] = cr.T[:, None, :, None] * X[:, self.r_seq].transpose(1, 2, 0, 3)
         if po.size:
             rate = -np.exp(np.clip(th[po], -30.0, 6.0))
             zp = np.exp(rate + 1j * th[po + 1])
             Xp = X[:, self.p_seq + 2] + 1j * X[:, self.p_seq + 3]
-            dp = (cp * zp) * np.einsum("rj,arjn->nar", bp, Xp)
-            G[:, A, po] = 2 * (rate * dp).real
-            G[:, A, po + 1] = -2 * dp.imag
-            cx = np.moveaxis(cp[:, :, None, None] * (X[:, self.p_seq] + 1j * X[:, self.p_seq + 1]), -1, 0)
-            jb = (po[:, None] + 2 + 2 * p + np.arange(q))[None]
-            G[:, A[:, :, None], jb] = 2 * cx.real
-            G[:, A[:, :, None], jb + q] = -2 * cx.imag
-        return self._domain(G[:, :, cols])
+            dp = (cp.T * zp[:, None])[:, :, None] * np.einsum("rj,arjn->ran", bp, Xp)
+            G[po] = 2 * (rate[:, None, None] * dp).real
+            G[po + 1] = -2 * dp.imag
+            cx = cp.T[:, None, :, None] * (X[:, self.p_seq] + 1j * X[:, self.p_seq + 1]).transpose(1, 2, 0, 3)
+            jb = po[:, None] + 2 + 2 * p + np.arange(q)
+            G[jb] = 2 * cx.real
+            G[jb + q] = -2 * cx.imag
+        return self._domain(G[cols])
 
     def residuals(self, th, phis: list[NDArray[np.float64]] | None = None) -> NDArray[np.float64]:
-        """``Y - model`` (fitted rows, p); ``phis`` may be :meth:`linear` at ``th``."""
+        """``Y - model``, (p, fitted rows); ``phis`` may be :meth:`linear` at ``th``."""
         phis = self.linear(th) if phis is None else phis
-        return self.Y - np.column_stack([P @ th[c] for P, c in zip(phis, self.lin_cols)])
+        return self.Y - np.array([th[c] @ P for P, c in zip(phis, self.lin_cols)])
 
     def jacobian(self, th) -> NDArray[np.float64]:
-        """``d residual / d theta``, (fitted rows, p, n_params)."""
-        J = np.zeros((self.Y.shape[0], self.lay.p, self.n_params))
+        """``d residual / d theta``, (p, fitted rows, n_params)."""
+        J = np.zeros((self.lay.p, self.Y.shape[1], self.n_params))
         for a, (P, c) in enumerate(zip(self.linear(th), self.lin_cols)):
-            J[:, a, c] = -P
+            J[a][:, c] = -P.T
         modal = np.flatnonzero(~self.lin[: self.lay.n_modal])
-        J[:, :, modal] = -self.nonlinear(th, modal)
+        J[:, :, modal] = -self.nonlinear(th, modal).transpose(1, 2, 0)
         return J
 
     def split(self, r: NDArray[np.float64]) -> list[NDArray[np.float64]]:
-        """Stacked rows -> one array per record."""
-        return np.split(r, np.cumsum(self.sizes)[:-1])
+        """Stacked rows (last axis) -> one array per record."""
+        return np.split(r, np.cumsum(self.sizes)[:-1], axis=-1)
 
 
 def extend(ref: Refinement, experiments: Sequence[Experiment], tests: Sequence[TestInfo], *,
@@ -567,6 +569,25 @@ def _inverse_normal(J: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArra
     _, s, Vt = np.linalg.svd(J, full_matrices=False)
     keep = s > 1e-10 * s[0]
     return Vt[keep].T / s[keep], Vt[~keep].T
+
+
+def _least_squares_rows(Phi: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[NDArray[np.float64],
+                                                                                   NDArray[np.float64]]:
+    """``argmin ||y - x @ Phi||`` for a wide ``Phi`` (k, N), and an orthonormal basis (rows) of its row space.
+
+    Householder QR of ``Phi^T`` (backward stable, no squared condition number); an SVD with
+    a rank cut where the QR shows a (nearly) dependent column, e.g. a mode without response.
+    """
+    if Phi.shape[0] == 0:
+        return np.zeros(0), np.zeros((0, Phi.shape[1]))
+    Q, R = la.qr(Phi.T, mode="economic", check_finite=False)
+    d = np.abs(np.diag(R))
+    if d.min() > 1e-10 * d.max():
+        return solve_triangular(R, Q.T @ y, check_finite=False), Q.T
+    W, sv, Vt = np.linalg.svd(Phi, full_matrices=False)
+    keep = sv > sv[0] * 1e-10 if sv[0] > 0 else np.zeros(sv.size, bool)
+    W, sv, Vt = W[:, keep], sv[keep], Vt[keep]
+    return W @ ((Vt @ y) / sv), Vt
 
 
 def _linear_columns(lay: _Layout, n_exp_offsets: int) -> list[NDArray[np.int64]]:
@@ -656,11 +677,8 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
             self.phis = sim.linear(th)
             self.bases = []
             for a, (Phi, cols) in enumerate(zip(self.phis, sim.lin_cols)):
-                U, sv, Vt = np.linalg.svd(Phi, full_matrices=False)
-                keep = sv > sv[0] * 1e-10 if sv.size and sv[0] > 0 else np.zeros(sv.size, bool)
-                U, sv, Vt = U[:, keep], sv[keep], Vt[keep]
-                th[cols] = Vt.T @ ((U.T @ sim.Y[:, a]) / sv)
-                self.bases.append(U)
+                th[cols], basis = _least_squares_rows(Phi, sim.Y[a])
+                self.bases.append(basis)
             self.x, self.th = x.copy(), th
             self.r = sim.residuals(th, self.phis)
 
@@ -677,14 +695,14 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
             return cache["p"]
 
         def fun(x, scale=scale):
-            return (at(x).r / scale).ravel()
+            return (at(x).r / scale[:, None]).ravel()
 
         def jac(x, scale=scale):
             proj = at(x)
-            Ja = -sim.nonlinear(proj.th, nonlin)
-            for a, U in enumerate(proj.bases):
-                Ja[:, a] -= U @ (U.T @ Ja[:, a])   # Kaufman's approximation of the projected Jacobian
-            return (Ja / scale[:, None]).reshape(-1, nonlin.size)
+            Ja = -sim.nonlinear(proj.th, nonlin)                 # (n_nonlin, p, rows)
+            for a, Vt in enumerate(proj.bases):
+                Ja[:, a] -= (Ja[:, a] @ Vt.T) @ Vt   # Kaufman's approximation of the projected Jacobian
+            return (Ja / scale[:, None]).reshape(nonlin.size, -1).T
 
         if nonlin.size:
             sol = least_squares(fun, theta0[nonlin], jac=jac, method="trf", x_scale="jac",
@@ -697,19 +715,19 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
         else:
             proj = at(np.zeros(0))
         theta0, R = proj.th, proj.r
-        new_scale = np.sqrt(np.mean(R ** 2, axis=0))
+        new_scale = np.sqrt(np.mean(R ** 2, axis=1))
         new_scale = np.where(new_scale > 0, new_scale, 1.0)
         if pass_ == 0:
             # the second pass weights each output by its own residual noise (ML for unknown variances)
             scale = new_scale
     if fixed_scale:
         new_scale = scale
-    r0 = (sim.residuals(theta_start) / scale).ravel()
+    r0 = (sim.residuals(theta_start) / scale[:, None]).ravel()
     initial_cost = float(r0 @ r0)
-    r_final = (R / scale).ravel()            # the last pass's residuals at the optimum
+    r_final = (R / scale[:, None]).ravel()            # the last pass's residuals at the optimum
     # covariance of theta for residuals normalised by the std they have at the optimum:
     # (J^T J)^-1 over the free parameters (fixed entries get 0)
-    J = (sim.jacobian(theta0) / new_scale[:, None]).reshape(-1, theta0.size)
+    J = (sim.jacobian(theta0) / new_scale[:, None, None]).reshape(-1, theta0.size)
     sqrt_free, null_free = _inverse_normal(J[:, free])
     cov_sqrt = np.zeros((theta0.size, sqrt_free.shape[1]))
     cov_sqrt[free] = sqrt_free
@@ -723,7 +741,7 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
         # offsets cancel in differences: estimate them from the levels, given the dynamics
         levels = _Simulator(lay, dus, ys, n_fft, din, dout, raw=True)
         r_lev = levels.residuals(np.concatenate([th, np.zeros(len(exps) * p)]))
-        y0s = np.array([r.mean(axis=0) for r in levels.split(r_lev)])
+        y0s = np.array([r.mean(axis=1) for r in levels.split(r_lev)])
     refined = _to_model(th, lay, model).replace(y0=y0s.mean(axis=0))
     prov = dict(refined.provenance)
     prov.update({"refinement": f"output-error ({domain} records, variable projection), {n_eval} evaluations"})
