@@ -147,7 +147,8 @@ class HankelOperator:
                 else:  # many signals: one batched product per frequency
                     Yf = np.matmul(G.transpose(2, 0, 1), Xf.transpose(2, 0, 1)).transpose(1, 2, 0)
                 Y = sfft.irfft(Yf, n=self._n_fft, axis=-1, workers=workers)[..., n_in - 1: n_in - 1 + n_out]
-            out[:, a:b] = Y.transpose(2, 0, 1).reshape(n_out * d_out, b - a)
+            # one strided copy into the (block, signal, vector) layout of the result
+            out.reshape(n_out, d_out, k)[:, :, a:b] = Y.transpose(2, 0, 1)
         return out
 
     def _plan(self, d_in: int, d_out: int, m: int, workers: int):
@@ -167,18 +168,19 @@ class HankelOperator:
             fwd = pyfftw.FFTW(a_in, a_out, axes=(-1,), flags=("FFTW_ESTIMATE",), threads=workers)
             bwd = pyfftw.FFTW(b_in, b_out, axes=(-1,), direction="FFTW_BACKWARD",
                               flags=("FFTW_ESTIMATE", "FFTW_DESTROY_INPUT"), threads=workers)
-            self._plans[key] = (fwd, bwd)
+            self._plans[key] = (fwd, bwd, np.empty((d_out, m, F), dtype=complex))
         return self._plans[key]
 
     @staticmethod
     def _planned(plan, Xb, G, n_in: int, n_out: int, d_in: int) -> NDArray[np.float64]:
-        fwd, bwd = plan
+        fwd, bwd, tmp = plan
         fwd.input_array[..., :n_in] = Xb          # the zero padding stays from the first call
         Xf = fwd()
         Yf = bwd.input_array
         np.multiply(G[:, 0, None, :], Xf[None, 0], out=Yf)
         for j in range(1, d_in):
-            Yf += G[:, j, None, :] * Xf[None, j]
+            np.multiply(G[:, j, None, :], Xf[None, j], out=tmp)
+            Yf += tmp
         return bwd()[..., n_in - 1: n_in - 1 + n_out]
 
     def matmat(self, X: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -375,7 +375,7 @@ class _Simulator:
 
     def __init__(self, lay: _Layout, dus, ys, n_fft: int, din, dout, raw: bool):
         self.lay, self.raw = lay, raw
-        p = lay.p
+        p, q = lay.p, lay.q
         self.responses = [_Response(du, n_fft) for du in dus]
         sizes = [du.shape[0] for du in dus]
         self.n_seq = max(sizes) + 1
@@ -383,14 +383,13 @@ class _Simulator:
         self.n_rows = int(start[-1])
         n_d = int(lay.d_mask.sum())
         self.n_params = lay.n_modal + n_d + (len(dus) * p if raw else 0)
-        # dead times as a gather per output: sample k of input j is seen at k + din[j] + dout[a]
-        # in the same record; before that, the sentinel (an appended zero)
+        # dead times: output a sees input j's response d = din[j] + dout[a] samples late, within
+        # each record (zero before): one slice copy per (output, input, record)
         d = np.asarray(din, dtype=np.int64)[None, :] + np.asarray(dout, dtype=np.int64)[:, None]   # (p, q)
-        self.gather = None
+        self.shifts = None
         if d.any():
-            k = np.arange(self.n_rows)
-            src = k[None, None, :] - d[:, :, None]
-            self.gather = np.where(src >= np.repeat(start[:-1], sizes), src, self.n_rows)  # (p, q, rows)
+            self.shifts = [[(j, int(s0), int(s1), int(min(d[a, j], s1 - s0))) for j in range(q)
+                            for s0, s1 in zip(start[:-1], start[1:])] for a in range(p)]
         # differencing within records: the difference across a record boundary is dropped
         self.keep = None if raw else np.setdiff1d(np.arange(self.n_rows - 1), start[1:-1] - 1)
         self.Y = self._domain(np.concatenate(ys, axis=0).T)              # (p, fitted rows)
@@ -426,29 +425,32 @@ class _Simulator:
     def _seen(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         """Responses (S, q, rows) -> (p, S, q, rows) as each output sees them (dead times applied)."""
         p = self.lay.p
-        if self.gather is None:
+        if self.shifts is None:
             return np.broadcast_to(x[None], (p, *x.shape))
-        xp = np.concatenate([x, np.zeros((*x.shape[:-1], 1))], axis=-1)
-        jj = np.arange(x.shape[1])[:, None]
-        return np.stack([xp[:, jj, self.gather[a]] for a in range(p)])
+        out = np.zeros((p, *x.shape))
+        for a, cuts in enumerate(self.shifts):
+            for j, s0, s1, dj in cuts:
+                out[a, :, j, s0 + dj: s1] = x[:, j, s0: s1 - dj]
+        return out
 
     def _basis(self, th) -> NDArray[np.float64]:
         """The responses of the modes' sequences as the outputs see them, (p, S, q, rows); cached on the poles."""
-        lay = self.lay
-        key = tuple(float(v) for k, o in zip(lay.kinds, lay.offsets) for v in th[o: o + (1 if k == "real" else 2)])
+        ro, po = self.r_off, self.p_off
+        key = (th[ro].tobytes(), th[po].tobytes(), th[po + 1].tobytes())
         if key == self._key:
             return self._cache
         n = self.n_seq
-        k = np.arange(1, n - 1)
-        rows = []
-        for kind, z, _, _ in _modes(th, lay):
-            zk = z ** np.arange(n - 1)
-            g = np.zeros(n, dtype=zk.dtype)
-            gp = np.zeros(n, dtype=zk.dtype)
-            g[1:] = zk
-            gp[2:] = k * zk[:-1]
-            rows += [g, gp] if kind == "real" else [g.real, g.imag, gp.real, gp.imag]
-        seqs = np.array(rows, dtype=float) if rows else np.zeros((0, n))
+        k = np.arange(n - 1)
+        seqs = np.zeros((2 * ro.size + 4 * po.size, n))
+        if ro.size:
+            zk = np.exp(-np.exp(np.clip(th[ro], -30.0, 6.0)))[:, None] ** k          # z^(k-1), k >= 1
+            seqs[self.r_seq, 1:] = zk
+            seqs[self.r_seq + 1, 2:] = k[1:] * zk[:, :-1]                            # (k-1) z^(k-2)
+        if po.size:
+            zk = np.exp(-np.exp(np.clip(th[po], -30.0, 6.0)) + 1j * th[po + 1])[:, None] ** k
+            seqs[self.p_seq, 1:], seqs[self.p_seq + 1, 1:] = zk.real, zk.imag
+            dz = k[1:] * zk[:, :-1]
+            seqs[self.p_seq + 2, 2:], seqs[self.p_seq + 3, 2:] = dz.real, dz.imag
         X = np.concatenate([resp(seqs) for resp in self.responses], axis=-1)
         self._key, self._cache = key, self._seen(X)
         return self._cache
@@ -705,11 +707,14 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
             return (Ja / scale[:, None]).reshape(nonlin.size, -1).T
 
         if nonlin.size:
-            sol = least_squares(fun, theta0[nonlin], jac=jac, method="trf", x_scale="jac",
-                                max_nfev=max_nfev if pass_ else min(10, max_nfev),
-                                # a cost change below 0.1 of one unit of the normalised cost (N
-                                # residuals, each ~1) is statistically nothing: converged
-                                xtol=1e-5, ftol=min(1e-5, 0.1 / sim.Y.size), gtol=1e-8)
+            # a trial step along a direction the data barely see (a mode that lost its output) can
+            # overflow; the trust region rejects such a step, so the warning would only be noise
+            with np.errstate(over="ignore", invalid="ignore"):
+                sol = least_squares(fun, theta0[nonlin], jac=jac, method="trf", x_scale="jac",
+                                    max_nfev=max_nfev if pass_ else min(10, max_nfev),
+                                    # a cost change below 0.1 of one unit of the normalised cost (N
+                                    # residuals, each ~1) is statistically nothing: converged
+                                    xtol=1e-5, ftol=min(1e-5, 0.1 / sim.Y.size), gtol=1e-8)
             proj = at(sol.x)
             n_eval += int(sol.nfev)
         else:
