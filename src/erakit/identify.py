@@ -344,12 +344,15 @@ def _fit_domain(markov: NDArray[np.float64], infos: Sequence[TestInfo]) -> str:
 
 
 def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
-    """Settle every dead time by likelihood: walk one sample at a time, and try none at all.
+    """Settle every dead time by likelihood, walking one sample at a time from the estimate.
 
     The step-response estimates are within a sample or two on noisy data and can
-    be fooled by noise; the refined model, warm-started, tells which neighbour (or
-    zero) fits the records better. The parameter count does not change, so costs
-    compare directly, with a 1 % likelihood-ratio margin in favour of no dead time.
+    be fooled by noise; the refined model, warm-started, tells which neighbour fits
+    the records better. The parameter count does not change, so costs compare
+    directly: reaching zero (no dead time) needs only not to fit worse by the 1 %
+    likelihood-ratio margin, leaving it must beat that margin. No jump straight to
+    zero from a longer dead time: the model without it has had the delay absorbed by
+    a fast mode, and such a jump on measured data is wrong more often than right.
     """
     model = ref.model
     # every trial is weighed with the incumbent's residual std, at which the incumbent's own
@@ -384,10 +387,6 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
     lr, move = 6.63, 2.0
     for side, count in ((0, model.n_outputs), (1, model.n_inputs)):
         for i in range(count):
-            if delays(best.model)[side][i] > 0:
-                d = delays(best.model)
-                d[side][i] = 0
-                attempt(d, -lr)
             for step in (-1, 1):
                 while True:
                     d = delays(best.model)
