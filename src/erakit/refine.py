@@ -42,7 +42,6 @@ from numpy.typing import NDArray
 from scipy import fft as sfft
 import scipy.linalg as la
 from scipy.linalg import solve_triangular
-from scipy.optimize import least_squares
 
 from .data import Experiment, TestInfo
 from .exceptions import ParameterError
@@ -573,6 +572,58 @@ def _inverse_normal(J: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArra
     return Vt[keep].T / s[keep], Vt[~keep].T
 
 
+def _levenberg_marquardt(fun, jac, x0: NDArray[np.float64], *, max_nfev: int, ftol: float,
+                         xtol: float) -> tuple[NDArray[np.float64], int]:
+    """Minimise ``||fun(x)||^2`` by Levenberg-Marquardt (Nielsen's damping, Marquardt's scaling).
+
+    Few parameters against many residuals: each iteration forms the small normal matrix of the
+    column-scaled Jacobian and solves the damped system by Cholesky, far cheaper than the SVD of
+    the whole Jacobian a general trust-region solver takes. Stops when an accepted step lowers
+    the cost by less than ``ftol`` of it, the step is below ``xtol`` of ``x``, or after
+    ``max_nfev`` evaluations. Returns the minimiser and the number of evaluations.
+    """
+    x = np.array(x0, dtype=float)
+    r = fun(x)
+    f = float(r @ r)
+    nfev = 1
+    J = jac(x)
+    d = np.maximum(np.linalg.norm(J, axis=0), 1e-300)
+    lam, nu = None, 2.0
+    while nfev < max_nfev:
+        Js = J / d                       # scaled variables: unit-norm columns
+        A = Js.T @ Js
+        g = Js.T @ r
+        if lam is None:
+            lam = 1e-3 * float(np.max(np.diag(A)))
+        try:
+            L = np.linalg.cholesky(A + lam * np.eye(A.shape[0]))
+        except np.linalg.LinAlgError:
+            lam, nu = lam * nu, nu * 2
+            continue
+        step = -solve_triangular(L.T, solve_triangular(L, g, lower=True, check_finite=False), check_finite=False)
+        dx = step / d
+        if np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol):
+            break
+        x_new = x + dx
+        r_new = fun(x_new)
+        nfev += 1
+        f_new = float(r_new @ r_new)
+        predicted = float(step @ (A @ step) + 2 * lam * (step @ step))
+        rho = (f - f_new) / predicted if predicted > 0 and np.isfinite(f_new) else -1.0
+        if rho > 0:
+            small = f - f_new <= ftol * f
+            x, r, f = x_new, r_new, f_new
+            if small:
+                break
+            J = jac(x)
+            d = np.maximum(d, np.linalg.norm(J, axis=0))
+            lam *= max(1 / 3, 1 - (2 * rho - 1) ** 3)
+            nu = 2.0
+        else:
+            lam, nu = lam * nu, nu * 2
+    return x, nfev
+
+
 def _least_squares_rows(Phi: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[NDArray[np.float64],
                                                                                    NDArray[np.float64]]:
     """``argmin ||y - x @ Phi||`` for a wide ``Phi`` (k, N), and an orthonormal basis (rows) of its row space.
@@ -710,13 +761,13 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
             # a trial step along a direction the data barely see (a mode that lost its output) can
             # overflow; the trust region rejects such a step, so the warning would only be noise
             with np.errstate(over="ignore", invalid="ignore"):
-                sol = least_squares(fun, theta0[nonlin], jac=jac, method="trf", x_scale="jac",
-                                    max_nfev=max_nfev if pass_ else min(10, max_nfev),
-                                    # a cost change below 0.1 of one unit of the normalised cost (N
-                                    # residuals, each ~1) is statistically nothing: converged
-                                    xtol=1e-5, ftol=min(1e-5, 0.1 / sim.Y.size), gtol=1e-8)
-            proj = at(sol.x)
-            n_eval += int(sol.nfev)
+                x_opt, nfev = _levenberg_marquardt(fun, jac, theta0[nonlin],
+                                                   max_nfev=max_nfev if pass_ else min(10, max_nfev),
+                                                   # a cost change below 0.1 of one unit of the normalised
+                                                   # cost (N residuals, each ~1) is statistically nothing
+                                                   ftol=min(1e-5, 0.1 / sim.Y.size), xtol=1e-5)
+            proj = at(x_opt)
+            n_eval += nfev
         else:
             proj = at(np.zeros(0))
         theta0, R = proj.th, proj.r
