@@ -121,3 +121,17 @@ def test_simulator_reproduces_the_model_and_its_jacobian(raw, general):
         step[k] = h
         fd = (sim.residuals(at + step) - sim.residuals(at - step)) / (2 * h)
         assert np.abs(fd - J[:, :, k]).max() <= 1e-6 * max(1.0, np.abs(J[:, :, k]).max()), k
+
+
+def test_levenberg_marquardt_solves_rosenbrock():
+    from erakit.refine import _levenberg_marquardt
+
+    def fun(x):
+        return np.array([10 * (x[1] - x[0] ** 2), 1 - x[0]])
+
+    def jac(x):
+        return np.array([[-20 * x[0], 10.0], [-1.0, 0.0]])
+
+    x, nfev = _levenberg_marquardt(fun, jac, np.array([-1.2, 1.0]), max_nfev=200, ftol=1e-15, xtol=1e-12)
+    np.testing.assert_allclose(x, [1.0, 1.0], atol=1e-8)
+    assert nfev < 200

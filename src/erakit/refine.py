@@ -602,8 +602,7 @@ def _levenberg_marquardt(fun, jac, x0: NDArray[np.float64], *, max_nfev: int, ft
             continue
         step = -solve_triangular(L.T, solve_triangular(L, g, lower=True, check_finite=False), check_finite=False)
         dx = step / d
-        if np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol):
-            break
+        tiny = np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol)
         x_new = x + dx
         r_new = fun(x_new)
         nfev += 1
@@ -613,12 +612,14 @@ def _levenberg_marquardt(fun, jac, x0: NDArray[np.float64], *, max_nfev: int, ft
         if rho > 0:
             small = f - f_new <= ftol * f
             x, r, f = x_new, r_new, f_new
-            if small:
+            if small or tiny:
                 break
             J = jac(x)
             d = np.maximum(d, np.linalg.norm(J, axis=0))
             lam *= max(1 / 3, 1 - (2 * rho - 1) ** 3)
             nu = 2.0
+        elif tiny:
+            break            # not even a tiny step lowers the cost: at the minimum to rounding
         else:
             lam, nu = lam * nu, nu * 2
     return x, nfev
