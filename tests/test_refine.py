@@ -135,3 +135,13 @@ def test_levenberg_marquardt_solves_rosenbrock():
     x, nfev = _levenberg_marquardt(fun, jac, np.array([-1.2, 1.0]), max_nfev=200, ftol=1e-15, xtol=1e-12)
     np.testing.assert_allclose(x, [1.0, 1.0], atol=1e-8)
     assert nfev < 200
+
+
+def test_screening_fit_without_covariance_claims_no_interval():
+    truth, e = first_order_tests(0)
+    rough = StateSpaceModel([[0.9]], [[0.15]], [[1.0]], [[0.0]], dt=1.0, u0=[0.0], y0=[3.0])
+    full = refine(rough, [e], [analyze_experiment(e)], domain="raw")
+    quick = refine(rough, [e], [analyze_experiment(e)], domain="raw", covariance=False)
+    assert quick.cost == pytest.approx(full.cost, rel=1e-9)
+    assert np.isfinite(full.time_constant_interval()[1]).all()
+    assert np.isinf(quick.time_constant_interval()[1]).all() and np.isnan(quick.covariance).all()

@@ -229,8 +229,14 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
         if note:
             warnings_extra.append(note)
         if refinement is not None:
+            markov = est.h
             if dead_times and all_steps:
                 refinement = _search_delays(refinement, exps, infos, est_raw.h)
+                markov = est_raw.h
+            # the searches compare fits without their covariances: the chosen one gets its own, at
+            # the weights of its optimum (a warm start, a few evaluations)
+            refinement = _refine_model(refinement.model, exps, infos, markov=markov, domain=refinement.domain,
+                                       scale=refinement.noise_std)
             model = refinement.model.replace(uncertainty=refinement.uncertainty())
             refinement = replace(refinement, model=model)
     fits = np.array([simulation_fit(model, e, u0=i.u0, y0=i.y0) for e, i in zip(exps, infos)])
@@ -298,7 +304,7 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, mark
         ref = None
         for start in starts:
             try:
-                trial = _refine_model(start, exps, infos, markov=markov, domain=domain)
+                trial = _refine_model(start, exps, infos, markov=markov, domain=domain, covariance=False)
             except ErakitError as exc:
                 notes.append(f"order {n}: {exc}")
                 continue
@@ -372,7 +378,7 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
             # warm-started next to the optimum, a better dead time shows within a few Gauss-Newton
             # steps; the settled one is refined to convergence at the end
             trial = _refine_model(trial_model, exps, infos, markov=markov, domain=ref.domain, scale=scale,
-                                  max_nfev=15)
+                                  max_nfev=15, covariance=False)
         except ErakitError:
             return False
         if trial.cost < best_cost - margin:
@@ -395,8 +401,8 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
                     if not attempt(d, -lr if new == 0 else (lr if new - step == 0 else move)):
                         break
     if best is not ref:
-        # final weights and covariance at the settled dead times
-        best = _refine_model(best.model, exps, infos, markov=markov, domain=ref.domain)
+        # final weights at the settled dead times
+        best = _refine_model(best.model, exps, infos, markov=markov, domain=ref.domain, covariance=False)
     return best
 
 

@@ -543,7 +543,8 @@ def extend(ref: Refinement, experiments: Sequence[Experiment], tests: Sequence[T
         z = math.exp(-dt / tau)
         trial = m.replace(A=np.block([[m.A, np.zeros((m.n_states, 1))], [np.zeros((1, m.n_states)), np.array([[z]])]]),
                           B=np.vstack([m.B, b_new]), C=np.hstack([m.C, np.zeros((m.n_outputs, 1))]))
-        cost = refine(trial, exps, tests, domain=ref.domain, markov=markov, scale=ref.noise_std, max_nfev=1).cost
+        cost = refine(trial, exps, tests, domain=ref.domain, markov=markov, scale=ref.noise_std, max_nfev=1,
+                      covariance=False).cost
         if cost < best_cost:
             best, best_cost = trial, cost
     return best
@@ -662,7 +663,8 @@ def _linear_columns(lay: _Layout, n_exp_offsets: int) -> list[NDArray[np.int64]]
 
 def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Sequence[TestInfo], *,
            domain: str = "auto", markov: NDArray[np.float64] | None = None,
-           max_nfev: int = 100, scale: NDArray[np.float64] | None = None) -> Refinement:
+           max_nfev: int = 100, scale: NDArray[np.float64] | None = None,
+           covariance: bool = True) -> Refinement:
     """Refine ``model`` to the minimum weighted simulation error on ``experiments``.
 
     Parameters
@@ -683,6 +685,10 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
         Fixed residual weights (noise std per output). By default a first pass with
         equal weights estimates them; fixed weights make costs of different fits
         comparable.
+    covariance : bool
+        Compute the asymptotic covariance (default). ``False`` skips it for fits that
+        only compete (order and dead-time searches); their intervals are then unknown
+        (infinite, the covariance NaN).
 
     Returns
     -------
@@ -784,11 +790,14 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     r_final = (R / scale[:, None]).ravel()            # the last pass's residuals at the optimum
     # covariance of theta for residuals normalised by the std they have at the optimum:
     # (J^T J)^-1 over the free parameters (fixed entries get 0)
-    J = (sim.jacobian(theta0) / new_scale[:, None, None]).reshape(-1, theta0.size)
-    sqrt_free, null_free = _inverse_normal(J[:, free])
+    if covariance:
+        J = (sim.jacobian(theta0) / new_scale[:, None, None]).reshape(-1, theta0.size)
+        sqrt_free, null_free = _inverse_normal(J[:, free])
+    else:  # unknown: every interval infinite
+        sqrt_free, null_free = np.zeros((int(free.sum()), 0)), np.eye(int(free.sum()))
     cov_sqrt = np.zeros((theta0.size, sqrt_free.shape[1]))
     cov_sqrt[free] = sqrt_free
-    cov = cov_sqrt @ cov_sqrt.T
+    cov = cov_sqrt @ cov_sqrt.T if covariance else np.full((theta0.size, theta0.size), np.nan)
     null = np.zeros((theta0.size, null_free.shape[1]))
     null[free] = null_free
     th = theta0
