@@ -168,6 +168,15 @@ def load_csv(path: str | os.PathLike[str], *, inputs: Sequence[str], outputs: Se
     if not body:
         raise DataError(f"{path} has a header but no data rows")
     cols = [time] + inputs + outputs
+    idx = [index[name] for name in cols]
+    try:  # the common case in one conversion; any bad cell is found and named by the loop below
+        data = np.array([[row[j] for j in idx] for row in body], dtype=float)
+        if np.all(np.isfinite(data)):
+            q = len(inputs)
+            return Experiment(data[:, 0], data[:, 1:1 + q], data[:, 1 + q:], inputs=inputs, outputs=outputs,
+                              source=str(path))
+    except (ValueError, IndexError):
+        pass
     data = np.empty((len(body), len(cols)))
     for r, row in enumerate(body):
         for c, name in enumerate(cols):
