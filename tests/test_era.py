@@ -150,3 +150,19 @@ def test_paper_noise_order_beats_largest_gap():
     assert res.order.gap_order <= 3
     ident = identify(tests)
     assert ident.model.n_states >= 4
+
+
+def test_reused_svds_answers_smaller_requests_from_a_larger_one():
+    from erakit.hankel import hankel_svd, reused_svds
+
+    h = np.random.default_rng(0).normal(size=(81, 2, 2))
+    big = hankel_svd(h, 40, 40, 10)
+    with reused_svds():
+        first = hankel_svd(h, 40, 40, 10)
+        again = hankel_svd(h, 40, 40, 4)
+        assert np.shares_memory(again.U, first.U)                                # shared, not recomputed
+        np.testing.assert_array_equal(again.s, first.s[:4])
+        assert not again.U.flags.writeable
+    outside = hankel_svd(h, 40, 40, 4)
+    assert outside.U.flags.writeable                                       # no sharing outside the block
+    np.testing.assert_allclose(outside.s, big.s[:4], rtol=1e-12)

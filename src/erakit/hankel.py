@@ -26,6 +26,7 @@ The SVD step is one replaceable piece, :func:`hankel_svd`, with two engines:
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import os
 from dataclasses import dataclass, replace
 from typing import Any
@@ -255,26 +256,35 @@ def hankel_svd(h: NDArray[np.float64], rows: int, cols: int, rank: int, *, metho
     rank = min(rank, M1, M2)
     if method == "auto":
         method = "dense" if min(M1, M2) <= DENSE_MAX else "randomized"
-    # an order scan asks for the same matrix's triplets again and again: the leading ones of a
-    # larger request answer a smaller one (kept for a few small matrices only)
+    # inside reused_svds() (an order scan asks for the same matrix's triplets again and again),
+    # the leading triplets of a larger request answer a smaller one
+    cache = _REUSE.get()
     key = None
-    if M1 + M2 <= _CACHE_MAX:
+    if cache is not None and M1 + M2 <= _REUSE_MAX:
         key = (hash(np.ascontiguousarray(h).tobytes()), h.shape, rows, cols, method, tol, seed)
-        hit = _CACHE.get(key)
+        hit = cache.get(key)
         if hit is not None and hit.s.size >= rank:
             return replace(hit, U=hit.U[:, :rank], s=hit.s[:rank], V=hit.V[:, :rank])
     out = _hankel_svd(h, rows, cols, rank, method, tol, seed)
     if key is not None:
         for a in (out.U, out.s, out.V, out.spectrum):
             a.setflags(write=False)      # shared with later callers: nobody may change it
-        _CACHE[key] = out
-        while len(_CACHE) > 4:
-            _CACHE.pop(next(iter(_CACHE)))
+        cache[key] = out
     return out
 
 
-_CACHE: dict[tuple, HankelSVD] = {}
-_CACHE_MAX = 20_000
+_REUSE: contextvars.ContextVar[dict | None] = contextvars.ContextVar("erakit_reused_svds", default=None)
+_REUSE_MAX = 20_000   # matrices with more rows + columns are not kept (their factors are large)
+
+
+@contextlib.contextmanager
+def reused_svds():
+    """Within the block, repeated :func:`hankel_svd` calls on the same small matrix share one SVD."""
+    token = _REUSE.set({} if _REUSE.get() is None else _REUSE.get())
+    try:
+        yield
+    finally:
+        _REUSE.reset(token)
 
 
 def _hankel_svd(h, rows, cols, rank, method, tol, seed) -> HankelSVD:

@@ -20,6 +20,7 @@ from ._validation import check_choice
 from .data import Experiment, TestInfo, analyze_experiment
 from .era import EraResult, era, era_dc, era_step_deficit
 from .exceptions import DataError, ErakitError, ExcitationError
+from .hankel import reused_svds
 from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, markov_from_experiments,
                      markov_noise_std, okid, remove_dead_times, step_deficit)
 from .models import StateSpaceModel
@@ -95,6 +96,7 @@ class Identification:
         return "\n".join(lines)
 
 
+@reused_svds()  # the order scan realizes the same Hankel matrices at several orders
 def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "auto",
              order: int | str = "auto", rows: int | None = None, cols: int | None = None,
              svd: str = "auto", max_order: int | None = None, refine: bool = True,

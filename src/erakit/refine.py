@@ -11,12 +11,14 @@ form. A real pole is ``z = exp(-exp(r))`` (so ``0 < z < 1``), a complex pair
 ``z = exp(-exp(r) + i w)``; each mode has an output vector ``c`` and an input
 vector ``b`` (complex for a pair), so the Markov parameters are
 
-    h[k] = D + sum over real modes  c b^T z^(k-1)  + sum over pairs 2 Re(c b^T z^(k-1)).
+    h[0] = D,  h[k] = sum over real modes  c b^T z^(k-1)  + sum over pairs 2 Re(c b^T z^(k-1))  (k >= 1).
 
-The scale ambiguity between ``c`` and ``b`` leaves the Jacobian rank-deficient
-in one direction per mode; the least-squares solver copes, and covariances are
-taken with a pseudo-inverse, which is exact for the identifiable quantities
-reported (time constants, frequencies, damping, DC gains, step responses).
+The scale ambiguity between ``c`` and ``b`` is removed by fixing each mode's
+largest input-vector entry at its start value. The output vectors, D and the
+offsets enter linearly and are solved exactly at every step (variable projection);
+a compact Levenberg-Marquardt moves the poles and input vectors. Residuals and the
+Jacobian come from each mode's scalar responses to each input (``_Simulator``),
+so one evaluation costs O(N) per mode and input.
 
 The noise model is chosen from the data: if the Markov parameters' tail noise
 has lag-1 autocorrelation near -0.5, the noise entered the measured outputs
@@ -766,7 +768,7 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
 
         if nonlin.size:
             # a trial step along a direction the data barely see (a mode that lost its output) can
-            # overflow; the trust region rejects such a step, so the warning would only be noise
+            # overflow; a non-finite cost is no decrease and the damping rejects the step
             with np.errstate(over="ignore", invalid="ignore"):
                 x_opt, nfev = _levenberg_marquardt(fun, jac, theta0[nonlin],
                                                    max_nfev=max_nfev if pass_ else min(10, max_nfev),
