@@ -81,6 +81,10 @@ class EraResult:
         return self.order.noise_floor
 
 
+#: Triplets an automatic order choice computes first (all ``max_order + 10`` only when needed).
+AUTO_FIRST = 20
+
+
 def default_hankel_size(h: NDArray[np.float64], noise_std: NDArray[np.float64] | None = None,
                         *, min_order: int = 1) -> tuple[int, int]:
     """Block rows and columns for a Markov sequence: half its useful length each.
@@ -202,11 +206,17 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
                                    "or a lower order")
         want = order
     # extra triplets show the spectrum beyond the order: ten to choose one, two past a given one
-    sv = hankel_svd(h, rows, cols, min(rank_cap, want + (10 if auto else 2)), method=svd)
+    k_full = min(rank_cap, want + (10 if auto else 2))
+    # an automatic choice first looks at the leading AUTO_FIRST triplets (the cost of the SVD grows
+    # with the count); only a spectrum still above the floor near its end asks for all of them
+    sv = hankel_svd(h, rows, cols, min(k_full, AUTO_FIRST) if auto else k_full, method=svd)
     # the floor is what the automatic choice needs; a given order skips its bootstrap
     floor = hankel_noise_floor(h, rows, cols) if auto else float("nan")
     choice = select_order(sv.spectrum, noise_floor=floor, max_order=want,
                           order=None if auto else int(order))
+    if auto and sv.s.size < k_full and choice.order > sv.s.size - 5:
+        sv = hankel_svd(h, rows, cols, k_full, method=svd)
+        choice = select_order(sv.spectrum, noise_floor=floor, max_order=want)
     n = choice.order
     if sv.s[n - 1] <= 1e-14 * sv.s[0]:
         raise RealizationError(f"singular value s_{n} of H(0) is zero: the data support at most "

@@ -199,17 +199,28 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
         if order == "auto" and not exact:
             first = replace(first, order=replace(first.order, rule="bic", reason=(
                 f"OKID (observer order {okid_est.observer_order}) Markov parameters realized by ERA")))
-    else:
-        first = era(est, order=order, rows=rows, cols=cols, svd=svd, max_order=max_order, provenance=prov)
-    noise_free = "noise-free" in first.order.reason
-    deficit = None
-    if refine and rows is None and cols is None and all_steps and not noise_free and noise_domain(est.h) == "raw":
-        # noise on the measured outputs: differencing amplifies it, so ERA starts from the step deficit
-        deficit = remove_dead_times(step_deficit(est_raw, exps), din, dout)
+    deficit = first_deficit = None
+    if not general:
+        first = None
+        if refine and rows is None and cols is None and all_steps and noise_domain(est.h) == "raw":
+            # noise on the measured outputs: differencing amplifies it, so ERA starts from the step
+            # deficit; the differenced record's ERA is only asked whether the data are noise-free
+            deficit = remove_dead_times(step_deficit(est_raw, exps), din, dout)
+            first_deficit = era_step_deficit(est, deficit, order=order, svd=svd, max_order=max_order,
+                                             provenance=prov)
+            if "noise-free" in first_deficit.order.reason:
+                first = era(est, order=order, rows=rows, cols=cols, svd=svd, max_order=max_order, provenance=prov)
+                if "noise-free" in first.order.reason:
+                    deficit = first_deficit = None
+        if deficit is None:
+            first = era(est, order=order, rows=rows, cols=cols, svd=svd, max_order=max_order,
+                        provenance=prov) if first is None else first
+    noise_free = deficit is None and "noise-free" in first.order.reason
 
     def realize(n: int | str, delays: tuple[NDArray[np.int64], NDArray[np.int64]] = (din, dout)) -> EraResult:
         if deficit is not None:
-            r = era_step_deficit(est, deficit, order=n, svd=svd, max_order=max_order, provenance=prov)
+            r = first_deficit if n == order else era_step_deficit(est, deficit, order=n, svd=svd,
+                                                                 max_order=max_order, provenance=prov)
         elif n == order or n == first.order.order:
             r = first
         else:
@@ -301,7 +312,7 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, mark
         starts = [r_n.model]
         if best is not None and best[1] == n - 1:
             # also grow the best lower-order model by one mode: ERA's next state may sit on noise
-            starts.append(extend(best[3], exps, infos, markov=markov)
+            starts.append(extend(best[3], exps, infos)
                           .replace(provenance=r_n.model.provenance))
         ref = None
         for start in starts:

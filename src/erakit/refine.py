@@ -525,31 +525,51 @@ class _Simulator:
 
 
 def extend(ref: Refinement, experiments: Sequence[Experiment], tests: Sequence[TestInfo], *,
-           markov: NDArray[np.float64] | None = None, n_candidates: int = 6) -> StateSpaceModel:
+           n_candidates: int = 6) -> StateSpaceModel:
     """A starting model one real mode larger than ``ref.model``, for the next order's refinement.
 
     ERA's realization of the next order on noisy data can put its extra state on noise (a
     pair near Nyquist) and lead the refinement into a poor minimum; growing the refined
     model keeps what the data already support. The new pole is the best of
     ``n_candidates`` time constants, log-spaced from 2 samples to a third of the record,
-    each judged by the cost after its output vector is solved (variable projection).
+    each judged by the cost after the output vectors, D and offsets are solved for it
+    (variable projection), with the new mode's input vector all ones.
     """
     m = ref.model
     exps = list(experiments)
-    dt = m.dt
+    lay, dt = ref._layout, m.dt
+    p, q = lay.p, lay.q
+    # the refined parameters with one real mode appended (same D pattern, offsets, domain)
+    grown = _Layout(lay.kinds + ("real",), lay.offsets + (lay.n_modal,), lay.n_modal + 1 + p + q,
+                    lay.d_mask, p, q, lay.n_exp)
+    th = np.concatenate([ref._theta[: lay.n_modal], [0.0], np.zeros(p), np.ones(q), ref._theta[lay.n_modal:]])
+    n_fft = sfft.next_fast_len(2 * max(e.n_samples for e in exps), real=True)
+    sim = _Simulator(grown, [e.u - i.u0 for e, i in zip(exps, tests)], [np.asarray(e.y, dtype=float) for e in exps],
+                     n_fft, m.input_delay, m.output_delay, ref.domain == "raw")
     longest = max(e.n_samples for e in exps) * dt
-    taus = np.geomspace(2 * dt, max(longest / 3, 4 * dt), n_candidates)
-    b_new = np.ones((1, m.n_inputs))
-    best, best_cost = None, np.inf
-    for tau in taus:
-        z = math.exp(-dt / tau)
-        trial = m.replace(A=np.block([[m.A, np.zeros((m.n_states, 1))], [np.zeros((1, m.n_states)), np.array([[z]])]]),
-                          B=np.vstack([m.B, b_new]), C=np.hstack([m.C, np.zeros((m.n_outputs, 1))]))
-        cost = refine(trial, exps, tests, domain=ref.domain, markov=markov, scale=ref.noise_std, max_nfev=1,
-                      covariance=False).cost
+    best, best_cost = th, np.inf
+    for tau in np.geomspace(2 * dt, max(longest / 3, 4 * dt), n_candidates):
+        th[lay.n_modal] = math.log(dt / tau)          # z = exp(-exp(r)) = exp(-dt / tau)
+        solved, _, _, r = _project(sim, th)
+        cost = float(np.sum((r / ref.noise_std[:, None]) ** 2))
         if cost < best_cost:
-            best, best_cost = trial, cost
-    return best
+            best, best_cost = solved, cost
+    return _to_model(best, grown, m)
+
+
+def _project(sim: _Simulator, th: NDArray[np.float64]):
+    """Each output's linear parameters solved at ``th``'s nonlinear ones.
+
+    Returns the completed parameter vector, the outputs' ``Phi_a`` (:meth:`_Simulator.linear`),
+    orthonormal bases of their row spaces, and the residuals.
+    """
+    th = th.copy()
+    phis = sim.linear(th)
+    bases = []
+    for a, (Phi, cols) in enumerate(zip(phis, sim.lin_cols)):
+        th[cols], basis = _least_squares_rows(Phi, sim.Y[a])
+        bases.append(basis)
+    return th, phis, bases, sim.residuals(th, phis)
 
 
 def _inverse_normal(J: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -733,16 +753,11 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     class _Projection:
         """The linear solve at one set of nonlinear parameters (cached between fun and jac)."""
 
-        def __init__(self, x, th_prev, scale):
+        def __init__(self, x, th_prev):
             th = th_prev.copy()
             th[nonlin] = x
-            self.phis = sim.linear(th)
-            self.bases = []
-            for a, (Phi, cols) in enumerate(zip(self.phis, sim.lin_cols)):
-                th[cols], basis = _least_squares_rows(Phi, sim.Y[a])
-                self.bases.append(basis)
-            self.x, self.th = x.copy(), th
-            self.r = sim.residuals(th, self.phis)
+            self.th, self.phis, self.bases, self.r = _project(sim, th)
+            self.x = x.copy()
 
     fixed_scale = scale is not None
     scale = np.ones(p) if scale is None else np.asarray(scale, dtype=float)
@@ -753,7 +768,7 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
 
         def at(x, cache=cache):
             if "p" not in cache or not np.array_equal(cache["p"].x, x):
-                cache["p"] = _Projection(x, cache["p"].th if "p" in cache else theta0, scale)
+                cache["p"] = _Projection(x, cache["p"].th if "p" in cache else theta0)
             return cache["p"]
 
         def fun(x, scale=scale):
