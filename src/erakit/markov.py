@@ -212,26 +212,23 @@ def _fopdt_delay(s: NDArray[np.float64], max_delay: int) -> float:
     W = min(L, max(2 * k63 + 2, 10))
     k = np.arange(W)
     seg = s[:W]
-    best = (np.inf, 0.0)
-    best0 = np.inf  # the best fit without dead time
-    for tau in np.geomspace(0.3, max(2.0, 3.0 * k63), 40):
-        a = math.exp(-1.0 / tau)
-        for theta in range(0, min(max_delay, W - 2) + 1):
-            basis = np.where(k > theta, 1.0 - a ** np.maximum(k - theta, 0), 0.0)
-            bb = basis @ basis
-            if bb <= 0:
-                continue
-            K = (basis @ seg) / bb
-            cost = float(np.sum((seg - K * basis) ** 2))
-            if cost < best[0]:
-                best = (cost, float(theta))
-            if theta == 0:
-                best0 = min(best0, cost)
+    # the whole grid at once: time constants x delays x samples
+    a = np.exp(-1.0 / np.geomspace(0.3, max(2.0, 3.0 * k63), 40))[:, None, None]
+    thetas = np.arange(0, min(max_delay, W - 2) + 1)
+    if not thetas.size:          # the response moves at once: no room for a dead time
+        return 0.0
+    lag = k[None, :] - thetas[:, None]                                   # (delays, W)
+    basis = np.where(lag > 0, 1.0 - a ** np.maximum(lag, 0), 0.0)       # (taus, delays, W)
+    bb = np.sum(basis ** 2, axis=-1)
+    K = np.divide(basis @ seg, bb, out=np.zeros_like(bb), where=bb > 0)
+    cost = np.sum((seg - K[..., None] * basis) ** 2, axis=-1)
+    cost[bb <= 0] = np.inf
+    best = np.unravel_index(int(np.argmin(cost)), cost.shape)
     # a dead time must earn its place: the fit must improve by more than noise alone
     # would allow for one extra parameter (about 3 standard deviations of chi-square(1))
-    if best0 - best[0] < 9.0 * noise ** 2:
+    if cost[:, 0].min() - cost[best] < 9.0 * noise ** 2:
         return 0.0
-    return best[1]
+    return float(thetas[best[1]])
 
 
 def estimate_dead_times(est: MarkovEstimate, experiments: Sequence[Experiment], *,
