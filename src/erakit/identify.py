@@ -262,7 +262,7 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
                             f"{list(model.outputs)} and dt={model.dt:g} s of the identification records")
         vi = analyze_experiment(e)
         held.append((e, vi, simulation_fit(model, e, u0=vi.u0, y0=vi.y0)))
-    warnings = tuple(_warnings(model, res, est_raw, exps, infos, resid) + warnings_extra)
+    warnings = tuple(_warnings(model, res, est_raw, exps, infos, resid, fits) + warnings_extra)
     gain = None
     if okid_est is not None and model.n_states:
         gain = _observer_gain(model, okid_est)
@@ -428,8 +428,11 @@ def _bic(ref: Refinement, n: int, p: int, q: int, n_exp: int) -> float:
 
 
 def _warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate, exps: list[Experiment],
-              infos: list[TestInfo], resid: ResidualTests) -> list[str]:
-    """Plain sentences on what in the data or the model deserves attention, each with what to do."""
+              infos: list[TestInfo], resid: ResidualTests, fits: NDArray[np.float64]) -> list[str]:
+    """Plain sentences on what in the data or the model deserves attention, each with what to do.
+
+    ``fits`` are the model's fits (%) on the records, per record and output.
+    """
     out = []
     if not model.is_stable():
         out.append("the identified model is unstable; check the data for drift or choose a lower order")
@@ -489,8 +492,7 @@ def _warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate, exps:
                 if drift[k] > max(6 * noise[k] / np.sqrt(i.start / 12), 1e-12):
                     out.append(f"{e.source}: {name} drifts by {drift[k]:.3g} during the rest period: the plant was "
                                "not at rest; wait longer before the step or detrend the record")
-    exact = all(f > 99.9999 for f in np.ravel([simulation_fit(model, e, u0=i.u0, y0=i.y0)
-                                                for e, i in zip(exps, infos)]))
+    exact = bool(np.all(fits > 99.9999))
     for k, name in enumerate(model.outputs):
         if not resid.white[k] and not exact:  # rounding-level residuals of exact data are not noise
             out.append(f"the residuals of {name} are not white (Ljung-Box p = {resid.whiteness_p[k]:.2g}): "
