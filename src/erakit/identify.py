@@ -391,7 +391,7 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
             # warm-started next to the optimum, a better dead time shows within a few Gauss-Newton
             # steps; the settled one is refined to convergence at the end
             trial = _refine_model(trial_model, exps, infos, markov=markov, domain=ref.domain, scale=scale,
-                                  max_nfev=15, covariance=False)
+                                  max_nfev=8, covariance=False)
         except ErakitError:
             return False
         if trial.cost < best_cost - margin:

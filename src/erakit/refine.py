@@ -704,8 +704,9 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     max_nfev : int
         Budget of model evaluations of the solver.
     scale : ndarray, shape (p,), optional
-        Fixed residual weights (noise std per output). By default a first pass with
-        equal weights estimates them; fixed weights make costs of different fits
+        Fixed residual weights (noise std per output). By default a first pass,
+        weighted by each output's noise as its sample-to-sample changes show it,
+        estimates them from its residuals; fixed weights make costs of different fits
         comparable.
     covariance : bool
         Compute the asymptotic covariance (default). ``False`` skips it for fits that
@@ -760,10 +761,18 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
             self.x = x.copy()
 
     fixed_scale = scale is not None
-    scale = np.ones(p) if scale is None else np.asarray(scale, dtype=float)
+    if scale is None:
+        # first-pass weights: each output's noise std from its sample-to-sample changes (robust,
+        # the steps themselves are outliers to the median); equal where that shows no noise
+        dY = np.diff(sim.Y, axis=1)
+        est = 1.4826 * np.median(np.abs(dY - np.median(dY, axis=1, keepdims=True)), axis=1) / math.sqrt(2)
+        scale = np.where(est > 0, est, 1.0)
+    else:
+        scale = np.asarray(scale, dtype=float)
     n_eval = 0
     for pass_ in ([1] if fixed_scale else [0, 1]):
-        # the first pass (equal weights) only needs to find the basin; the second converges
+        # the first pass (weights from the records' noise) only needs to find the basin; the
+        # second, weighted by its residuals, converges
         cache: dict[str, _Projection] = {}
 
         def at(x, cache=cache):
