@@ -82,7 +82,7 @@ class EraResult:
 
 
 #: Triplets an automatic order choice computes first (all ``max_order + 10`` only when needed).
-AUTO_FIRST = 20
+AUTO_FIRST = 12
 
 
 def default_hankel_size(h: NDArray[np.float64], noise_std: NDArray[np.float64] | None = None,
