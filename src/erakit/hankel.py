@@ -134,8 +134,10 @@ class HankelOperator:
         for a in range(0, k, chunk):
             b = min(k, a + chunk)
             Xb = X[:, a:b].reshape(n_in, d_in, b - a)[::-1].transpose(1, 2, 0)   # (d_in, m, n_in)
-            # long transforms use every core (one transform per signal and vector)
-            workers = _WORKERS if F * d_in * (b - a) > 2 ** 17 else 1
+            # big blocks of transforms use every core; a single long vector (a Lanczos step) does
+            # not: BLAS threads still spinning from the reorthogonalization would fight the FFT's
+            # (measured: 200,000-point products ~2x slower inside PROPACK with two FFT threads)
+            workers = _WORKERS if F * d_in * (b - a) > 2 ** 20 else 1
             plan = self._plan(d_in, d_out, b - a, workers) if _FFTW is not None else None
             if plan is not None:
                 Y = self._planned(plan, Xb, G, n_in, n_out, d_in)
