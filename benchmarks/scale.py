@@ -1,6 +1,7 @@
-"""Scale benchmark (issue 4): erakit's ERA against python-control's on the same Markov data.
+"""Scale benchmark (issue 4): erakit's ERA against python-control's on the same Markov data, huge
+Hankel matrices, many sensors, and the whole identify path's memory against the record length.
 
-Run: python3 benchmarks/scale.py [--big-blocks 100000] [--skip-control-big]
+Run: python3 benchmarks/scale.py [--big-blocks 100000] [--record-samples 2000 20000 200000]
 
 Each case runs in this process one after the other; time is wall clock (best of
 `--repeat` untraced runs), peak memory is tracemalloc's peak of the allocations made
@@ -17,7 +18,7 @@ import tracemalloc
 import numpy as np
 
 import erakit as ek
-from erakit.benchmark import cooling_plant
+from erakit.benchmark import cooling_plant, simulate_step_tests
 
 
 def measure(fn, repeat=1):
@@ -51,6 +52,8 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--big-blocks", type=int, default=100_000)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--record-samples", type=int, nargs="*", default=[2000, 20000],
+                    help="record lengths of the identify-path memory rows")
     args = ap.parse_args()
     try:
         import control
@@ -86,6 +89,18 @@ def main() -> None:
     s20 = res.singular_values[:20]
     print(f"{f'2x2, {nb} x {nb} blocks, top 20 triplets + model':46s} {t_e:9.3f} {m_e:7.1f} {'-':>10s} {'-':>7s} "
           f"{'-':>9s}  residual {res.svd_residual:.1e}; s_6 {s20[5]:.4g}")
+
+    # the whole identify path (Markov parameters, dead times, ERA, order scan, refinement, fits) on
+    # the same 2000 s step test sampled ever faster: peak memory should grow like the record
+    per = []
+    for n in args.record_samples:
+        dt = 3000.0 / n
+        tests = simulate_step_tests(noise="measurement", level=0.02, seed=0, n_samples=n, dt=dt)
+        ident, t_i, m_i = measure(lambda: ek.identify(tests), 1)
+        fit = ek.step_fit(ident.model, cooling_plant(dt=dt)).min()
+        per.append(m_i / n)
+        print(f"{f'identify, 2 step tests of {n} samples (dt {dt:.3g} s)':46s} {t_i:9.3f} {m_i:7.1f} {'-':>10s} "
+              f"{'-':>7s} {'-':>9s}  {1e3 * m_i / n:.1f} KiB/sample; order {ident.model.n_states}, fit {fit:.2f} %")
 
     big = random_mimo(64, 4, 40)
     hm = big.markov_parameters(4001)

@@ -142,3 +142,22 @@ def test_warning_order_near_noise_floor():
     y = np.r_[np.zeros(20), h[: n - 20]] + 0.003 * np.random.default_rng(0).standard_normal(n)
     w = _warnings_of([Experiment(np.arange(n, dtype=float), u, y)], refine=False)
     assert "within 2x the noise floor" in w
+
+
+def test_progress_reports_stages_and_work_then_clears_its_line():
+    import io
+
+    from erakit._progress import Progress
+
+    buf = io.StringIO()
+    with Progress(buf, after=0.0, interval=0.0):
+        identify(simulate_step_tests(noise="measurement", level=0.02, seed=0))
+    text = buf.getvalue()
+    for label in ("Markov parameters", "ERA: SVD of the", "maximum-likelihood refinement, order",
+                  "dead times by likelihood", "evaluations"):
+        assert label in text, label
+    assert text.endswith("\r")                          # the line is cleared at the end
+    quiet = io.StringIO()
+    with Progress(quiet):                               # short work: nothing before 1 s
+        identify(simulate_step_tests())
+    assert quiet.getvalue() == ""

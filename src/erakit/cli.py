@@ -10,12 +10,14 @@ all computation).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 from . import __version__
+from ._progress import Progress
 from .exceptions import ErakitError, ParameterError
 
 __all__ = ["main"]
@@ -147,8 +149,10 @@ def _identify(args: argparse.Namespace) -> int:
     rep = _check_out(args.report) if args.report else None
     exps = [load_csv(f, inputs=inputs, outputs=outputs, time=args.time) for f in args.files]
     held = [load_csv(f, inputs=inputs, outputs=outputs, time=args.time) for f in args.validate]
-    ident = identify(exps, method=args.method, order=order, rows=args.rows, cols=args.cols,
-                     refine=not args.no_refine, dead_times=not args.no_dead_times, validate=held)
+    # long identifications (huge records) report their stage on a terminal
+    with Progress(sys.stderr) if sys.stderr.isatty() else contextlib.nullcontext():
+        ident = identify(exps, method=args.method, order=order, rows=args.rows, cols=args.cols,
+                         refine=not args.no_refine, dead_times=not args.no_dead_times, validate=held)
     html = None
     if rep is not None:
         from .report import identification_report

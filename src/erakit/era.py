@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ._progress import stage
 from ._validation import check_choice, check_int, check_positive
 from .exceptions import DataError, RealizationError
 from .hankel import HankelOperator, block_hankel, hankel_svd
@@ -207,6 +208,7 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
         want = order
     # extra triplets show the spectrum beyond the order: ten to choose one, two past a given one
     k_full = min(rank_cap, want + (10 if auto else 2))
+    stage(f"ERA: SVD of the {rows * p} x {cols * q} Hankel matrix", "products")
     # an automatic choice first looks at the leading AUTO_FIRST triplets (the cost of the SVD grows
     # with the count); only a spectrum still above the floor near its end asks for all of them
     sv = hankel_svd(h, rows, cols, min(k_full, AUTO_FIRST) if auto else k_full, method=svd)

@@ -36,6 +36,7 @@ import scipy.linalg as la
 from numpy.typing import NDArray
 from scipy import fft as sfft
 
+from ._progress import tick
 from ._validation import check_choice, check_int
 from .exceptions import RealizationError
 
@@ -128,6 +129,7 @@ class HankelOperator:
                d_in: int, d_out: int) -> NDArray[np.float64]:
         k = X.shape[1]
         F = G.shape[-1]
+        tick(k)
         out = np.empty((n_out * d_out, k))
         # vectors in chunks so the frequency-domain block (d_in + d_out, chunk, F) stays ~64 MiB
         chunk = max(1, int(4e6 // max(1, F * (d_in + d_out))))

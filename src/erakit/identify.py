@@ -20,6 +20,7 @@ from ._validation import check_choice
 from .data import Experiment, TestInfo, analyze_experiment
 from .era import EraResult, era, era_dc, era_step_deficit
 from .exceptions import DataError, ErakitError, ExcitationError
+from ._progress import stage
 from .hankel import reused_svds
 from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, markov_from_experiments,
                      markov_noise_std, okid, remove_dead_times, step_deficit)
@@ -153,6 +154,7 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
     exps = [experiments] if isinstance(experiments, Experiment) else list(experiments)
     if not exps:
         raise DataError("no experiment given")
+    stage("reading the tests")
     infos = [analyze_experiment(e) for e in exps]
     general = method == "okid" or (method == "auto" and any(i.kind == "general" for i in infos))
     for e, info in zip(exps, infos):
@@ -165,10 +167,12 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
                                   "moving once per record); use method='okid' or 'auto' for general records")
     okid_est = None
     if general:
+        stage("OKID (Markov parameters of the records)")
         okid_est = okid(exps, infos)
         est = okid_est.markov
         infos = [t for _, t in est.tests]  # operating points estimated by the regression
     else:
+        stage("Markov parameters")
         est = markov_from_experiments(exps, infos)
     prov: dict[str, Any] = {"erakit_version": __version__, "markov": est.method,
                             "input_files": [e.source for e in exps]}
@@ -178,6 +182,7 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
     dout = np.zeros(est.h.shape[1], dtype=np.int64)
     est_raw = est
     if dead_times and all_steps:
+        stage("dead times")
         found = estimate_dead_times(est, exps)
         din, dout = found.input_delay, found.output_delay
         if din.any() or dout.any():
@@ -244,6 +249,7 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
         if refinement is not None:
             markov = est.h
             if dead_times and all_steps:
+                stage("dead times by likelihood", "evaluations")
                 refinement = _search_delays(refinement, exps, infos, est_raw.h)
                 markov = est_raw.h
             # the searches compare fits without their covariances: the chosen one gets its own, at
@@ -252,6 +258,7 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
                                        scale=refinement.noise_std)
             model = refinement.model.replace(uncertainty=refinement.uncertainty())
             refinement = replace(refinement, model=model)
+    stage("fits and residual tests")
     fits = np.array([simulation_fit(model, e, u0=i.u0, y0=i.y0) for e, i in zip(exps, infos)])
     resid = residual_tests(model, exps, [(i.u0, i.y0) for i in infos],
                            domain=refinement.domain if refinement is not None else "raw")
@@ -307,6 +314,7 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, mark
     tried = []
     rises = 0
     for n in candidates:
+        stage(f"maximum-likelihood refinement, order {n}", "evaluations")
         tried.append(n)
         r_n = res if n == n0 else realize(n)
         starts = [r_n.model]

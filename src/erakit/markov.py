@@ -212,17 +212,17 @@ def _fopdt_delay(s: NDArray[np.float64], max_delay: int) -> float:
     W = min(L, max(2 * k63 + 2, 10))
     k = np.arange(W)
     seg = s[:W]
-    # the whole grid at once: time constants x delays x samples
-    a = np.exp(-1.0 / np.geomspace(0.3, max(2.0, 3.0 * k63), 40))[:, None, None]
     thetas = np.arange(0, min(max_delay, W - 2) + 1)
     if not thetas.size:          # the response moves at once: no room for a dead time
         return 0.0
-    lag = k[None, :] - thetas[:, None]                                   # (delays, W)
-    basis = np.where(lag > 0, 1.0 - a ** np.maximum(lag, 0), 0.0)       # (taus, delays, W)
-    bb = np.sum(basis ** 2, axis=-1)
-    K = np.divide(basis @ seg, bb, out=np.zeros_like(bb), where=bb > 0)
-    cost = np.sum((seg - K[..., None] * basis) ** 2, axis=-1)
-    cost[bb <= 0] = np.inf
+    lag = np.maximum(k[None, :] - thetas[:, None], 0)                    # (delays, W)
+    cost = np.empty((40, thetas.size))
+    # all delays of one time constant at once (memory: delays x W, not the whole grid)
+    for i, tau in enumerate(np.geomspace(0.3, max(2.0, 3.0 * k63), 40)):
+        basis = np.where(lag > 0, 1.0 - math.exp(-1.0 / tau) ** lag, 0.0)
+        bb = np.sum(basis ** 2, axis=-1)
+        K = np.divide(basis @ seg, bb, out=np.zeros_like(bb), where=bb > 0)
+        cost[i] = np.where(bb > 0, np.sum((seg - K[:, None] * basis) ** 2, axis=-1), np.inf)
     best = np.unravel_index(int(np.argmin(cost)), cost.shape)
     # a dead time must earn its place: the fit must improve by more than noise alone
     # would allow for one extra parameter (about 3 standard deviations of chi-square(1))

@@ -40,11 +40,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import scipy.linalg as la
 from numpy.typing import NDArray
 from scipy import fft as sfft
-import scipy.linalg as la
 from scipy.linalg import solve_triangular
 
+from ._progress import tick
 from .data import Experiment, TestInfo
 from .exceptions import ParameterError
 from .markov import markov_noise_std, tail_residual
@@ -629,6 +630,7 @@ def _levenberg_marquardt(fun, jac, x0: NDArray[np.float64], *, max_nfev: int, ft
         x_new = x + dx
         r_new = fun(x_new)
         nfev += 1
+        tick()
         f_new = float(r_new @ r_new)
         predicted = float(step @ (A @ step) + 2 * lam * (step @ step))
         rho = (f - f_new) / predicted if predicted > 0 and np.isfinite(f_new) else -1.0
