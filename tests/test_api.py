@@ -22,7 +22,7 @@ PUBLIC = [
 
 # each module may import only from modules of a lower layer number
 LAYERS = {
-    "exceptions": 0, "_validation": 1, "data": 2, "models": 2, "markov": 3, "hankel": 3,
+    "exceptions": 0, "_progress": 0, "_validation": 1, "data": 2, "models": 2, "markov": 3, "hankel": 3,
     "indicators": 3, "planning": 3, "reduction": 3, "order": 4, "era": 5, "refine": 5, "validation": 5, "identify": 6,
     "control": 6, "closed_loop": 7, "benchmark": 7, "fleet": 8, "plots": 8, "report": 9, "cli": 10,
 }

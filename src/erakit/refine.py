@@ -753,15 +753,6 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     # joint fit crawl, and the minimizers are those of the joint problem.
     nonlin = np.flatnonzero(free & ~sim.lin)
 
-    class _Projection:
-        """The linear solve at one set of nonlinear parameters (cached between fun and jac)."""
-
-        def __init__(self, x, th_prev):
-            th = th_prev.copy()
-            th[nonlin] = x
-            self.th, self.phis, self.bases, self.r = _project(sim, th)
-            self.x = x.copy()
-
     fixed_scale = scale is not None
     if scale is None:
         # first-pass weights: each output's noise std from its sample-to-sample changes (robust,
@@ -775,20 +766,25 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     for pass_ in ([1] if fixed_scale else [0, 1]):
         # the first pass (weights from the records' noise) only needs to find the basin; the
         # second, weighted by its residuals, converges
-        cache: dict[str, _Projection] = {}
+        # the linear solve at the latest nonlinear parameters, shared by fun and jac (a plain dict:
+        # no class or cycle that would keep the simulator's arrays alive after the fit)
+        cache: dict[str, Any] = {}
 
         def at(x, cache=cache):
-            if "p" not in cache or not np.array_equal(cache["p"].x, x):
-                cache["p"] = _Projection(x, cache["p"].th if "p" in cache else theta0)
-            return cache["p"]
+            if cache.get("x") is None or not np.array_equal(cache["x"], x):
+                th = (cache["th"] if "th" in cache else theta0).copy()
+                th[nonlin] = x
+                cache["th"], cache["phis"], cache["bases"], cache["r"] = _project(sim, th)
+                cache["x"] = x.copy()
+            return cache
 
         def fun(x, scale=scale):
-            return (at(x).r / scale[:, None]).ravel()
+            return (at(x)["r"] / scale[:, None]).ravel()
 
         def jac(x, scale=scale):
             proj = at(x)
-            Ja = -sim.nonlinear(proj.th, nonlin)                 # (n_nonlin, p, rows)
-            for a, Vt in enumerate(proj.bases):
+            Ja = -sim.nonlinear(proj["th"], nonlin)              # (n_nonlin, p, rows)
+            for a, Vt in enumerate(proj["bases"]):
                 Ja[:, a] -= (Ja[:, a] @ Vt.T) @ Vt   # Kaufman's approximation of the projected Jacobian
             return (Ja / scale[:, None]).reshape(nonlin.size, -1).T
 
@@ -805,7 +801,7 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
             n_eval += nfev
         else:
             proj = at(np.zeros(0))
-        theta0, R = proj.th, proj.r
+        theta0, R = proj["th"], proj["r"]
         new_scale = np.sqrt(np.mean(R ** 2, axis=1))
         new_scale = np.where(new_scale > 0, new_scale, 1.0)
         if pass_ == 0:
