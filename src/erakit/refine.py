@@ -657,12 +657,19 @@ def _least_squares_rows(Phi: NDArray[np.float64], y: NDArray[np.float64]) -> tup
     Householder QR of ``Phi^T`` (backward stable, no squared condition number); an SVD with
     a rank cut where the QR shows a (nearly) dependent column, e.g. a mode without response.
     """
-    if Phi.shape[0] == 0:
+    k = Phi.shape[0]
+    if k == 0:
         return np.zeros(0), np.zeros((0, Phi.shape[1]))
-    Q, R = la.qr(Phi.T, mode="economic", check_finite=False)
+    # LAPACK directly (geqrf on the Fortran-ordered Phi^T, orgqr): this runs at every evaluation,
+    # and scipy.linalg.qr's checks and wrapping cost more than the factorization of k x N
+    qr, tau, _, info = la.lapack.dgeqrf(Phi.T)
+    R = np.triu(qr[:k])
     d = np.abs(np.diag(R))
-    if d.min() > 1e-10 * d.max():
-        return solve_triangular(R, Q.T @ y, check_finite=False), Q.T
+    if info == 0 and d.min() > 1e-10 * d.max():
+        Q, _, info = la.lapack.dorgqr(qr, tau, overwrite_a=1)
+        if info == 0:
+            Qt = Q.T
+            return solve_triangular(R, Qt @ y, check_finite=False), Qt
     W, sv, Vt = np.linalg.svd(Phi, full_matrices=False)
     keep = sv > sv[0] * 1e-10 if sv[0] > 0 else np.zeros(sv.size, bool)
     W, sv, Vt = W[:, keep], sv[keep], Vt[keep]
