@@ -265,7 +265,7 @@ def hankel_svd(h: NDArray[np.float64], rows: int, cols: int, rank: int, *, metho
     cache = _REUSE.get()
     key = None
     if cache is not None and M1 + M2 <= _REUSE_MAX:
-        key = (hash(np.ascontiguousarray(h).tobytes()), h.shape, rows, cols, method, tol, seed)
+        key = (np.ascontiguousarray(h).tobytes(), h.shape, rows, cols, method, tol, seed)
         hit = cache.get(key)
         if hit is not None and hit.s.size >= rank:
             return replace(hit, U=hit.U[:, :rank], s=hit.s[:rank], V=hit.V[:, :rank])
