@@ -169,16 +169,12 @@ def load_csv(path: str | os.PathLike[str], *, inputs: Sequence[str], outputs: Se
         raise DataError(f"{path} has a header but no data rows")
     cols = [time] + inputs + outputs
     idx = [index[name] for name in cols]
-    try:  # the common case in one conversion; any bad cell is found and named by the loop below
+    try:  # the common case in one conversion; a bad cell is found and named by the loop below
         data = np.array([[row[j] for j in idx] for row in body], dtype=float)
-        if np.all(np.isfinite(data)):
-            q = len(inputs)
-            return Experiment(data[:, 0], data[:, 1:1 + q], data[:, 1 + q:], inputs=inputs, outputs=outputs,
-                              source=str(path))
+        clean = bool(np.all(np.isfinite(data)))
     except (ValueError, IndexError):
-        pass
-    data = np.empty((len(body), len(cols)))
-    for r, row in enumerate(body):
+        data, clean = np.empty((len(body), len(cols))), False
+    for r, row in enumerate(() if clean else body):
         for c, name in enumerate(cols):
             j = index[name]
             cell = row[j].strip() if j < len(row) else ""

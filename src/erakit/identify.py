@@ -247,15 +247,17 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
         if note:
             warnings_extra.append(note)
         if refinement is not None:
-            markov = est.h
+            markov, weights = est.h, refinement.noise_std
             if dead_times and all_steps:
                 stage("dead times by likelihood", "evaluations")
-                refinement = _search_delays(refinement, exps, infos, est_raw.h)
-                markov = est_raw.h
-            # the searches compare fits without their covariances: the chosen one gets its own, at
-            # the weights of its optimum (a warm start, a few evaluations)
+                searched = _search_delays(refinement, exps, infos, est_raw.h)
+                # settled on other dead times: the weights are estimated again there
+                markov, weights = est_raw.h, None if searched is not refinement else weights
+                refinement = searched
+            # the searches compare fits without their covariances: the chosen one is fitted once more
+            # with it (a warm start, a few evaluations)
             refinement = _refine_model(refinement.model, exps, infos, markov=markov, domain=refinement.domain,
-                                       scale=refinement.noise_std)
+                                       scale=weights)
             model = refinement.model.replace(uncertainty=refinement.uncertainty())
             refinement = replace(refinement, model=model)
     stage("fits and residual tests")
@@ -314,9 +316,10 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, mark
     tried = []
     rises = 0
     for n in candidates:
-        stage(f"maximum-likelihood refinement, order {n}", "evaluations")
         tried.append(n)
         r_n = res if n == n0 else realize(n)
+        # after the realization, whose ERA reports its own stage (Hankel products)
+        stage(f"maximum-likelihood refinement, order {n}", "evaluations")
         starts = [r_n.model]
         if best is not None and best[1] == n - 1:
             # also grow the best lower-order model by one mode: ERA's next state may sit on noise
@@ -380,6 +383,9 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
     likelihood-ratio margin, leaving it must beat that margin. No jump straight to
     zero from a longer dead time: the model without it has had the delay absorbed by
     a fast mode, and such a jump on measured data is wrong more often than right.
+
+    Returns ``ref`` itself if no dead time moved, else the last accepted candidate fit
+    (a screening fit: the caller refits it to convergence, with new weights).
     """
     model = ref.model
     # every trial is weighed with the incumbent's residual std, at which the incumbent's own
@@ -421,9 +427,6 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
                     new = d[side][i]
                     if not attempt(d, -lr if new == 0 else (lr if new - step == 0 else move)):
                         break
-    if best is not ref:
-        # final weights at the settled dead times
-        best = _refine_model(best.model, exps, infos, markov=markov, domain=ref.domain, covariance=False)
     return best
 
 

@@ -245,10 +245,11 @@ def _layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int):
     return lay, theta, fixed
 
 
-def _clamp(r: float) -> float:
-    """The pole parameter's usable range: above 6 the pole is at the origin for all purposes,
-    below -30 it is an integrator for all purposes (tau = 1e13 samples) but still 1 - z > 0."""
-    return min(max(r, -30.0), 6.0)
+def _clamp(r):
+    """The pole parameter's usable range (a number or an array): above 6 the pole is at the origin
+    for all purposes, below -30 it is an integrator for all purposes (tau = 1e13 samples) but
+    still 1 - z > 0."""
+    return np.clip(r, -30.0, 6.0)
 
 
 def _balanced(c, b):
@@ -445,11 +446,11 @@ class _Simulator:
         k = np.arange(n - 1)
         seqs = np.zeros((2 * ro.size + 4 * po.size, n))
         if ro.size:
-            zk = np.exp(-np.exp(np.clip(th[ro], -30.0, 6.0)))[:, None] ** k          # z^(k-1), k >= 1
+            zk = np.exp(-np.exp(_clamp(th[ro])))[:, None] ** k          # z^(k-1), k >= 1
             seqs[self.r_seq, 1:] = zk
             seqs[self.r_seq + 1, 2:] = k[1:] * zk[:, :-1]                            # (k-1) z^(k-2)
         if po.size:
-            zk = np.exp(-np.exp(np.clip(th[po], -30.0, 6.0)) + 1j * th[po + 1])[:, None] ** k
+            zk = np.exp(-np.exp(_clamp(th[po])) + 1j * th[po + 1])[:, None] ** k
             seqs[self.p_seq, 1:], seqs[self.p_seq + 1, 1:] = zk.real, zk.imag
             dz = k[1:] * zk[:, :-1]
             seqs[self.p_seq + 2, 2:], seqs[self.p_seq + 3, 2:] = dz.real, dz.imag
@@ -489,12 +490,12 @@ class _Simulator:
         G = np.zeros((lay.n_modal, p, self.n_rows))
         ro, po = self.r_off, self.p_off
         if ro.size:
-            rate = -np.exp(np.clip(th[ro], -30.0, 6.0))
+            rate = -np.exp(_clamp(th[ro]))
             G[ro] = (cr.T * (rate * np.exp(rate))[:, None])[:, :, None] * \
                 np.einsum("rj,arjn->ran", br, X[:, self.r_seq + 1])
             G[ro[:, None] + 1 + p + np.arange(q)] = cr.T[:, None, :, None] * X[:, self.r_seq].transpose(1, 2, 0, 3)
         if po.size:
-            rate = -np.exp(np.clip(th[po], -30.0, 6.0))
+            rate = -np.exp(_clamp(th[po]))
             zp = np.exp(rate + 1j * th[po + 1])
             Xp = X[:, self.p_seq + 2] + 1j * X[:, self.p_seq + 3]
             dp = (cp.T * zp[:, None])[:, :, None] * np.einsum("rj,arjn->ran", bp, Xp)
