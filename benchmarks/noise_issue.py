@@ -4,9 +4,8 @@ Run: python3 benchmarks/noise_issue.py [--seeds 10] [--coverage-seeds 100]
 
 Every identification is `erakit.identify(tests)` with no options, as
 `erakit identify FILES --inputs valve,speed --outputs superheat,power -o model.json` does,
-except the coverage rows marked "order 6 given", which pass order=6 as a user who knows
-the plant's order would (with the automatic order the two weakest modes are usually below
-the noise and there are fewer than six time constants to cover).
+except the coverage row marked "order 6 given", which passes order=6 (a shared-mode model
+of six states) as a user who knows the plant's order might.
 """
 
 from __future__ import annotations
@@ -17,7 +16,8 @@ import time
 import numpy as np
 
 import erakit as ek
-from erakit.benchmark import COOLING_TIME_CONSTANTS_S, cooling_plant, simulate_step_tests
+from erakit.benchmark import COOLING_INPUTS, COOLING_OUTPUTS, cooling_plant, simulate_step_tests
+from erakit.benchmark.plant import cooling_entries
 
 
 def score(levels, seeds, delays=(0.0, 0.0)):
@@ -36,11 +36,28 @@ def score(levels, seeds, delays=(0.0, 0.0)):
               f"dead times exact {ok_delay}/{seeds}  median time {np.median(times):.1f} s")
 
 
+def _true_time_constants():
+    """{"input -> output": sorted time constants (s)} of the benchmark plant, from its entries."""
+    out = {}
+    for (a, j), (_, den) in cooling_entries().items():
+        out[f"{COOLING_INPUTS[j]} -> {COOLING_OUTPUTS[a]}"] = np.sort(-1.0 / np.roots(den).real)
+    return out
+
+
 def coverage(seeds):
-    taus = np.array(COOLING_TIME_CONSTANTS_S)
+    """Coverage of the 95 % intervals of the four DC gains and the six time constants.
+
+    A time constant counts as covered when its channel's identified time constants (as many
+    as the plant has there, matched in sorted order) have intervals containing the truth; a
+    channel identified with another number of poles, or a model without per-channel modes
+    and other than six real ones, counts all its time constants as not covered.
+    """
+    truth = _true_time_constants()
+    taus = np.sort(np.concatenate(list(truth.values())))
     gain = cooling_plant().dc_gain()
     for label, kw in (("automatic order", {}), ("order 6 given", {"order": 6})):
         hit_g = n_g = hit_t = n_t = 0
+        structured = 0
         for seed in range(seeds):
             tests = simulate_step_tests(noise="measurement", level=0.02, seed=seed)
             unc = ek.identify(tests, **kw).model.uncertainty
@@ -48,13 +65,21 @@ def coverage(seeds):
             hit_g += int(np.sum(np.abs(g - gain) <= gh))
             n_g += 4
             t, th = np.array(unc["time_constants_s"]), np.array(unc["time_constants_ci95_s"])
-            if t.size == 6:
-                t_sorted = np.argsort(t)
-                hit_t += int(np.sum(np.abs(t[t_sorted] - taus) <= th[t_sorted]))
-                n_t += 6
-        tc = f"{100 * hit_t / n_t:.1f} % of {n_t}" if n_t else "n/a (no 6-mode model)"
+            chans = unc.get("time_constant_channels", [None] * t.size)
+            n_t += taus.size
+            if any(chans):
+                structured += 1
+                for name, true in truth.items():
+                    sel = [i for i, c in enumerate(chans) if c == name]
+                    if len(sel) == true.size:
+                        o = np.argsort(t[sel])
+                        hit_t += int(np.sum(np.abs(t[sel][o] - true) <= th[sel][o]))
+            elif t.size == taus.size:
+                o = np.argsort(t)
+                hit_t += int(np.sum(np.abs(t[o] - taus) <= th[o]))
         print(f"coverage of 95 % intervals, L = 0.02, {seeds} seeds, {label}: DC gains {100 * hit_g / n_g:.1f} % "
-              f"of {n_g}; time constants {tc}")
+              f"of {n_g}; time constants {100 * hit_t / n_t:.1f} % of {n_t} (per-channel models on "
+              f"{structured}/{seeds} seeds)")
 
 
 def paper(seeds):

@@ -152,6 +152,14 @@ def test_identify_with_validation_and_report_sections(tmp_path, capsys):
         assert f'id="{sid}"' in page, sid
     obj = json.loads(out.read_text())
     assert obj["output_delay"] == [7, 3] and "dc_gain_ci95" in obj["uncertainty"]
+    # the per-channel model won on BIC: the modes table names each mode's channel
+    assert set(obj["uncertainty"]["time_constant_channels"]) == {
+        "valve -> superheat", "speed -> superheat", "valve -> power", "speed -> power"}
+    assert "<th>channel</th>" in page and "<td>valve -&gt; power</td>" in page
+    shared = tmp_path / "shared.json"
+    code, stdout, err = run(["identify", *fit, *IO, "-o", str(shared), "--structure", "shared"], capsys)
+    assert code == 0, err
+    assert not any(json.loads(shared.read_text())["uncertainty"]["time_constant_channels"])
 
 
 def test_validate_file_with_wrong_columns(step_files, tmp_path, capsys):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from erakit import DataError, Experiment, identify, load_model, step_fit
+from erakit import DataError, Experiment, ParameterError, identify, load_model, step_fit
 from erakit.benchmark import cooling_plant, simulate_step_tests
 from erakit.markov import estimate_dead_times, markov_from_experiments
 from erakit.validation import residual_tests
@@ -161,3 +161,44 @@ def test_progress_reports_stages_and_work_then_clears_its_line():
     with Progress(quiet):                               # short work: nothing before 1 s
         identify(simulate_step_tests())
     assert quiet.getvalue() == ""
+
+
+def test_per_channel_structure_wins_on_the_benchmark_and_covers_its_time_constants(plant_d):
+    from erakit.benchmark import cooling_entries
+
+    tests = simulate_step_tests(noise="measurement", level=0.02, seed=0)
+    ident = identify(tests)
+    assert "orders [[1, 1], [2, 2]]" in ident.era.order.reason and "BIC" in ident.era.order.reason
+    unc = ident.model.uncertainty
+    tau, hw, chans = (np.array(unc["time_constants_s"]), np.array(unc["time_constants_ci95_s"]),
+                      unc["time_constant_channels"])
+    names_in, names_out = ident.model.inputs, ident.model.outputs
+    for (a, j), (_, den) in cooling_entries().items():
+        true = np.sort(-1 / np.roots(den).real)
+        sel = [i for i, c in enumerate(chans) if c == f"{names_in[j]} -> {names_out[a]}"]
+        est = np.sort(tau[sel])
+        assert est.size == true.size
+        # one seed: within 2.5 half-widths (coverage over 100 seeds is benchmarks/noise_issue.py's)
+        assert np.all(np.abs(est - true) <= 2.5 * hw[sel][np.argsort(tau[sel])]), (a, j, est, true)
+    shared = identify(tests, structure="shared")
+    assert shared.model.n_states == 4 and not any(shared.model.uncertainty["time_constant_channels"])
+    assert step_fit(ident.model, plant_d).min() > step_fit(shared.model, plant_d).min()
+
+
+def test_channel_without_coupling_loses_its_pole():
+    from erakit import StateSpaceModel
+
+    # superheat does not see the speed at all
+    A = np.diag([np.exp(-1 / 45), np.exp(-1 / 26), np.exp(-1 / 68), np.exp(-1 / 80)])
+    B = np.array([[1.0, 0], [1.0, 0], [1.0, 0], [0, 1.0]])
+    C = np.array([[-0.12, 0, 0, 0], [0, -1.5, 2.5, 0.27]])
+    plant = StateSpaceModel(A, B, C, np.zeros((2, 2)), dt=1.0, inputs=("valve", "speed"),
+                            outputs=("superheat", "power"))
+    tests = simulate_step_tests(noise="measurement", level=0.02, seed=1, plant=plant)
+    ident = identify(tests, structure="channels")
+    assert "orders [[1, 0], [2, 1]]" in ident.era.order.reason
+
+
+def test_structure_is_checked():
+    with pytest.raises(ParameterError, match="structure"):
+        identify(simulate_step_tests(noise="measurement", level=0.02), structure="diagonal")

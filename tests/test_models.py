@@ -159,3 +159,21 @@ def test_model_file_not_json(tmp_path):
         load_model(p)
     with pytest.raises(ModelFileError, match="cannot read"):
         load_model(tmp_path / "missing.json")
+
+
+def test_simulation_by_blocks_matches_the_sample_loop(rng):
+    # modal blocks (real, pair), a Jordan block and a coupled 3-state block, from a nonzero state
+    from scipy.linalg import block_diag
+
+    from erakit.models import _lsim
+    A = block_diag([[0.97]], [[0.8, -0.3], [0.3, 0.8]], [[0.9, 1.0], [0.0, 0.9]], 0.4 * rng.standard_normal((3, 3)),
+                   [[-0.5]])
+    n = A.shape[0]
+    B, C, D = rng.standard_normal((n, 2)), rng.standard_normal((2, n)), rng.standard_normal((2, 2))
+    u, x0 = rng.standard_normal((400, 2)), rng.standard_normal(n)
+    X, x = np.empty((400, n)), x0.copy()
+    for k in range(400):
+        X[k] = x
+        x = A @ x + B @ u[k]
+    y = X @ C.T + u @ D.T
+    np.testing.assert_allclose(_lsim(A, B, C, D, u, x0), y, rtol=0, atol=1e-11 * np.abs(y).max())

@@ -145,3 +145,77 @@ def test_screening_fit_without_covariance_claims_no_interval():
     assert quick.cost == pytest.approx(full.cost, rel=1e-9)
     assert np.isfinite(full.time_constant_interval()[1]).all()
     assert np.isinf(quick.time_constant_interval()[1]).all() and np.isnan(quick.covariance).all()
+
+
+def _channel_case():
+    """A 2x2 transfer-function matrix: one pole in (0, 0), a pair in (0, 1), two real poles in (1, 0),
+    and (1, 1) sharing (0, 0)'s pole value exactly; raw step records of both inputs, with dead times."""
+    A = np.zeros((6, 6))
+    A[0, 0], A[1:3, 1:3], A[3, 3], A[4, 4], A[5, 5] = 0.9, [[0.8, -0.3], [0.3, 0.8]], 0.95, 0.7, 0.9
+    B = np.zeros((6, 2))
+    B[0, 0], B[1:3, 1], B[3, 0], B[4, 0], B[5, 1] = 1.0, [0.4, 0.1], 0.5, -0.3, 0.2
+    C = np.zeros((2, 6))
+    C[0, 0], C[0, 1:3], C[1, 3], C[1, 4], C[1, 5] = 1.0, [1.0, 0.5], 1.0, 2.0, 1.5
+    return StateSpaceModel(A, B, C, np.zeros((2, 2)), dt=1.0, output_delay_s=[1.0, 2.0])
+
+
+def test_channel_structure_is_read_from_the_zeros_even_with_a_shared_pole_value():
+    from erakit.refine import _layout_from
+
+    lay, th, fixed = _layout_from(_channel_case(), np.zeros((2, 2), bool), 2)
+    # every mode connects one input to one output, including the two modes with z = 0.9
+    assert lay.outs.sum(axis=1).tolist() == [1] * 5 and lay.ins.sum(axis=1).tolist() == [1] * 5
+    channels = sorted((int(np.argmax(o)), int(np.argmax(i)), k) for o, i, k in zip(lay.outs, lay.ins, lay.kinds))
+    assert channels == [(0, 0, "real"), (0, 1, "pair"), (1, 0, "real"), (1, 0, "real"), (1, 1, "real")]
+    # identifiable parameters: real mode 2 (pole, residue), pair 4, per output its 2 offsets
+    assert lay.free_per_output().tolist() == [2 + 4 + 2, 2 + 2 + 2 + 2]
+    # no input-vector entry is a parameter (the one nonzero is fixed for scale) and masked ones are fixed
+    assert int((~fixed).sum()) == 5 + 1 + 5 + 1  # poles (a pair has two), one residue each (a pair two)
+
+
+@pytest.mark.parametrize("raw", [True, False])
+def test_simulator_jacobian_of_a_channel_model(raw):
+    from erakit.refine import _layout_from, _Simulator
+
+    m = _channel_case()
+    n = 150
+    us = [np.outer(np.arange(n) >= 10, [1.0, 0]), np.outer(np.arange(n - 30) >= 5, [0, 2.0])]
+    ys = [m.simulate(u, deviation=True) + [1.0, -2.0] for u in us]
+    lay, th, fixed = _layout_from(m, np.zeros((2, 2), bool), 2)
+    if raw:
+        th = np.concatenate([th, [1.0, -2.0, 1.0, -2.0]])
+    sim = _Simulator(lay, us, ys, 512, m.input_delay, m.output_delay, raw)
+    assert np.abs(sim.residuals(th)).max() < 1e-10
+    # output 0 is linear in its two modes' residues only (and its offsets), not in output 1's modes
+    assert sim.lin_cols[0].size == 3 + (2 if raw else 0)
+    at = th + 0.01 * ~np.concatenate([fixed, np.zeros(th.size - fixed.size, bool)])
+    J = sim.jacobian(at)
+    h = 1e-6
+    for k in range(th.size):
+        step = np.zeros(th.size)
+        step[k] = h
+        fd = (sim.residuals(at + step) - sim.residuals(at - step)) / (2 * h)
+        if k < fixed.size and fixed[k] and not sim.lin[k]:
+            continue  # a masked or scale-fixed entry: not a parameter
+        assert np.abs(fd - J[:, :, k]).max() <= 1e-6 * max(1.0, np.abs(J[:, :, k]).max()), k
+
+
+def test_channel_growth_offer_is_the_projected_fit():
+    from erakit.refine import channel_model, extend_channels
+
+    tests = simulate_step_tests(noise="measurement", level=0.02, seed=3)
+    infos = [analyze_experiment(e) for e in tests]
+    shared = identify(tests, structure="shared").model
+    ref = refine(channel_model(shared, np.ones((2, 2))), tests, infos, domain="raw", covariance=False)
+    offers = extend_channels(ref, tests, infos)
+    assert sorted(offers) == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    for (a, j), g in offers.items():
+        # the grown model, linear parameters solved and poles held (one evaluation), fits exactly as offered
+        held = refine(g.model, tests, infos, domain="raw", scale=ref.noise_std, max_nfev=1, covariance=False)
+        np.testing.assert_allclose(held.residual_rms, g.residual_rms, rtol=1e-9)
+        assert g.residual_rms[a] <= ref.residual_rms[a] * (1 + 1e-12)
+        assert np.array_equal(g.residual_rms[1 - a], ref.residual_rms[1 - a])
+    # one pole cannot make speed -> power's lead-lag step response (it overshoots): a second pole
+    # there helps far more than anywhere on superheat, whose channels are first order
+    gain = {k: 1 - g.residual_rms[k[0]] / ref.residual_rms[k[0]] for k, g in offers.items()}
+    assert gain[(1, 1)] > 0.2 and gain[(1, 1)] > 100 * max(gain[(0, 0)], gain[(0, 1)])

@@ -74,6 +74,9 @@ def _build() -> _Parser:
     p.add_argument("--cols", type=int, help="Hankel block columns (default: from the data)")
     p.add_argument("--no-refine", action="store_true", help="skip the maximum-likelihood refinement")
     p.add_argument("--no-dead-times", action="store_true", help="do not estimate dead times (step tests)")
+    p.add_argument("--structure", default="auto", choices=["auto", "shared", "channels"],
+                   help="modes shared by all channels, poles of their own per channel, or the better by BIC "
+                        "(default auto)")
     p.add_argument("--validate", nargs="+", default=[], metavar="FILE",
                    help="held-out CSV records to score the model on (not used for fitting)")
     p.add_argument("-o", "--output", required=True, help="model file to write (JSON, erakit-model/1)")
@@ -152,7 +155,8 @@ def _identify(args: argparse.Namespace) -> int:
     # long identifications (huge records) report their stage on a terminal
     with Progress(sys.stderr) if sys.stderr.isatty() else contextlib.nullcontext():
         ident = identify(exps, method=args.method, order=order, rows=args.rows, cols=args.cols,
-                         refine=not args.no_refine, dead_times=not args.no_dead_times, validate=held)
+                         refine=not args.no_refine, dead_times=not args.no_dead_times, structure=args.structure,
+                         validate=held)
     html = None
     if rep is not None:
         from .report import identification_report

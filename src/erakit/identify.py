@@ -25,13 +25,15 @@ from .hankel import reused_svds
 from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, markov_from_experiments,
                      markov_noise_std, okid, remove_dead_times, step_deficit)
 from .models import StateSpaceModel
-from .refine import Refinement, extend, noise_domain, refine as _refine_model
+from .refine import Refinement, channel_model, extend, extend_channels, noise_domain, refine as _refine_model
 from .validation import ResidualTests, residual_tests, simulation_fit
 
 __all__ = ["Identification", "identify", "METHODS"]
 
 #: Values of ``method`` accepted by :func:`identify`.
 METHODS = ("auto", "step", "impulse", "okid", "era-dc")
+#: Values of ``structure`` accepted by :func:`identify`.
+STRUCTURES = ("auto", "shared", "channels")
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,7 +103,8 @@ class Identification:
 def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "auto",
              order: int | str = "auto", rows: int | None = None, cols: int | None = None,
              svd: str = "auto", max_order: int | None = None, refine: bool = True,
-             dead_times: bool = True, validate: Sequence[Experiment] = (), provenance: Mapping[str, Any] | None = None) -> Identification:
+             dead_times: bool = True, structure: str = "auto", validate: Sequence[Experiment] = (),
+             provenance: Mapping[str, Any] | None = None) -> Identification:
     """Identify a MIMO state-space model from step and/or impulse tests.
 
     Parameters
@@ -124,6 +127,13 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
         Estimate input and output dead times from step tests (default) and carry them
         in the model instead of spending states on them; on noisy data each output's
         dead time is then settled by likelihood among its neighbours.
+    structure : {"auto", "shared", "channels"}
+        ``"shared"``: every mode may drive every channel (ERA's realization, refined).
+        ``"channels"``: every channel (output, input) gets poles of its own, a
+        transfer-function matrix in state-space form (:func:`~erakit.refine.channel_model`),
+        each channel's order grown by BIC. ``"auto"`` (default, with an automatic order
+        and refinement): both, and the better BIC wins; thermal plants whose paths have
+        their own time constants get all of them, with intervals, from fewer parameters.
     validate : sequence of Experiment
         Held-out records (any excitation, same signals and dt): the model is scored
         on them, not fitted to them.
@@ -151,6 +161,7 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
     (6, 'step')
     """
     check_choice(method, "method", METHODS)
+    check_choice(structure, "structure", STRUCTURES)
     exps = [experiments] if isinstance(experiments, Experiment) else list(experiments)
     if not exps:
         raise DataError("no experiment given")
@@ -254,6 +265,27 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
                 # settled on other dead times: the weights are estimated again there
                 markov, weights = est_raw.h, None if searched is not refinement else weights
                 refinement = searched
+            if structure == "channels" or (structure == "auto" and order == "auto"):
+                if weights is None:  # the dead-time search's screening fit: converged, to compare BICs fairly
+                    refinement = _refine_model(refinement.model, exps, infos, markov=markov,
+                                               domain=refinement.domain, covariance=False)
+                    weights = refinement.noise_std
+                stage("per-channel models (transfer-function matrix)", "evaluations")
+                p_, q_ = model.n_outputs, model.n_inputs
+                cap = max_order or max(3 * p_ * q_, refinement.model.n_states + p_ * q_)
+                found_ch = _select_channels(refinement, exps, infos, markov=markov, domain=domain, max_states=cap)
+                if found_ch is not None and (structure == "channels" or found_ch[1] < _bic(refinement)):
+                    ch_ref, ch_bic, ch_orders = found_ch
+                    how = ("asked for" if structure == "channels" else
+                           f"fit better by BIC ({ch_bic:.1f} against {_bic(refinement):.1f} with "
+                           f"{refinement.model.n_states} shared modes)")
+                    reason = (f"{res.order.reason}; poles of their own per channel (orders {ch_orders.tolist()}, "
+                              f"outputs by rows) {how}")
+                    res = replace(res, order=replace(res.order, order=ch_ref.model.n_states, rule="bic",
+                                                     reason=reason))
+                    refinement = replace(ch_ref, model=ch_ref.model.replace(provenance={
+                        **ch_ref.model.provenance, "order_rule": "bic", "order_reason": reason}))
+                    weights = ch_ref.noise_std
             # the searches compare fits without their covariances: the chosen one is fitted once more
             # with it (a warm start, a few evaluations)
             refinement = _refine_model(refinement.model, exps, infos, markov=markov, domain=refinement.domain,
@@ -323,12 +355,14 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, mark
         starts = [r_n.model]
         if best is not None and best[1] == n - 1:
             # also grow the best lower-order model by one mode: ERA's next state may sit on noise
-            starts.append(extend(best[3], exps, infos)
+            starts.append(extend(best[3], exps, infos).model
                           .replace(provenance=r_n.model.provenance))
         ref = None
         for start in starts:
             try:
-                trial = _refine_model(start, exps, infos, markov=markov, domain=domain, covariance=False)
+                # two starts race on a budget; only the better one is refined to the end
+                trial = _refine_model(start, exps, infos, markov=markov, domain=domain, covariance=False,
+                                      max_nfev=RACE if len(starts) > 1 else 100)
             except ErakitError as exc:
                 notes.append(f"order {n}: {exc}")
                 continue
@@ -336,9 +370,15 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, mark
                 ref = trial
         if ref is None:
             continue
+        if not ref.converged:
+            try:
+                ref = _refine_model(ref.model, exps, infos, markov=markov, domain=domain, covariance=False)
+            except ErakitError as exc:
+                notes.append(f"order {n}: {exc}")
+                continue
         if ref.cost > ref.initial_cost:
             continue
-        bic = _bic(ref, n, p, q, len(exps))
+        bic = _bic(ref)
         if best is not None and bic >= best[0]:
             rises += 1
             if rises >= patience:
@@ -357,6 +397,10 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, mark
         ref = replace(ref, model=ref.model.replace(provenance={**ref.model.provenance, "order_rule": "bic",
                                                                "order_reason": reason}))
     return r_n, ref, None
+
+
+#: Evaluations each of two competing starting models gets before the better is refined on.
+RACE = 10
 
 
 def _fit_domain(markov: NDArray[np.float64], infos: Sequence[TestInfo]) -> str:
@@ -430,12 +474,98 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
     return best
 
 
-def _bic(ref: Refinement, n: int, p: int, q: int, n_exp: int) -> float:
+def _bic_per_output(ref: Refinement) -> NDArray[np.float64]:
+    """Each output's share of BIC = sum_outputs N log(SSE/N) + k log(N_total), with k the
+    identifiable parameters (for shared modes n (p + q) + free D entries + p per experiment)."""
     lay = ref._layout
-    n_res = ref.n_residuals
-    k = n * (p + q) + int(lay.d_mask.sum()) + n_exp * p
-    per_out = n_res / p
-    return float(per_out * np.sum(np.log(ref.noise_std ** 2)) + k * np.log(n_res))
+    per_out = ref.n_residuals / lay.p
+    return per_out * np.log(ref.residual_rms ** 2) + lay.free_per_output() * np.log(ref.n_residuals)
+
+
+def _bic(ref: Refinement) -> float:
+    return float(np.sum(_bic_per_output(ref)))
+
+
+def _select_channels(shared: Refinement, exps, infos, *, markov, domain: str, max_states: int):
+    """The best transfer-function-matrix model (poles of its own per channel), grown by BIC.
+
+    Starts from one pole per channel (each channel of the refined shared-mode model reduced
+    on its own). Each round offers every channel one more real pole
+    (:func:`~erakit.refine.extend`, which places it with the other poles held: an upper
+    bound of the refined cost), takes for each output the channel whose offer lowers that
+    output's BIC most, and refines the grown model; an output whose refined BIC did not
+    fall keeps its former channels. The outputs share no parameters, so their choices are
+    independent. Last, a channel whose single pole the data do not need is dropped.
+    Returns the refinement (no covariance), its BIC and the orders, or None.
+    """
+    p, q = shared.model.n_outputs, shared.model.n_inputs
+    log_n = np.log(shared.n_residuals)
+    per_out = shared.n_residuals / p
+    # every fit is weighed as the shared model's fit was (the outputs decouple, so the weights
+    # do not move the optimum; they keep the solver's tolerances comparable)
+    scale = shared.noise_std
+
+    def fit(start, max_nfev=100):
+        try:
+            return _refine_model(start, exps, infos, markov=markov, domain=domain, scale=scale,
+                                 covariance=False, max_nfev=max_nfev)
+        except ErakitError:
+            return None
+
+    orders = np.ones((p, q), dtype=np.int64)
+    best = fit(channel_model(shared.model, orders))
+    if best is None:
+        return None
+    crit = _bic_per_output(best)
+    while orders.sum() < max_states:
+        offers: list[tuple[float, int, StateSpaceModel] | None] = [None] * p
+        k_now = best._layout.free_per_output()
+        for (a, j), grown in extend_channels(best, exps, infos).items():
+            gain = crit[a] - (per_out * np.log(grown.residual_rms[a] ** 2) + (k_now[a] + 2) * log_n)
+            if gain > 0 and (offers[a] is None or gain > offers[a][0]):
+                offers[a] = (gain, j, grown.model)
+        if not any(offers):
+            break
+        new_orders = orders.copy()
+        for a, o in enumerate(offers):
+            if o is not None:
+                new_orders[a, o[1]] += 1
+        trial = fit(channel_model([o[2] if o else best.model for o in offers], new_orders))
+        if trial is None:
+            break
+        offered = np.array([o is not None for o in offers])
+        better = offered & (_bic_per_output(trial) < crit)
+        if not better.any():
+            break
+        # outputs whose BIC did not fall keep their channels (and fit) from the incumbent; those
+        # not offered anything were refitted from where they were
+        orders = np.where(better[:, None], new_orders, orders)
+        if np.array_equal(better, offered):
+            best = trial
+        else:
+            best = fit(channel_model([trial.model if b else best.model for b in better], orders), max_nfev=3)
+            if best is None:
+                return None
+        crit = _bic_per_output(best)
+    # a channel the data show no coupling in is better without its pole; on measured records, one
+    # whose single pole moves its output by many noise levels within the record (a first-order
+    # step response is largest at its end) cannot be, and is not tried
+    swing = np.zeros((p, q))
+    if best.domain == "raw":
+        step = np.max([np.max(np.abs(e.u - i.u0), axis=0) for e, i in zip(exps, infos)], axis=0)
+        n_max = max(e.n_samples for e in exps)
+        swing = np.abs(best.model.step_response(n_max)[-1]) * step[None, :]
+    for a, j in np.argwhere(orders == 1):
+        fewer = orders.copy()
+        fewer[a, j] = 0
+        if not fewer[a].any() or swing[a, j] > 10 * best.residual_rms[a]:
+            continue
+        trial = fit(channel_model(best.model, fewer), max_nfev=5)
+        if trial is not None and _bic_per_output(trial)[a] < crit[a]:
+            best, crit, orders = trial, _bic_per_output(trial), fewer
+    # its own residual std as the weights from here on (the dead-time search and the final fit
+    # weigh by them), not the shared model's
+    return replace(best, noise_std=best.residual_rms), float(crit.sum()), orders
 
 
 def _warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate, exps: list[Experiment],

@@ -633,19 +633,50 @@ def _mode(z: complex, dt: float) -> Mode:
 
 
 def _lsim(A: NDArray, B: NDArray, C: NDArray, D: NDArray, u: NDArray, x0: NDArray) -> NDArray:
-    """Discrete simulation; the state loop runs on (N, n) products, the output in one product."""
-    N = u.shape[0]
-    n = A.shape[0]
-    if n == 0:
+    """Discrete simulation from state ``x0``; the output in one product of the state sequence."""
+    if A.shape[0] == 0:
         return u @ D.T
+    return _states(A, u @ B.T, x0.astype(float)) @ C.T + u @ D.T
+
+
+def _states(A: NDArray, Bu: NDArray, x0: NDArray) -> NDArray:
+    """The states ``X[k]`` of ``x[k+1] = A x[k] + Bu[k]``, ``X[0] = x0``.
+
+    The groups of states ``A`` couples (its connected components) run separately; a group of
+    one or two states with well-conditioned eigenvectors (every mode of a modal-form model) is
+    diagonalized and each eigen-coordinate runs as a first-order recursion in compiled code
+    (``scipy.signal.lfilter``), the rest in a loop over samples.
+    """
+    from scipy.signal import lfilter
+    from scipy.sparse.csgraph import connected_components
+    N, n = Bu.shape
     X = np.empty((N, n))
-    Bu = u @ B.T
-    x = x0.astype(float)
-    At = A.T
-    for k in range(N):
-        X[k] = x
-        x = x @ At + Bu[k]
-    return X @ C.T + u @ D.T
+    n_comp, label = connected_components((A != 0) | (A.T != 0), directed=False)
+    rest = []
+    for c in range(n_comp):
+        idx = np.flatnonzero(label == c)
+        if idx.size <= 2:
+            lam, V = np.linalg.eig(A[np.ix_(idx, idx)])
+            if np.linalg.cond(V) < 1e6:
+                if not np.iscomplexobj(lam) or not lam.imag.any():
+                    lam, V = lam.real, V.real
+                W = np.linalg.solve(V, Bu[:, idx].T)               # (k, N) eigen-coordinates
+                w0 = np.linalg.solve(V, x0[idx])
+                # z[k] = lam z[k-1] + w[k-1], z[0] = w0 (the filter's initial state)
+                Z = np.array([lfilter([0.0, 1.0], [1.0, -lam[i]], W[i], zi=w0[i: i + 1])[0]
+                              for i in range(idx.size)])
+                X[:, idx] = (V @ Z).real.T
+                continue
+        rest.extend(idx.tolist())
+    if rest:
+        r = np.array(rest)
+        Ar, Bur, x = A[np.ix_(r, r)].T, Bu[:, r], x0[r]
+        Xr = np.empty((N, r.size))
+        for k in range(N):
+            Xr[k] = x
+            x = x @ Ar + Bur[k]
+        X[:, r] = Xr
+    return X
 
 
 def _shift_columns(v: NDArray, delay: NDArray, fill: Any = 0.0) -> NDArray:

@@ -47,18 +47,25 @@ from scipy.linalg import solve_triangular
 
 from ._progress import tick
 from .data import Experiment, TestInfo
-from .exceptions import ParameterError
+from .exceptions import ModelError, ParameterError
 from .markov import markov_noise_std, tail_residual
 from .models import StateSpaceModel
+from .reduction import _MINIMAL_TOL, _balance, _balanced_parts
 
-__all__ = ["Refinement", "refine", "extend", "noise_domain"]
+__all__ = ["Growth", "Refinement", "channel_model", "extend", "extend_channels", "noise_domain", "refine"]
 
 Z95 = 1.959963984540054
 
 
 @dataclass(frozen=True)
 class _Layout:
-    """Where each mode's parameters sit in the parameter vector."""
+    """Where each mode's parameters sit in the parameter vector, and which channels each mode drives.
+
+    ``outs[m]`` and ``ins[m]`` are the outputs and inputs mode ``m`` connects: every one for
+    a shared mode (ERA's realization), one of each for a mode of a single channel (the
+    transfer-function-matrix structure, :func:`channel_model`). Entries outside them stay
+    exactly zero and are not parameters.
+    """
     kinds: tuple[str, ...]      # "real" or "pair" per mode
     offsets: tuple[int, ...]    # start of each mode's block
     n_modal: int                # parameters of the modes
@@ -66,10 +73,22 @@ class _Layout:
     p: int
     q: int
     n_exp: int
+    outs: NDArray[np.bool_]     # (modes, p)
+    ins: NDArray[np.bool_]      # (modes, q)
 
     @property
     def n_params(self) -> int:
         return self.n_modal + int(self.d_mask.sum()) + self.n_exp * self.p
+
+    def free_per_output(self) -> NDArray[np.int64]:
+        """Identifiable parameters that shape each output: its modes' poles, output and input
+        vectors (less the one entry that fixes the scale), its D row and offsets. A mode shared
+        by several outputs is counted once, at the first of them, so the sum is the total."""
+        k = self.d_mask.sum(axis=1) + self.n_exp
+        for kind, o, i in zip(self.kinds, self.outs, self.ins):
+            w = 1 if kind == "real" else 2
+            k[int(np.argmax(o))] += w * (1 + int(o.sum()) + int(i.sum()) - 1)
+        return k.astype(np.int64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,7 +104,8 @@ class Refinement:
     domain : str
         ``"raw"`` (measured outputs fitted) or ``"differenced"``.
     noise_std : ndarray, shape (p,)
-        Residual standard deviation per output, in the fitted domain.
+        Residual standard deviation per output, in the fitted domain (the weights
+        given, for a fit with fixed ``scale``).
     covariance : ndarray
         Asymptotic covariance of the parameter vector.
     y0 : ndarray, shape (n_experiments, p)
@@ -93,6 +113,10 @@ class Refinement:
     n_iterations : int
     n_residuals : int
         Number of fitted residuals (samples x outputs).
+    residual_rms : ndarray, shape (p,)
+        Root-mean-square residual per output at the optimum (what likelihoods compare).
+    converged : bool
+        The solver stopped on its tolerances, not on ``max_nfev``.
     """
 
     model: StateSpaceModel
@@ -104,6 +128,8 @@ class Refinement:
     y0: NDArray[np.float64]
     n_iterations: int
     n_residuals: int
+    residual_rms: NDArray[np.float64]
+    converged: bool
     _theta: NDArray[np.float64]
     _layout: _Layout
     _null: NDArray[np.float64]       # directions of theta the data do not determine
@@ -159,6 +185,21 @@ class Refinement:
         val, half = self._interval(fz)
         return val[:, 0], half[:, 0], val[:, 1], half[:, 1]
 
+    def mode_channels(self, kind: str | None = None) -> list[str | None]:
+        """Per mode (slowest first; only ``"real"`` or ``"pair"`` modes if ``kind`` is given), the
+        channel it belongs to as ``"input -> output"``, or None for a mode shared by every channel."""
+        lay, m = self._layout, self.model
+        out = []
+        for k, o, i in zip(lay.kinds, lay.outs, lay.ins):
+            if kind is not None and k != kind:
+                continue
+            if o.all() and i.all():
+                out.append(None)
+            else:
+                out.append(", ".join(m.inputs[j] for j in np.flatnonzero(i)) + " -> "
+                           + ", ".join(m.outputs[a] for a in np.flatnonzero(o)))
+        return out
+
     def uncertainty(self) -> dict[str, Any]:
         """The 95 % intervals as a JSON-ready mapping (stored in the model file)."""
         g, gh = self.dc_gain_interval()
@@ -170,7 +211,9 @@ class Refinement:
             "fitted_records": self.domain,
             "dc_gain": g.tolist(), "dc_gain_ci95": gh.tolist(),
             "time_constants_s": tau.tolist(), "time_constants_ci95_s": th.tolist(),
+            "time_constant_channels": self.mode_channels("real"),
             "frequencies_hz": f.tolist(), "frequencies_ci95_hz": fh.tolist(),
+            "frequency_channels": self.mode_channels("pair"),
             "damping_ratios": z.tolist(), "damping_ratios_ci95": zh.tolist(),
             "residual_std": self.noise_std.tolist(),
         }
@@ -193,27 +236,49 @@ def noise_domain(h: NDArray[np.float64]) -> str:
     return "raw" if rho < -0.25 else "differenced"
 
 
+def _modal_blocks(model: StateSpaceModel):
+    """Eigenvalues, modal input rows, output columns and each mode's channel masks.
+
+    The states are split into the groups ``A`` couples (connected components of its
+    nonzero pattern) and each group is diagonalized on its own: a block-diagonal model
+    of separate channels then keeps its exact zeros even where two channels share a
+    pole value (an eigenvector basis of a repeated eigenvalue would mix them).
+    """
+    groups = _components(model)
+    lams, Bms, Cms, outs, ins = [], [], [], [], []
+    for idx in groups:
+        lam, Psi = np.linalg.eig(model.A[np.ix_(idx, idx)])
+        Bb, Cb = model.B[idx], model.C[:, idx]
+        lams.append(lam)
+        Bms.append(np.linalg.solve(Psi, Bb))
+        Cms.append(Cb @ Psi)
+        outs += [np.any(Cb != 0, axis=1)] * idx.size
+        ins += [np.any(Bb != 0, axis=0)] * idx.size
+    return (np.concatenate(lams), np.vstack(Bms), np.hstack(Cms), np.array(outs).reshape(-1, model.n_outputs),
+            np.array(ins).reshape(-1, model.n_inputs), np.repeat(np.arange(len(groups)), [g.size for g in groups]))
+
+
 def _layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int):
-    lam, Psi = np.linalg.eig(model.A)
-    Bm = np.linalg.solve(Psi, model.B)
-    Cm = model.C @ Psi
+    lam, Bm, Cm, out_mask, in_mask, group = _modal_blocks(model)
     p, q = model.n_outputs, model.n_inputs
-    order = np.argsort(-np.abs(lam))
-    kinds, offsets, theta, done = [], [], [], set()
+    order = np.argsort(-np.abs(lam), kind="stable")
+    kinds, offsets, theta, done, outs, ins = [], [], [], set(), [], []
     pos = 0
     for i in order:
         if i in done:
             continue
         z = lam[i]
         done.add(i)
+        o_m, i_m = out_mask[i], in_mask[i]
         if abs(z.imag) > 1e-9 * max(1, abs(z)):
-            j = next(k for k in order if k not in done and abs(lam[k] - np.conj(z)) < 1e-6 * max(1, abs(z)))
+            j = next(k for k in order if k not in done and group[k] == group[i]
+                     and abs(lam[k] - np.conj(z)) < 1e-6 * max(1, abs(z)))
             done.add(j)
             if z.imag < 0:
                 i, z = j, lam[j]
             s = np.log(z)
             r = math.log(max(-s.real, 1e-4))  # unstable pairs start just inside the unit circle
-            c, b = _balanced(Cm[:, i], Bm[i])
+            c, b = _balanced(Cm[:, i] * o_m, Bm[i] * i_m)
             theta += [r, s.imag, *c.real, *c.imag, *b.real, *b.imag]
             kinds.append("pair")
             offsets.append(pos)
@@ -223,22 +288,28 @@ def _layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int):
             # the parameterization keeps it there and the fit decides where it goes
             zr = float(np.clip(abs(z.real), 1e-3, 1 - 1e-4))
             r = math.log(-math.log(zr))
-            c, b = _balanced(Cm[:, i].real, Bm[i].real)
+            c, b = _balanced(Cm[:, i].real * o_m, Bm[i].real * i_m)
             theta += [r, *c, *b]
             kinds.append("real")
             offsets.append(pos)
             pos += 1 + p + q
+        outs.append(o_m)
+        ins.append(i_m)
     theta += list(model.D[free_d])
-    lay = _Layout(tuple(kinds), tuple(offsets), pos, free_d, p, q, n_exp)
+    lay = _Layout(tuple(kinds), tuple(offsets), pos, free_d, p, q, n_exp,
+                  np.array(outs, dtype=bool).reshape(-1, p), np.array(ins, dtype=bool).reshape(-1, q))
     theta = np.array(theta, dtype=float)
-    # c b^T is invariant under c -> a c, b -> b / a: fix the largest entry of each b
+    # c b^T is invariant under c -> a c, b -> b / a: fix the largest entry of each b; entries
+    # outside a mode's channels are not parameters at all
     fixed = np.zeros(theta.size, bool)
-    for kind, o in zip(kinds, offsets):
+    for kind, o, om, im in zip(kinds, offsets, lay.outs, lay.ins):
+        w = 1 if kind == "real" else 2
+        jc, jb = o + w, o + w + w * p
+        fixed[jc: jb] = ~np.tile(om, w)
+        fixed[jb: jb + w * q] = ~np.tile(im, w)
         if kind == "real":
-            jb = o + 1 + p
             fixed[jb + int(np.argmax(np.abs(theta[jb: jb + q])))] = True
         else:
-            jb = o + 2 + 2 * p
             mag = np.hypot(theta[jb: jb + q], theta[jb + q: jb + 2 * q])
             j = int(np.argmax(mag))
             fixed[jb + j] = fixed[jb + q + j] = True
@@ -391,8 +462,10 @@ class _Simulator:
         d = np.asarray(din, dtype=np.int64)[None, :] + np.asarray(dout, dtype=np.int64)[:, None]   # (p, q)
         self.shifts = None
         if d.any():
+            # an input that does not move in a record has no response there: nothing to copy
             self.shifts = [[(j, int(s0), int(s1), int(min(d[a, j], s1 - s0))) for j in range(q)
-                            for s0, s1 in zip(start[:-1], start[1:])] for a in range(p)]
+                            for s0, s1, resp in zip(start[:-1], start[1:], self.responses) if j in resp.moving]
+                           for a in range(p)]
         # differencing within records: the difference across a record boundary is dropped
         self.keep = None if raw else np.setdiff1d(np.arange(self.n_rows - 1), start[1:-1] - 1)
         self.Y = self._domain(np.concatenate(ys, axis=0).T)              # (p, fitted rows)
@@ -402,10 +475,10 @@ class _Simulator:
         for cols in self.lin_cols:
             self.lin[cols] = True
         # the constant columns of each output: its D entries (the delayed input) and offsets
-        du_seen = self._seen(np.concatenate(dus, axis=0).T[None])[:, 0]    # (p, q, rows)
+        du_seen = self._seen(np.concatenate(dus, axis=0).T[None])[:, 0]    # (p or 1, q, rows)
         self.const = []
         for a in range(p):
-            cols = [du_seen[a, j] for a_, j in np.argwhere(lay.d_mask) if a_ == a]
+            cols = [du_seen[min(a, du_seen.shape[0] - 1), j] for a_, j in np.argwhere(lay.d_mask) if a_ == a]
             if raw:
                 cols += [np.repeat(np.eye(len(dus))[e], sizes) for e in range(len(dus))]
             self.const.append(self._domain(np.array(cols).reshape(-1, self.n_rows)))
@@ -418,6 +491,10 @@ class _Simulator:
         self.p_off = np.array([lay.offsets[i] for i in pair], dtype=np.int64)
         self.r_seq, self.p_seq = seq[real], seq[pair]
         self.r_pos, self.p_pos = pos[:-1][real], pos[:-1][pair]
+        # the rows of the modal block each output sees (a single-channel mode drives one output)
+        width = np.diff(pos)
+        self.lin_rows = [np.concatenate([pos[m] + np.arange(width[m]) for m in range(len(lay.kinds))
+                                         if lay.outs[m, a]] + [np.zeros(0, np.int64)]) for a in range(p)]
         self._key: tuple | None = None
         self._cache = np.zeros(0)
 
@@ -426,10 +503,12 @@ class _Simulator:
         return x if self.keep is None else np.diff(x, axis=-1)[..., self.keep]
 
     def _seen(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Responses (S, q, rows) -> (p, S, q, rows) as each output sees them (dead times applied)."""
+        """Responses (S, q, rows) -> (p, S, q, rows) as each output sees them (dead times applied);
+        (1, S, q, rows) when there are no dead times: every output sees the same, and the products
+        below broadcast over outputs instead of repeating the work p times."""
         p = self.lay.p
         if self.shifts is None:
-            return np.broadcast_to(x[None], (p, *x.shape))
+            return x[None]
         out = np.zeros((p, *x.shape))
         for a, cuts in enumerate(self.shifts):
             for j, s0, s1, dj in cuts:
@@ -472,7 +551,7 @@ class _Simulator:
         p = self.lay.p
         X = self._basis(th)
         _, br, _, bp = self._vectors(th)
-        M = np.empty((p, self.n_lin_modal, self.n_rows))
+        M = np.empty((X.shape[0], self.n_lin_modal, self.n_rows))
         if self.r_off.size:
             M[:, self.r_pos] = np.einsum("rj,arjn->arn", br, X[:, self.r_seq])
         if self.p_off.size:
@@ -480,7 +559,7 @@ class _Simulator:
             M[:, self.p_pos] = 2 * w.real
             M[:, self.p_pos + 1] = -2 * w.imag
         M = self._domain(M)
-        return [np.vstack([M[a], self.const[a]]) for a in range(p)]
+        return [np.vstack([M[min(a, M.shape[0] - 1), self.lin_rows[a]], self.const[a]]) for a in range(p)]
 
     def nonlinear(self, th, cols: NDArray[np.int64]) -> NDArray[np.float64]:
         """``d model / d theta[cols]`` for modal columns ``cols`` (poles, input vectors): (len(cols), p, rows)."""
@@ -526,37 +605,165 @@ class _Simulator:
         return np.split(r, np.cumsum(self.sizes)[:-1], axis=-1)
 
 
+@dataclass(frozen=True, eq=False)
+class Growth:
+    """A grown starting model and how well it fits before any refinement.
+
+    Attributes
+    ----------
+    model : StateSpaceModel
+    residual_rms : ndarray, shape (p,)
+        Root-mean-square residual per output with the new pole and every linear
+        parameter solved, the other poles unchanged: an upper bound of what
+        refining it reaches.
+    """
+
+    model: StateSpaceModel
+    residual_rms: NDArray[np.float64]
+
+
 def extend(ref: Refinement, experiments: Sequence[Experiment], tests: Sequence[TestInfo], *,
-           n_candidates: int = 6) -> StateSpaceModel:
+           n_candidates: int = 6) -> Growth:
     """A starting model one real mode larger than ``ref.model``, for the next order's refinement.
 
     ERA's realization of the next order on noisy data can put its extra state on noise (a
     pair near Nyquist) and lead the refinement into a poor minimum; growing the refined
-    model keeps what the data already support. The new pole is the best of
-    ``n_candidates`` time constants, log-spaced from 2 samples to a third of the record,
-    each judged by the cost after the output vectors, D and offsets are solved for it
-    (variable projection), with the new mode's input vector all ones.
+    model keeps what the data already support. The new mode drives every channel (input
+    vector all ones); its pole is the best of ``n_candidates`` time constants, log-spaced
+    from 2 samples to a third of the record, each judged by the weighted cost once every
+    output's linear parameters are solved for it (variable projection).
+    """
+    return _grow(ref, experiments, tests, n_candidates, None)[None]
+
+
+def extend_channels(ref: Refinement, experiments: Sequence[Experiment], tests: Sequence[TestInfo], *,
+                    n_candidates: int = 6) -> dict[tuple[int, int], Growth]:
+    """For every channel ``(output, input)``, ``ref.model`` with one more real pole in that channel alone.
+
+    As :func:`extend`, but the new mode is driven by one input and seen by one output (a
+    transfer-function-matrix model grows this way, :func:`channel_model`).
+    """
+    p, q = ref._layout.p, ref._layout.q
+    return _grow(ref, experiments, tests, n_candidates, [(a, j) for a in range(p) for j in range(q)])
+
+
+def _grow(ref: Refinement, experiments, tests, n_candidates: int, channels) -> dict:
+    """The offers of :func:`extend` (``channels`` None, key None) or :func:`extend_channels`.
+
+    The refined model's fit is at a least-squares optimum in its linear parameters, so a
+    new regressor ``x`` lowers output a's squared residual by ``(r_a . x~)^2 / |x~|^2``,
+    ``x~`` being ``x`` less its projection on that output's present regressors: every
+    candidate pole and channel is scored from one simulation of the model and one batch of
+    candidate responses.
     """
     m = ref.model
     exps = list(experiments)
     lay, dt = ref._layout, m.dt
     p, q = lay.p, lay.q
-    # the refined parameters with one real mode appended (same D pattern, offsets, domain)
-    grown = _Layout(lay.kinds + ("real",), lay.offsets + (lay.n_modal,), lay.n_modal + 1 + p + q,
-                    lay.d_mask, p, q, lay.n_exp)
-    th = np.concatenate([ref._theta[: lay.n_modal], [0.0], np.zeros(p), np.ones(q), ref._theta[lay.n_modal:]])
     n_fft = sfft.next_fast_len(2 * max(e.n_samples for e in exps), real=True)
-    sim = _Simulator(grown, [e.u - i.u0 for e, i in zip(exps, tests)], [np.asarray(e.y, dtype=float) for e in exps],
+    sim = _Simulator(lay, [e.u - i.u0 for e, i in zip(exps, tests)], [np.asarray(e.y, dtype=float) for e in exps],
                      n_fft, m.input_delay, m.output_delay, ref.domain == "raw")
+    th, _, bases, r = _project(sim, ref._theta)
     longest = max(e.n_samples for e in exps) * dt
-    best, best_cost = th, np.inf
-    for tau in np.geomspace(2 * dt, max(longest / 3, 4 * dt), n_candidates):
-        th[lay.n_modal] = math.log(dt / tau)          # z = exp(-exp(r)) = exp(-dt / tau)
-        solved, _, _, r = _project(sim, th)
-        cost = float(np.sum((r / ref.noise_std[:, None]) ** 2))
-        if cost < best_cost:
-            best, best_cost = solved, cost
-    return _to_model(best, grown, m)
+    taus = np.geomspace(2 * dt, max(longest / 3, 4 * dt), n_candidates)
+    k = np.arange(sim.n_seq - 1)
+    seqs = np.zeros((n_candidates, sim.n_seq))
+    seqs[:, 1:] = np.exp(-dt / taus)[:, None] ** k               # z^(k-1), k >= 1
+    X = sim._domain(sim._seen(np.concatenate([resp(seqs) for resp in sim.responses], axis=-1)))
+    sse = np.sum(r ** 2, axis=1)
+
+    def offer(a: int, x: NDArray[np.float64]):
+        """(reduction of output a's squared residual, coefficient) per candidate regressor row of x."""
+        xt = x - (x @ bases[a].T) @ bases[a]
+        num, den = xt @ r[a], np.einsum("cn,cn->c", xt, xt)
+        ok = den > 1e-300
+        return np.where(ok, num ** 2 / np.where(ok, den, 1), 0.0), np.where(ok, num / np.where(ok, den, 1), 0.0)
+
+    def grown_model(c_best: int, c_vec, outs, ins) -> Growth:
+        g = _Layout(lay.kinds + ("real",), lay.offsets + (lay.n_modal,), lay.n_modal + 1 + p + q,
+                    lay.d_mask, p, q, lay.n_exp, np.vstack([lay.outs, outs]), np.vstack([lay.ins, ins]))
+        th_g = np.concatenate([th[: lay.n_modal], [math.log(dt / taus[c_best])], c_vec, ins.astype(float),
+                               th[lay.n_modal:]])
+        return _to_model(th_g, g, m)
+
+    n_fit = r.shape[1]
+    out = {}
+    if channels is None:
+        red, coef = zip(*(offer(a, X[min(a, X.shape[0] - 1)].sum(axis=1)) for a in range(p)))
+        red, coef = np.array(red), np.array(coef)                        # (p, candidates)
+        c = int(np.argmax(np.sum(red / ref.noise_std[:, None] ** 2, axis=0)))
+        out[None] = Growth(grown_model(c, coef[:, c], np.ones(p, bool), np.ones(q, bool)),
+                           np.sqrt(np.maximum(sse - red[:, c], 0) / n_fit))
+        return out
+    for a, j in channels:
+        red, coef = offer(a, X[min(a, X.shape[0] - 1), :, j])
+        c = int(np.argmax(red))
+        rms = np.sqrt(sse / n_fit)
+        rms[a] = math.sqrt(max(sse[a] - red[c], 0) / n_fit)
+        outs, ins = np.arange(p) == a, np.arange(q) == j
+        out[(a, j)] = Growth(grown_model(c, coef[c] * outs, outs, ins), rms)
+    return out
+
+
+def _components(model: StateSpaceModel) -> list[NDArray[np.int64]]:
+    """The groups of states ``A`` couples (connected components of its nonzero pattern)."""
+    from scipy.sparse.csgraph import connected_components
+    n_comp, label = connected_components((model.A != 0) | (model.A.T != 0), directed=False)
+    return [np.flatnonzero(label == c) for c in range(n_comp)]
+
+
+def channel_model(model: StateSpaceModel | Sequence[StateSpaceModel],
+                  orders: NDArray[np.int64]) -> StateSpaceModel:
+    """The model rebuilt with poles of its own for every channel (a transfer-function matrix).
+
+    Channel ``(a, j)`` (output a, input j) keeps its own states if it has exactly
+    ``orders[a, j]`` of them already, and is otherwise reduced on its own to that many by
+    DC-matched balanced truncation (fewer where the channel has fewer); the channels
+    are stacked block-diagonally, each block driven by its input alone and seen by its
+    output alone, and :func:`refine` keeps that structure (it reads it from the zeros).
+    Given a sequence of models, output ``a``'s channels and D row come from ``model[a]``.
+
+    Thermal and process plants are often like this: each path (valve to superheat, speed
+    to power) has its own time constants, which a shared-mode model must spend extra
+    states (and parameters) on.
+    """
+    models = [model] if isinstance(model, StateSpaceModel) else list(model)
+    first = models[0]
+    p, q = first.n_outputs, first.n_inputs
+    source = models if len(models) == p else models * p
+    orders = np.asarray(orders, dtype=np.int64).reshape(p, q)
+    As, Bs, Cs = [], [], []
+    D = np.array([source[a].D[a] for a in range(p)])
+    for a in range(p):
+        m = source[a]
+        groups = _components(m)
+        for j in range(q):
+            if orders[a, j] <= 0:
+                continue
+            touching = [g for g in groups if np.any(m.C[a, g]) and np.any(m.B[g, j])]
+            own = [g for g in touching if not np.any(np.delete(m.C[:, g], a, axis=0))
+                   and not np.any(np.delete(m.B[g], j, axis=1))]
+            if len(own) == len(touching) and sum(g.size for g in own) == orders[a, j]:
+                blocks = [(m.A[np.ix_(g, g)], m.B[g, j], m.C[a, g]) for g in own]
+            else:
+                siso = StateSpaceModel(m.A, m.B[:, [j]], m.C[[a]], np.zeros((1, 1)), dt=m.dt)
+                hsv, *rest = balance = _balance(siso)
+                # no more states than the channel has (its numerically minimal order)
+                r = int(min(orders[a, j], np.sum(hsv > _MINIMAL_TOL * hsv[0]) if hsv[0] > 0 else 0))
+                blocks = []
+                if r:
+                    Ab, Bb, Cb, _ = _balanced_parts(siso, r, True, balance)
+                    blocks = [(Ab, Bb[:, 0], Cb[0])]
+            for Ab, b, c in blocks:
+                As.append(Ab)
+                Bs.append(np.outer(b, np.arange(q) == j))
+                Cs.append(np.outer(np.arange(p) == a, c))
+    A = la.block_diag(*As) if As else np.zeros((0, 0))
+    B = np.vstack(Bs) if Bs else np.zeros((0, q))
+    C = np.hstack(Cs) if Cs else np.zeros((p, 0))
+    prov = dict(first.provenance)
+    prov["structure"] = "channels, orders " + str(orders.tolist())
+    return first.replace(A=A, B=B, C=C, D=D, mode_indicators=(), uncertainty={}, provenance=prov)
 
 
 def _project(sim: _Simulator, th: NDArray[np.float64]):
@@ -685,8 +892,9 @@ def _linear_columns(lay: _Layout, n_exp_offsets: int) -> list[NDArray[np.int64]]
     cols = []
     for a in range(p):
         c = []
-        for kind, o in zip(lay.kinds, lay.offsets):
-            c += [o + 1 + a] if kind == "real" else [o + 2 + a, o + 2 + p + a]
+        for kind, o, drives in zip(lay.kinds, lay.offsets, lay.outs[:, a]):
+            if drives:
+                c += [o + 1 + a] if kind == "real" else [o + 2 + a, o + 2 + p + a]
         c += [lay.n_modal + m for m, flat_ in enumerate(d_idx) if flat_ // q == a]
         c += [lay.n_modal + n_d + e * p + a for e in range(n_exp_offsets)]
         cols.append(np.array(c, dtype=np.int64))
@@ -804,11 +1012,14 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
                                                    max_nfev=max_nfev if pass_ else min(10, max_nfev),
                                                    # a cost change below 0.1 of one unit of the normalised
                                                    # cost (N residuals, each ~1) is statistically nothing
-                                                   ftol=min(1e-5, 0.1 / sim.Y.size), xtol=1e-5)
+                                                   ftol=min(1e-5, (0.1 if covariance else 0.5) / sim.Y.size),
+                                                   xtol=1e-5)
             proj = at(x_opt)
             n_eval += nfev
+            converged = nfev < (max_nfev if pass_ else min(10, max_nfev))
         else:
             proj = at(np.zeros(0))
+            converged = True
         theta0, R = proj["th"], proj["r"]
         new_scale = np.sqrt(np.mean(R ** 2, axis=1))
         new_scale = np.where(new_scale > 0, new_scale, 1.0)
@@ -845,4 +1056,5 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     prov.update({"refinement": f"output-error ({domain} records, variable projection), {n_eval} evaluations"})
     refined = refined.replace(provenance=prov, mode_indicators=model.mode_indicators)
     return Refinement(refined, initial_cost, float(r_final @ r_final), domain, new_scale, cov, y0s,
-                      n_eval, int(r_final.size), th, lay, null, cov_sqrt)
+                      n_eval, int(r_final.size), np.sqrt(np.mean(R ** 2, axis=1)), converged, th, lay, null,
+                      cov_sqrt)

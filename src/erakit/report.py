@@ -89,9 +89,11 @@ def _page(title: str, sections: Sequence[tuple[str, str, str]], intro: str = "")
 
 def _modes_table(model: StateSpaceModel, ident: Identification | None = None) -> str:
     ci_tau = ci_f = None
+    channels: list[str | None] = []
     if ident is not None and ident.refinement is not None:
         ci_tau = ident.refinement.time_constant_interval()
         ci_f = ident.refinement.frequency_interval()
+        channels = ident.refinement.mode_channels()
     rows = []
     i_real = i_pair = 0
     for k, m in enumerate(model.modes(), 1):
@@ -110,15 +112,19 @@ def _modes_table(model: StateSpaceModel, ident: Identification | None = None) ->
             i_pair += 1
         z = m.eigenvalue
         zs = f"{z.real:.6f}" + (f" ± {abs(z.imag):.6f}j" if m.kind == "complex" else "")
-        rows.append([k, m.kind, zs, tau, f, zeta, "yes" if m.stable else "NO",
+        chan = (channels[k - 1] or "all") if len(channels) == len(model.modes()) else ""
+        rows.append([k, m.kind, zs, tau, f, zeta, chan, "yes" if m.stable else "NO",
                      *(f"{ind[key]:.3f}" if key in ind else "" for key in ("EMAC", "EMACO", "MPC", "MSV", "CMI"))])
     note = ("<p class=\"note\">Real poles are first-order modes, described by their time constant; MPC is 1 by "
             "construction for them and says nothing. Indicators (Juang &amp; Pappa) come from the ERA "
             "realization; 1 = fully supported by the data.")
     if ci_tau is not None:
         note += " ± values are 95 % confidence half-widths (asymptotic, from the refinement's Jacobian)."
+    if any(channels):
+        note += (" Channel: the input and output a mode connects (each channel its own poles, chosen by BIC "
+                 "over shared modes); 'all' for a mode shared by every channel.")
     note += "</p>"
-    return _table(["#", "kind", "pole z", "time constant [s]", "freq [Hz]", "damping", "stable",
+    return _table(["#", "kind", "pole z", "time constant [s]", "freq [Hz]", "damping", "channel", "stable",
                    "EMAC", "EMACO", "MPC", "MSV", "CMI"], rows, left=2) + note
 
 
