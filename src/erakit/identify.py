@@ -34,6 +34,9 @@ __all__ = ["Identification", "identify", "METHODS"]
 METHODS = ("auto", "step", "impulse", "okid", "era-dc")
 #: Values of ``structure`` accepted by :func:`identify`.
 STRUCTURES = ("auto", "shared", "channels")
+#: With ``structure="auto"``, per-channel models compete only up to this many channels (outputs x
+#: inputs): beyond, a transfer-function matrix is not a model anyone designs on (and costs a pole each).
+MAX_CHANNELS = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,6 +92,14 @@ class Identification:
         lines.append(f"Hankel {self.era.rows} x {self.era.cols} blocks, SVD {self.era.svd_method}")
         lines.append(f"order {self.era.order.order}: {self.era.order.reason}")
         lines.append(str(self.model.modes()))
+        unc = self.model.uncertainty
+        chans = unc.get("time_constant_channels") or []
+        if any(chans):
+            by: dict[str, list[str]] = {}
+            for c, t, h in zip(chans, unc["time_constants_s"], unc["time_constants_ci95_s"]):
+                by.setdefault(c or "all channels", []).append(f"{t:.4g} +- {h:.2g} s")
+            lines.append("time constants by channel (95 % intervals): "
+                         + "; ".join(f"{c}: {', '.join(v)}" for c, v in sorted(by.items())))
         for e, f in zip(self.experiments, self.fits):
             fits = ", ".join(f"{n} {v:.2f} %" for n, v in zip(self.model.outputs, f))
             lines.append(f"fit on {e.source}: {fits}")
@@ -128,12 +139,16 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
         in the model instead of spending states on them; on noisy data each output's
         dead time is then settled by likelihood among its neighbours.
     structure : {"auto", "shared", "channels"}
-        ``"shared"``: every mode may drive every channel (ERA's realization, refined).
+        Which model class the refinement fits (noisy data; noise-free data keep ERA's
+        exact realization). ``"shared"``: every mode may drive every channel (ERA's
+        realization, refined).
         ``"channels"``: every channel (output, input) gets poles of its own, a
         transfer-function matrix in state-space form (:func:`~erakit.refine.channel_model`),
         each channel's order grown by BIC. ``"auto"`` (default, with an automatic order
-        and refinement): both, and the better BIC wins; thermal plants whose paths have
-        their own time constants get all of them, with intervals, from fewer parameters.
+        and refinement, 2 to ``MAX_CHANNELS`` channels): both, and the better BIC wins;
+        thermal plants whose paths have their own time constants get all of them, with
+        intervals, from fewer parameters. Either way the dead times are settled on the
+        shared-mode model first.
     validate : sequence of Experiment
         Held-out records (any excitation, same signals and dt): the model is scored
         on them, not fitted to them.
@@ -265,7 +280,8 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
                 # settled on other dead times: the weights are estimated again there
                 markov, weights = est_raw.h, None if searched is not refinement else weights
                 refinement = searched
-            if structure == "channels" or (structure == "auto" and order == "auto"):
+            n_ch = model.n_outputs * model.n_inputs
+            if structure == "channels" or (structure == "auto" and order == "auto" and 1 < n_ch <= MAX_CHANNELS):
                 if weights is None:  # the dead-time search's screening fit: converged, to compare BICs fairly
                     refinement = _refine_model(refinement.model, exps, infos, markov=markov,
                                                domain=refinement.domain, covariance=False)
@@ -337,7 +353,9 @@ def _refine_and_select(res: EraResult, realize, exps, infos, *, auto: bool, mark
     the likelihood can. BIC = sum_outputs N log(SSE/N) + k log(N_total), with
     k = n (p + q) + free D entries + p per experiment (identifiable parameters).
     Orders are tried upwards from the starting order (at most ``span`` more) until BIC
-    has risen ``patience`` times in a row.
+    has risen ``patience`` times in a row. Above the starting order two starts compete
+    (ERA's realization and the best lower-order model grown by a mode): each gets
+    ``RACE`` evaluations, and only the better is refined to convergence.
     """
     n0 = res.order.order
     p, q = res.model.n_outputs, res.model.n_inputs

@@ -632,6 +632,23 @@ def _mode(z: complex, dt: float) -> Mode:
     return Mode(z, s, "complex", None, wn / (2 * np.pi), -s.real / wn, stable)
 
 
+def coupled_groups(A: NDArray) -> list[NDArray[np.int64]]:
+    """The groups of states ``A`` couples (connected components of its nonzero pattern), in order
+    of their first state. A block-diagonal (modal) model falls apart into its blocks."""
+    n = A.shape[0]
+    R = (A != 0) | (A.T != 0) | np.eye(n, dtype=bool)
+    if R.all():
+        return [np.arange(n)]
+    # transitive closure by repeated squaring: log2(n) small boolean products
+    while True:
+        R2 = (R.astype(np.uint8) @ R.astype(np.uint8)) > 0
+        if np.array_equal(R2, R):
+            break
+        R = R2
+    first = np.argmax(R, axis=1)                      # each state's group, named by its first state
+    return [np.flatnonzero(first == f) for f in np.unique(first)]
+
+
 def _lsim(A: NDArray, B: NDArray, C: NDArray, D: NDArray, u: NDArray, x0: NDArray) -> NDArray:
     """Discrete simulation from state ``x0``; the output in one product of the state sequence."""
     if A.shape[0] == 0:
@@ -648,13 +665,10 @@ def _states(A: NDArray, Bu: NDArray, x0: NDArray) -> NDArray:
     (``scipy.signal.lfilter``), the rest in a loop over samples.
     """
     from scipy.signal import lfilter
-    from scipy.sparse.csgraph import connected_components
     N, n = Bu.shape
     X = np.empty((N, n))
-    n_comp, label = connected_components((A != 0) | (A.T != 0), directed=False)
     rest = []
-    for c in range(n_comp):
-        idx = np.flatnonzero(label == c)
+    for idx in coupled_groups(A):
         if idx.size <= 2:
             lam, V = np.linalg.eig(A[np.ix_(idx, idx)])
             if np.linalg.cond(V) < 1e6:

@@ -49,7 +49,7 @@ from ._progress import tick
 from .data import Experiment, TestInfo
 from .exceptions import ModelError, ParameterError
 from .markov import markov_noise_std, tail_residual
-from .models import StateSpaceModel
+from .models import StateSpaceModel, coupled_groups
 from .reduction import _MINIMAL_TOL, _balance, _balanced_parts
 
 __all__ = ["Growth", "Refinement", "channel_model", "extend", "extend_channels", "noise_domain", "refine"]
@@ -244,10 +244,10 @@ def _modal_blocks(model: StateSpaceModel):
     of separate channels then keeps its exact zeros even where two channels share a
     pole value (an eigenvector basis of a repeated eigenvalue would mix them).
     """
-    groups = _components(model)
+    groups = coupled_groups(model.A)
     lams, Bms, Cms, outs, ins = [], [], [], [], []
     for idx in groups:
-        lam, Psi = np.linalg.eig(model.A[np.ix_(idx, idx)])
+        lam, Psi = np.linalg.eig(model.A[np.ix_(idx, idx)]) if idx.size > 1 else (model.A[idx, idx], np.eye(1))
         Bb, Cb = model.B[idx], model.C[:, idx]
         lams.append(lam)
         Bms.append(np.linalg.solve(Psi, Bb))
@@ -373,7 +373,7 @@ def _dc_gain(th, lay):
     return G.real
 
 
-def _to_model(th, lay, template: StateSpaceModel) -> StateSpaceModel:
+def _to_model(th, lay, template: StateSpaceModel, **changes: Any) -> StateSpaceModel:
     blocks_A, Bs, Cs = [], [], []
     for kind, z, c, b in _modes(th, lay):
         if kind == "real":
@@ -385,9 +385,8 @@ def _to_model(th, lay, template: StateSpaceModel) -> StateSpaceModel:
             blocks_A.append(np.array([[z.real, -z.imag], [z.imag, z.real]]))
             Bs.append(np.vstack([b.real, b.imag]))
             Cs.append(np.column_stack([2 * c.real, -2 * c.imag]))
-    from scipy.linalg import block_diag
-    A = block_diag(*blocks_A)
-    return template.replace(A=A, B=np.vstack(Bs), C=np.hstack(Cs), D=_D(th, lay))
+    A = la.block_diag(*blocks_A)
+    return template.replace(A=A, B=np.vstack(Bs), C=np.hstack(Cs), D=_D(th, lay), **changes)
 
 
 class _Response:
@@ -572,7 +571,9 @@ class _Simulator:
             rate = -np.exp(_clamp(th[ro]))
             G[ro] = (cr.T * (rate * np.exp(rate))[:, None])[:, :, None] * \
                 np.einsum("rj,arjn->ran", br, X[:, self.r_seq + 1])
-            G[ro[:, None] + 1 + p + np.arange(q)] = cr.T[:, None, :, None] * X[:, self.r_seq].transpose(1, 2, 0, 3)
+            jb = ro[:, None] + 1 + p + np.arange(q)
+            if np.isin(jb, cols).any():  # single-channel modes have no free input-vector entry
+                G[jb] = cr.T[:, None, :, None] * X[:, self.r_seq].transpose(1, 2, 0, 3)
         if po.size:
             rate = -np.exp(_clamp(th[po]))
             zp = np.exp(rate + 1j * th[po + 1])
@@ -580,10 +581,11 @@ class _Simulator:
             dp = (cp.T * zp[:, None])[:, :, None] * np.einsum("rj,arjn->ran", bp, Xp)
             G[po] = 2 * (rate[:, None, None] * dp).real
             G[po + 1] = -2 * dp.imag
-            cx = cp.T[:, None, :, None] * (X[:, self.p_seq] + 1j * X[:, self.p_seq + 1]).transpose(1, 2, 0, 3)
             jb = po[:, None] + 2 + 2 * p + np.arange(q)
-            G[jb] = 2 * cx.real
-            G[jb + q] = -2 * cx.imag
+            if np.isin(np.concatenate([jb, jb + q]), cols).any():
+                cx = cp.T[:, None, :, None] * (X[:, self.p_seq] + 1j * X[:, self.p_seq + 1]).transpose(1, 2, 0, 3)
+                G[jb] = 2 * cx.real
+                G[jb + q] = -2 * cx.imag
         return self._domain(G[cols])
 
     def residuals(self, th, phis: list[NDArray[np.float64]] | None = None) -> NDArray[np.float64]:
@@ -705,13 +707,6 @@ def _grow(ref: Refinement, experiments, tests, n_candidates: int, channels) -> d
     return out
 
 
-def _components(model: StateSpaceModel) -> list[NDArray[np.int64]]:
-    """The groups of states ``A`` couples (connected components of its nonzero pattern)."""
-    from scipy.sparse.csgraph import connected_components
-    n_comp, label = connected_components((model.A != 0) | (model.A.T != 0), directed=False)
-    return [np.flatnonzero(label == c) for c in range(n_comp)]
-
-
 def channel_model(model: StateSpaceModel | Sequence[StateSpaceModel],
                   orders: NDArray[np.int64]) -> StateSpaceModel:
     """The model rebuilt with poles of its own for every channel (a transfer-function matrix).
@@ -736,7 +731,7 @@ def channel_model(model: StateSpaceModel | Sequence[StateSpaceModel],
     D = np.array([source[a].D[a] for a in range(p)])
     for a in range(p):
         m = source[a]
-        groups = _components(m)
+        groups = coupled_groups(m.A)
         for j in range(q):
             if orders[a, j] <= 0:
                 continue
@@ -827,12 +822,13 @@ def _levenberg_marquardt(fun, jac, x0: NDArray[np.float64], *, max_nfev: int, ft
         g = Js.T @ r
         if lam is None:
             lam = 1e-3 * float(np.max(np.diag(A)))
-        try:
-            L = np.linalg.cholesky(A + lam * np.eye(A.shape[0]))
-        except np.linalg.LinAlgError:
+        # LAPACK directly (Cholesky and its solve): these small systems run at every iteration, and the
+        # wrappers' checks cost more than the factorizations
+        L, info = la.lapack.dpotrf(A + lam * np.eye(A.shape[0]), lower=1)
+        if info != 0:
             lam, nu = lam * nu, nu * 2
             continue
-        step = -solve_triangular(L.T, solve_triangular(L, g, lower=True, check_finite=False), check_finite=False)
+        step = -la.lapack.dpotrs(L, g, lower=1)[0]
         dx = step / d
         tiny = np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol)
         x_new = x + dx
@@ -877,7 +873,7 @@ def _least_squares_rows(Phi: NDArray[np.float64], y: NDArray[np.float64]) -> tup
         Q, _, info = la.lapack.dorgqr(qr, tau, overwrite_a=1)
         if info == 0:
             Qt = Q.T
-            return solve_triangular(R, Qt @ y, check_finite=False), Qt
+            return la.lapack.dtrtrs(R, Qt @ y)[0], Qt
     W, sv, Vt = np.linalg.svd(Phi, full_matrices=False)
     keep = sv > sv[0] * 1e-10 if sv[0] > 0 else np.zeros(sv.size, bool)
     W, sv, Vt = W[:, keep], sv[keep], Vt[keep]
@@ -1051,10 +1047,9 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
         levels = _Simulator(lay, dus, ys, n_fft, din, dout, raw=True)
         r_lev = levels.residuals(np.concatenate([th, np.zeros(len(exps) * p)]))
         y0s = np.array([r.mean(axis=1) for r in levels.split(r_lev)])
-    refined = _to_model(th, lay, model).replace(y0=y0s.mean(axis=0))
-    prov = dict(refined.provenance)
-    prov.update({"refinement": f"output-error ({domain} records, variable projection), {n_eval} evaluations"})
-    refined = refined.replace(provenance=prov, mode_indicators=model.mode_indicators)
+    prov = {**model.provenance,
+            "refinement": f"output-error ({domain} records, variable projection), {n_eval} evaluations"}
+    refined = _to_model(th, lay, model, y0=y0s.mean(axis=0), provenance=prov)
     return Refinement(refined, initial_cost, float(r_final @ r_final), domain, new_scale, cov, y0s,
                       n_eval, int(r_final.size), np.sqrt(np.mean(R ** 2, axis=1)), converged, th, lay, null,
                       cov_sqrt)
