@@ -219,3 +219,16 @@ def test_channel_growth_offer_is_the_projected_fit():
     # there helps far more than anywhere on superheat, whose channels are first order
     gain = {k: 1 - g.residual_rms[k[0]] / ref.residual_rms[k[0]] for k, g in offers.items()}
     assert gain[(1, 1)] > 0.2 and gain[(1, 1)] > 100 * max(gain[(0, 0)], gain[(0, 1)])
+
+
+def test_pole_at_the_clamp_has_no_finite_interval():
+    from dataclasses import replace
+    _, e = first_order_tests(0)
+    rough = StateSpaceModel([[0.9]], [[0.15]], [[1.0]], [[0.0]], dt=1.0, u0=[0.0], y0=[3.0])
+    ref = refine(rough, [e], [analyze_experiment(e)], domain="raw")
+    assert np.isfinite(ref.time_constant_interval()[1][0])
+    for r in (6.0, 8.0, -30.0):   # a pole at the origin, beyond it, and an integrator for all purposes
+        th = ref._theta.copy()
+        th[0] = r
+        # the map is flat past the clamp: the delta method would claim a zero-width interval
+        assert np.isinf(replace(ref, _theta=th).time_constant_interval()[1][0])

@@ -497,7 +497,11 @@ def _bic_per_output(ref: Refinement) -> NDArray[np.float64]:
     identifiable parameters (for shared modes n (p + q) + free D entries + p per experiment)."""
     lay = ref._layout
     per_out = ref.n_residuals / lay.p
-    return per_out * np.log(ref.residual_rms ** 2) + lay.free_per_output() * np.log(ref.n_residuals)
+    return per_out * _log_var(ref.residual_rms) + lay.free_per_output() * np.log(ref.n_residuals)
+
+
+def _log_var(rms: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.log(np.maximum(np.asarray(rms, dtype=float) ** 2, 1e-300))
 
 
 def _bic(ref: Refinement) -> float:
@@ -509,10 +513,10 @@ def _select_channels(shared: Refinement, exps, infos, *, markov, domain: str, ma
 
     Starts from one pole per channel (each channel of the refined shared-mode model reduced
     on its own). Each round offers every channel one more real pole
-    (:func:`~erakit.refine.extend`, which places it with the other poles held: an upper
-    bound of the refined cost), takes for each output the channel whose offer lowers that
-    output's BIC most, and refines the grown model; an output whose refined BIC did not
-    fall keeps its former channels. The outputs share no parameters, so their choices are
+    (:func:`~erakit.refine.extend_channels`, which places it with the other poles held: an
+    upper bound of the refined cost), takes for each output the channel whose offer lowers
+    that output's BIC most, and refines the grown model; an output whose refined BIC did
+    not fall keeps its former channels. The outputs share no parameters, so their choices are
     independent. Last, a channel whose single pole the data do not need is dropped.
     Returns the refinement (no covariance), its BIC and the orders, or None.
     """
@@ -539,7 +543,7 @@ def _select_channels(shared: Refinement, exps, infos, *, markov, domain: str, ma
         offers: list[tuple[float, int, StateSpaceModel] | None] = [None] * p
         k_now = best._layout.free_per_output()
         for (a, j), grown in extend_channels(best, exps, infos).items():
-            gain = crit[a] - (per_out * np.log(grown.residual_rms[a] ** 2) + (k_now[a] + 2) * log_n)
+            gain = crit[a] - (per_out * _log_var(grown.residual_rms[a]) + (k_now[a] + 2) * log_n)
             if gain > 0 and (offers[a] is None or gain > offers[a][0]):
                 offers[a] = (gain, j, grown.model)
         if not any(offers):
@@ -561,6 +565,7 @@ def _select_channels(shared: Refinement, exps, infos, *, markov, domain: str, ma
         if np.array_equal(better, offered):
             best = trial
         else:
+            # every output of the merged model is at its own optimum already: a short fit to settle it
             best = fit(channel_model([trial.model if b else best.model for b in better], orders), max_nfev=3)
             if best is None:
                 return None

@@ -52,7 +52,7 @@ def plot_singular_values(s: NDArray[np.float64], *, order: int | None = None, no
     idx = np.arange(1, s.size + 1)
     ax.semilogy(idx, np.maximum(s, 1e-300), "o-", color=_COLORS[0], ms=4, lw=1, label="singular values")
     if order:
-        ax.semilogy(idx[:order], s[:order], "o", color=_COLORS[1], ms=6, label=f"kept: order {order}")
+        ax.semilogy(idx[:order], s[:order], "o", color=_COLORS[1], ms=6, label=f"model order {order}")
         ax.axvline(order + 0.5, color=_COLORS[1], ls=":", lw=1)
     if noise_floor and noise_floor > 0:
         ax.axhline(noise_floor, color=_COLORS[5], ls="--", lw=1, label=f"noise floor {noise_floor:.3g}")

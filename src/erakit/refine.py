@@ -166,8 +166,15 @@ class Refinement:
         lay, dt = self._layout, self.model.dt
         idx = [i for i, k in enumerate(lay.kinds) if k == "real"]
         # the same clamp as the model's own map (th > 6 is a pole at the origin, for all purposes)
-        return self._interval(lambda th: np.array([dt / math.exp(_clamp(th[lay.offsets[i]]))
-                                                   for i in idx]))
+        tau, half = self._interval(lambda th: np.array([dt / math.exp(_clamp(th[lay.offsets[i]]))
+                                                        for i in idx]))
+        return tau, np.where(self._clamped(idx), np.inf, half)
+
+    def _clamped(self, idx: list[int]) -> NDArray[np.bool_]:
+        """Modes whose pole parameter sits at the clamp (a pole at the origin or at z = 1): the
+        map is flat there, so the delta method would give a zero-width interval; it is unknown."""
+        r = np.array([self._theta[self._layout.offsets[i]] for i in idx], dtype=float)
+        return (r >= _R_MAX) | (r <= _R_MIN)
 
     def frequency_interval(self) -> tuple[NDArray[np.float64], NDArray[np.float64],
                                            NDArray[np.float64], NDArray[np.float64]]:
@@ -183,6 +190,7 @@ class Refinement:
                 out.append((abs(s) / (2 * math.pi), -s.real / abs(s)))
             return np.array(out).reshape(-1, 2)
         val, half = self._interval(fz)
+        half = np.where(self._clamped(idx)[:, None], np.inf, half)
         return val[:, 0], half[:, 0], val[:, 1], half[:, 1]
 
     def mode_channels(self, kind: str | None = None) -> list[str | None]:
@@ -316,11 +324,14 @@ def _layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int):
     return lay, theta, fixed
 
 
+_R_MIN, _R_MAX = -30.0, 6.0   # the pole parameter's usable range (see _clamp)
+
+
 def _clamp(r):
     """The pole parameter's usable range (a number or an array): above 6 the pole is at the origin
     for all purposes, below -30 it is an integrator for all purposes (tau = 1e13 samples) but
     still 1 - z > 0."""
-    return np.clip(r, -30.0, 6.0)
+    return np.clip(r, _R_MIN, _R_MAX)
 
 
 def _balanced(c, b):
