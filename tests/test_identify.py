@@ -202,3 +202,23 @@ def test_channel_without_coupling_loses_its_pole():
 def test_structure_is_checked():
     with pytest.raises(ParameterError, match="structure"):
         identify(simulate_step_tests(noise="measurement", level=0.02), structure="diagonal")
+
+
+def test_fast_pole_beside_a_dead_time_is_flagged():
+    # a per-channel model with a pole faster than two samples in speed -> power: with a dead time on
+    # power that pole is the dead time having swallowed the start of the response (identify then
+    # grows the model again without it); without a dead time it is only a fast pole
+    from erakit import StateSpaceModel, analyze_experiment
+    from erakit.identify import _delay_absorbed
+    from erakit.refine import refine
+
+    A = np.diag([0.98, 0.97, 0.95, 0.2])
+    B = np.array([[1.0, 0], [0, 1.0], [1.0, 0], [0, 1.0]])
+    C = np.array([[0.1, 0.05, 0, 0], [0, 0, 1.0, 0.5]])
+    tests = simulate_step_tests(noise="measurement", level=0.02, seed=0, plant=StateSpaceModel(
+        A, B, C, np.zeros((2, 2)), dt=1.0, inputs=("valve", "speed"), outputs=("superheat", "power")))
+    infos = [analyze_experiment(e) for e in tests]
+    for delay, flagged in ((2.0, [(1, 1)]), (0.0, [])):
+        m = StateSpaceModel(A, B, C, np.zeros((2, 2)), dt=1.0, output_delay_s=[0.0, delay])
+        ref = refine(m, tests, infos, domain="raw", max_nfev=1, covariance=False)
+        assert _delay_absorbed(ref) == flagged

@@ -8,6 +8,7 @@ record it was built from.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -290,6 +291,27 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
                 p_, q_ = model.n_outputs, model.n_inputs
                 cap = max_order or max(3 * p_ * q_, refinement.model.n_states + p_ * q_)
                 found_ch = _select_channels(refinement, exps, infos, markov=markov, domain=domain, max_states=cap)
+                absorbed = _delay_absorbed(found_ch[0]) if found_ch is not None and dead_times and all_steps else []
+                if absorbed:
+                    # a pole faster than two samples in a channel with a dead time: the dead time (settled
+                    # on the shared model, which can absorb it) took the start of that channel's response.
+                    # Grow the per-channel model again without those dead times; the better BIC stays.
+                    din_, dout_ = found_ch[0].model.input_delay.copy(), found_ch[0].model.output_delay.copy()
+                    for a, j in absorbed:
+                        if dout_[a] > 0:
+                            dout_[a] = 0
+                        else:
+                            din_[j] = 0
+                    at = refinement.model.replace(input_delay_s=din_ * model.dt, output_delay_s=dout_ * model.dt)
+                    try:
+                        shared2 = _refine_model(at, exps, infos, markov=est_raw.h, domain=refinement.domain,
+                                                covariance=False)
+                        again = _select_channels(shared2, exps, infos, markov=est_raw.h, domain=domain,
+                                                 max_states=cap)
+                    except ErakitError:
+                        again = None
+                    if again is not None and again[1] < found_ch[1]:
+                        found_ch, markov = again, est_raw.h
                 if found_ch is not None and (structure == "channels" or found_ch[1] < _bic(refinement)):
                     ch_ref, ch_bic, ch_orders = found_ch
                     how = ("asked for" if structure == "channels" else
@@ -490,6 +512,21 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
                     if not attempt(d, -lr if new == 0 else (lr if new - step == 0 else move)):
                         break
     return best
+
+
+def _delay_absorbed(ref: Refinement) -> list[tuple[int, int]]:
+    """The channels (output, input) with a dead time in which a single-channel real mode is
+    faster than two samples."""
+    lay, m = ref._layout, ref.model
+    delay = m.input_delay[None, :] + m.output_delay[:, None]
+    found = []
+    for kind, o, outs, ins in zip(lay.kinds, lay.offsets, lay.outs, lay.ins):
+        # tau = dt / exp(r) < 2 dt
+        if kind == "real" and outs.sum() == 1 and ins.sum() == 1 and ref._theta[o] > math.log(0.5):
+            a, j = int(np.argmax(outs)), int(np.argmax(ins))
+            if delay[a, j] > 0:
+                found.append((a, j))
+    return found
 
 
 def _bic_per_output(ref: Refinement) -> NDArray[np.float64]:
