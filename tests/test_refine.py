@@ -112,12 +112,17 @@ def test_simulator_reproduces_the_model_and_its_jacobian(raw, general):
     sim, th = _simulator_case(raw, general)
     # the modal parameters of the true model (and its offsets): the records are reproduced exactly
     assert np.abs(sim.residuals(th)).max() < 1e-10
-    # the analytic Jacobian against central differences (the error of which is O(h^2))
-    at = th + 0.01
+    _assert_jacobian(sim, th + 0.01)
+
+
+def _assert_jacobian(sim, at, skip=()):
+    """The analytic Jacobian at ``at`` against central differences (whose error is O(h^2))."""
     J = sim.jacobian(at)
     h = 1e-6
-    for k in range(th.size):
-        step = np.zeros(th.size)
+    for k in range(at.size):
+        if k in skip:
+            continue
+        step = np.zeros(at.size)
         step[k] = h
         fd = (sim.residuals(at + step) - sim.residuals(at - step)) / (2 * h)
         assert np.abs(fd - J[:, :, k]).max() <= 1e-6 * max(1.0, np.abs(J[:, :, k]).max()), k
@@ -188,16 +193,9 @@ def test_simulator_jacobian_of_a_channel_model(raw):
     assert np.abs(sim.residuals(th)).max() < 1e-10
     # output 0 is linear in its two modes' residues only (and its offsets), not in output 1's modes
     assert sim.lin_cols[0].size == 3 + (2 if raw else 0)
+    # masked and scale-fixed entries are not parameters: they stay put and are not checked
     at = th + 0.01 * ~np.concatenate([fixed, np.zeros(th.size - fixed.size, bool)])
-    J = sim.jacobian(at)
-    h = 1e-6
-    for k in range(th.size):
-        step = np.zeros(th.size)
-        step[k] = h
-        fd = (sim.residuals(at + step) - sim.residuals(at - step)) / (2 * h)
-        if k < fixed.size and fixed[k] and not sim.lin[k]:
-            continue  # a masked or scale-fixed entry: not a parameter
-        assert np.abs(fd - J[:, :, k]).max() <= 1e-6 * max(1.0, np.abs(J[:, :, k]).max()), k
+    _assert_jacobian(sim, at, skip={k for k in range(fixed.size) if fixed[k] and not sim.lin[k]})
 
 
 def test_channel_growth_offer_is_the_projected_fit():

@@ -2,8 +2,9 @@
 
 :func:`identify` recognises each record's test kind, estimates the Markov
 parameters (:mod:`erakit.markov`), realizes them by ERA (:mod:`erakit.era`),
-chooses the order (:mod:`erakit.order`) and scores the model against every
-record it was built from.
+chooses the order (:mod:`erakit.order`), refines it by maximum likelihood
+(:mod:`erakit.refine`), letting shared-mode and per-channel models compete by BIC,
+and scores the model against every record it was built from.
 """
 
 from __future__ import annotations

@@ -14,7 +14,11 @@ vector ``b`` (complex for a pair), so the Markov parameters are
     h[0] = D,  h[k] = sum over real modes  c b^T z^(k-1)  + sum over pairs 2 Re(c b^T z^(k-1))  (k >= 1).
 
 The scale ambiguity between ``c`` and ``b`` is removed by fixing each mode's
-largest input-vector entry at its start value. The output vectors, D and the
+largest input-vector entry at its start value. A mode may connect only some
+channels: the entries of ``c`` and ``b`` that are exactly zero in the starting
+model (read block by block from ``A``'s coupling) stay zero and are not parameters.
+That is how a transfer-function matrix, every channel with poles of its own
+(:func:`channel_model`), is refined by the same machinery as ERA's shared modes. The output vectors, D and the
 offsets enter linearly and are solved exactly at every step (variable projection);
 a compact Levenberg-Marquardt moves the poles and input vectors. Residuals and the
 Jacobian come from each mode's scalar responses to each input (``_Simulator``),
