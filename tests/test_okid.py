@@ -73,3 +73,18 @@ def test_okid_refusals():
         identify([short])
     with pytest.raises(ExcitationError, match="ERA/DC needs step or impulse"):
         identify([simulate_staggered_test()], method="era-dc")
+
+
+def test_okid_keeps_a_feedthrough_only_where_the_regression_sees_one():
+    from erakit import StateSpaceModel
+    # the cooling plant (no feedthrough) on noisy records: D is exactly zero, not noise
+    e = simulate_random_binary_test(level=0.05, seed=1, dt=2.0)
+    assert np.array_equal(okid([e], [analyze_experiment(e)]).markov.h[0], np.zeros((2, 2)))
+    # a plant with a real feedthrough on superheat <- valve: kept, within its noise, the others zero
+    base = cooling_plant(dt=2.0)
+    D = np.array([[0.8, 0.0], [0.0, 0.0]])
+    plant = StateSpaceModel(base.A, base.B, base.C, D, dt=2.0, inputs=base.inputs, outputs=base.outputs,
+                            u0=base.u0, y0=base.y0)
+    e = simulate_random_binary_test(level=0.05, seed=1, dt=2.0, plant=plant)
+    h0 = okid([e], [analyze_experiment(e)]).markov.h[0]
+    assert h0[0, 0] == pytest.approx(0.8, abs=0.1) and h0[0, 1] == h0[1, 0] == h0[1, 1] == 0.0

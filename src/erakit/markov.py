@@ -403,7 +403,22 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
             break  # BIC rose
     bic, ell, coef, rstd = min(results, key=lambda r: r[0])
     coef = coef.T  # (p, n_par)
-    D = coef[:, :q]
+    D = coef[:, :q].copy()
+    # a direct feedthrough only where the regression tells it from zero (3 standard errors): a sampled
+    # plant behind a zero-order hold has none, and a free D fits noise at every input change
+    # (standard error of a coefficient: the residual std over the part of its column the other
+    # columns do not explain, which stays defined where the output lags are collinear)
+    Phi, _, _, _ = _okid_regression(exps, u0s, ell)
+    scale = np.linalg.norm(Phi, axis=0)
+    scale[scale == 0] = 1.0
+    A = Phi / scale
+    own = np.empty(q)
+    for j in range(q):
+        rest = np.delete(A, j, axis=1)
+        fit, *_ = np.linalg.lstsq(rest, A[:, j], rcond=1e-12)
+        own[j] = np.linalg.norm(A[:, j] - rest @ fit) * scale[j]
+    d_std = rstd[:, None] / np.maximum(own, 1e-300)[None, :]
+    D[np.abs(D) < 3 * d_std] = 0.0
     Ybar1 = np.zeros((ell + 1, p, q))
     M = np.zeros((ell + 1, p, p))
     for i in range(1, ell + 1):
