@@ -177,3 +177,14 @@ def test_simulation_by_blocks_matches_the_sample_loop(rng):
         x = A @ x + B @ u[k]
     y = X @ C.T + u @ D.T
     np.testing.assert_allclose(_lsim(A, B, C, D, u, x0), y, rtol=0, atol=1e-11 * np.abs(y).max())
+
+
+def test_coupled_groups_are_the_connected_components(rng):
+    from scipy.sparse.csgraph import connected_components
+
+    from erakit.models import coupled_groups
+    for n, density in ((1, 0.0), (7, 0.1), (60, 0.02), (300, 0.004)):
+        A = (rng.random((n, n)) < density) * rng.standard_normal((n, n)) + np.diag(rng.random(n) < 0.5)
+        n_comp, label = connected_components((A != 0) | (A.T != 0), directed=False)
+        expected = sorted(tuple(np.flatnonzero(label == c)) for c in range(n_comp))
+        assert sorted(tuple(g) for g in coupled_groups(A)) == expected

@@ -641,7 +641,8 @@ def coupled_groups(A: NDArray) -> list[NDArray[np.int64]]:
         return [np.arange(n)]
     # transitive closure by repeated squaring: log2(n) small boolean products
     while True:
-        R2 = (R.astype(np.uint8) @ R.astype(np.uint8)) > 0
+        Rf = R.astype(float)              # path counts: exact in floating point, no overflow
+        R2 = (Rf @ Rf) > 0
         if np.array_equal(R2, R):
             break
         R = R2
