@@ -289,35 +289,11 @@ def identify(experiments: Experiment | Sequence[Experiment], *, method: str = "a
                                                domain=refinement.domain, covariance=False)
                     weights = refinement.noise_std
                 stage("per-channel models (transfer-function matrix)", "evaluations")
-                p_, q_ = model.n_outputs, model.n_inputs
-                cap = max_order or max(3 * p_ * q_, refinement.model.n_states + p_ * q_)
-                found_ch = _select_channels(refinement, exps, infos, markov=markov, domain=domain, max_states=cap)
-                absorbed = _delay_absorbed(found_ch[0]) if found_ch is not None and dead_times and all_steps else []
-                if absorbed:
-                    # a pole faster than two samples in a channel with a dead time: the dead time (settled
-                    # on the shared model, which can absorb it) took the start of that channel's response.
-                    # Grow the per-channel model again without those dead times; the better BIC stays.
-                    din_, dout_ = found_ch[0].model.input_delay.copy(), found_ch[0].model.output_delay.copy()
-                    for a, j in absorbed:
-                        if dout_[a] > 0:
-                            dout_[a] = 0
-                        else:
-                            din_[j] = 0
-                    at = refinement.model.replace(input_delay_s=din_ * model.dt, output_delay_s=dout_ * model.dt)
-                    try:
-                        shared2 = _refine_model(at, exps, infos, markov=est_raw.h, domain=refinement.domain,
-                                                covariance=False)
-                        again = _select_channels(shared2, exps, infos, markov=est_raw.h, domain=domain,
-                                                 max_states=cap)
-                    except ErakitError:
-                        again = None
-                    if again is not None and again[1] < found_ch[1]:
-                        found_ch, markov = again, est_raw.h
-                if found_ch is not None and (structure == "channels" or found_ch[1] < _bic(refinement)):
-                    ch_ref, ch_bic, ch_orders = found_ch
-                    how = ("asked for" if structure == "channels" else
-                           f"fit better by BIC ({ch_bic:.1f} against {_bic(refinement):.1f} with "
-                           f"{refinement.model.n_states} shared modes)")
+                found_ch = _compete_channels(refinement, exps, infos, markov=markov, raw_markov=est_raw.h,
+                                             domain=domain, forced=structure == "channels",
+                                             recheck_delays=dead_times and all_steps, max_order=max_order)
+                if found_ch is not None:
+                    ch_ref, ch_orders, markov, how = found_ch
                     reason = (f"{res.order.reason}; poles of their own per channel (orders {ch_orders.tolist()}, "
                               f"outputs by rows) {how}")
                     res = replace(res, order=replace(res.order, order=ch_ref.model.n_states, rule="bic",
@@ -513,6 +489,44 @@ def _search_delays(ref: Refinement, exps, infos, markov) -> Refinement:
                     if not attempt(d, -lr if new == 0 else (lr if new - step == 0 else move)):
                         break
     return best
+
+
+def _compete_channels(shared: Refinement, exps, infos, *, markov, raw_markov, domain: str, forced: bool,
+                      recheck_delays: bool, max_order: int | None):
+    """The per-channel model if it beats the shared one by BIC (or is ``forced``), else None.
+
+    Returns (refinement, orders, the Markov parameters its dead times go with, why). Where the
+    per-channel model needs a pole faster than two samples in a channel with a dead time, the
+    dead time (settled on the shared model, which can absorb it) took the start of that
+    channel's response: the model is grown again without those dead times, and the better BIC
+    stays.
+    """
+    p, q = shared.model.n_outputs, shared.model.n_inputs
+    cap = max_order or max(3 * p * q, shared.model.n_states + p * q)
+    found = _select_channels(shared, exps, infos, markov=markov, domain=domain, max_states=cap)
+    absorbed = _delay_absorbed(found[0]) if found is not None and recheck_delays else []
+    if absorbed:
+        din, dout = found[0].model.input_delay.copy(), found[0].model.output_delay.copy()
+        for a, j in absorbed:
+            if dout[a] > 0:
+                dout[a] = 0
+            else:
+                din[j] = 0
+        dt = shared.model.dt
+        try:
+            again_shared = _refine_model(shared.model.replace(input_delay_s=din * dt, output_delay_s=dout * dt),
+                                         exps, infos, markov=raw_markov, domain=shared.domain, covariance=False)
+            again = _select_channels(again_shared, exps, infos, markov=raw_markov, domain=domain, max_states=cap)
+        except ErakitError:
+            again = None
+        if again is not None and again[1] < found[1]:
+            found, markov = again, raw_markov
+    if found is None or not (forced or found[1] < _bic(shared)):
+        return None
+    ref, bic, orders = found
+    how = "asked for" if forced else (f"fit better by BIC ({bic:.1f} against {_bic(shared):.1f} with "
+                                      f"{shared.model.n_states} shared modes)")
+    return ref, orders, markov, how
 
 
 def _delay_absorbed(ref: Refinement) -> list[tuple[int, int]]:
