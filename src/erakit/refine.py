@@ -51,7 +51,7 @@ from scipy.linalg import solve_triangular
 
 from ._progress import tick
 from .data import Experiment, TestInfo
-from .exceptions import ModelError, ParameterError
+from .exceptions import ParameterError
 from .markov import markov_noise_std, tail_residual
 from .models import StateSpaceModel, coupled_groups
 from .reduction import _MINIMAL_TOL, _balance, _balanced_parts
@@ -696,7 +696,10 @@ def _grow(ref: Refinement, experiments, tests, n_candidates: int, channels) -> d
         ok = den > 1e-300
         return np.where(ok, num ** 2 / np.where(ok, den, 1), 0.0), np.where(ok, num / np.where(ok, den, 1), 0.0)
 
-    def grown_model(c_best: int, c_vec, outs, ins) -> Growth:
+    def grown_model(c_best: int, c_vec, outs, ins) -> StateSpaceModel:
+        # the new mode's structure is read back from its zeros: a coefficient that came out exactly
+        # zero must not drop its output (the refinement solves the coefficients afresh anyway)
+        c_vec = np.where(outs & (c_vec == 0), 1e-12, c_vec)
         g = _Layout(lay.kinds + ("real",), lay.offsets + (lay.n_modal,), lay.n_modal + 1 + p + q,
                     lay.d_mask, p, q, lay.n_exp, np.vstack([lay.outs, outs]), np.vstack([lay.ins, ins]))
         th_g = np.concatenate([th[: lay.n_modal], [math.log(dt / taus[c_best])], c_vec, ins.astype(float),
@@ -757,7 +760,8 @@ def channel_model(model: StateSpaceModel | Sequence[StateSpaceModel],
                 blocks = [(m.A[np.ix_(g, g)], m.B[g, j], m.C[a, g]) for g in own]
             else:
                 siso = StateSpaceModel(m.A, m.B[:, [j]], m.C[[a]], np.zeros((1, 1)), dt=m.dt)
-                hsv, *rest = balance = _balance(siso)
+                balance = _balance(siso)
+                hsv = balance[0]
                 # no more states than the channel has (its numerically minimal order)
                 r = int(min(orders[a, j], np.sum(hsv > _MINIMAL_TOL * hsv[0]) if hsv[0] > 0 else 0))
                 blocks = []
@@ -951,7 +955,7 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     if domain == "auto":
         domain = noise_domain(markov) if markov is not None else "raw"
     exps = list(experiments)
-    p, q, dt = model.n_outputs, model.n_inputs, model.dt
+    p = model.n_outputs
     din, dout = model.input_delay, model.output_delay
     # deviations of the inputs from each test's rest level
     dus = [e.u - i.u0 for e, i in zip(exps, tests)]
