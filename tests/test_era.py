@@ -5,7 +5,7 @@ from hypothesis import strategies as st
 
 from erakit import (DataError, RealizationError, era, hankel_svd, identify, markov_from_experiments, step_fit)
 from erakit.benchmark import (COOLING_TIME_CONSTANTS_S, STRUCTURE_DAMPING, STRUCTURE_FREQUENCIES_HZ,
-                              simulate_hammer_tests, simulate_step_tests, structure_model)
+                              simulate_hammer_tests, simulate_step_tests)
 from erakit.hankel import HankelOperator, block_hankel
 from erakit.order import hankel_noise_floor, select_order
 

@@ -1,4 +1,3 @@
-import numpy as np
 import pytest
 
 from erakit import ParameterError, identify, plan_test, step_fit
