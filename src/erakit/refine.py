@@ -18,8 +18,8 @@ largest input-vector entry at its start value. A mode may connect only some
 channels: the entries of ``c`` and ``b`` that are exactly zero in the starting
 model (read block by block from ``A``'s coupling) stay zero and are not parameters.
 That is how a transfer-function matrix, every channel with poles of its own
-(:func:`channel_model`), is refined by the same machinery as ERA's shared modes. The output vectors, D and the
-offsets enter linearly and are solved exactly at every step (variable projection);
+(:func:`channel_model`), is refined by the same machinery as ERA's shared modes.
+The output vectors, D and the offsets enter linearly and are solved exactly at every step (variable projection);
 a compact Levenberg-Marquardt moves the poles and input vectors. Residuals and the
 Jacobian come from each mode's scalar responses to each input (``_Simulator``),
 so one evaluation costs O(N) per mode and input.
@@ -530,7 +530,8 @@ class _Simulator:
         return out
 
     def _basis(self, th) -> NDArray[np.float64]:
-        """The responses of the modes' sequences as the outputs see them, (p, S, q, rows); cached on the poles."""
+        """The responses of the modes' sequences as the outputs see them, (p or 1, S, q, rows) as
+        :meth:`_seen` gives them; cached on the poles."""
         ro, po = self.r_off, self.p_off
         key = (th[ro].tobytes(), th[po].tobytes(), th[po + 1].tobytes())
         if key == self._key:
@@ -1019,25 +1020,26 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
                 Ja[:, a] -= (Ja[:, a] @ Vt.T) @ Vt   # Kaufman's approximation of the projected Jacobian
             return (Ja / scale[:, None]).reshape(nonlin.size, -1).T
 
+        budget = max_nfev if pass_ else min(10, max_nfev)
         if nonlin.size:
             # a trial step along a direction the data barely see (a mode that lost its output) can
             # overflow; a non-finite cost is no decrease and the damping rejects the step
             with np.errstate(over="ignore", invalid="ignore"):
                 x_opt, nfev = _levenberg_marquardt(fun, jac, theta0[nonlin],
-                                                   max_nfev=max_nfev if pass_ else min(10, max_nfev),
+                                                   max_nfev=budget,
                                                    # a cost change below 0.1 of one unit of the normalised
                                                    # cost (N residuals, each ~1) is statistically nothing
                                                    ftol=min(1e-5, (0.1 if covariance else 0.5) / sim.Y.size),
                                                    xtol=1e-5)
             proj = at(x_opt)
             n_eval += nfev
-            converged = nfev < (max_nfev if pass_ else min(10, max_nfev))
+            converged = nfev < budget
         else:
             proj = at(np.zeros(0))
             converged = True
         theta0, R = proj["th"], proj["r"]
-        new_scale = np.sqrt(np.mean(R ** 2, axis=1))
-        new_scale = np.where(new_scale > 0, new_scale, 1.0)
+        rms = np.sqrt(np.mean(R ** 2, axis=1))
+        new_scale = np.where(rms > 0, rms, 1.0)
         if pass_ == 0:
             # the second pass weights each output by its own residual noise (ML for unknown variances)
             scale = new_scale
@@ -1070,5 +1072,4 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
             "refinement": f"output-error ({domain} records, variable projection), {n_eval} evaluations"}
     refined = _to_model(th, lay, model, y0=y0s.mean(axis=0), provenance=prov)
     return Refinement(refined, initial_cost, float(r_final @ r_final), domain, new_scale, cov, y0s,
-                      n_eval, int(r_final.size), np.sqrt(np.mean(R ** 2, axis=1)), converged, th, lay, null,
-                      cov_sqrt)
+                      n_eval, int(r_final.size), rms, converged, th, lay, null, cov_sqrt)
