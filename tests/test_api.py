@@ -9,8 +9,8 @@ SRC = Path(erakit.__file__).parent
 
 PUBLIC = [
     "DataError", "EraResult", "ErakitError", "ExcitationError", "Experiment", "HankelOperator",
-    "Identification", "MarkovEstimate", "ModalTable", "Mode", "ModelError", "ModelFileError",
-    "OrderChoice", "ParameterError", "RealizationError", "StateSpaceModel", "TestInfo", "TestPlan",
+    "Identification", "IdentifyOptions", "MarkovEstimate", "ModalTable", "Mode", "ModelError", "ModelFileError",
+    "OrderChoice", "ParameterError", "RealizationError", "SearchPolicy", "StateSpaceModel", "TestInfo", "TestPlan",
     "__version__", "analyze_experiment", "block_hankel", "default_hankel_size", "era", "fit_percent",
     "hankel_svd", "identify", "load_csv", "load_model", "markov_from_experiments", "plan_test", "select_order",
     "simulation_fit", "step_fit",
@@ -22,10 +22,12 @@ PUBLIC = [
 
 # each module may import only from modules of a lower layer number
 LAYERS = {
-    "exceptions": 0, "_progress": 0, "_validation": 1, "data": 2, "models": 2, "markov": 3, "hankel": 3,
-    "indicators": 3, "planning": 3, "reduction": 3, "order": 4, "era": 5, "refine": 5, "validation": 5, "identify": 6,
-    "control": 6, "closed_loop": 7, "benchmark": 7, "fleet": 8, "plots": 8, "report": 9, "cli": 10,
+    "exceptions": 0, "_progress": 0, "_version": 0, "_validation": 1, "_numerics": 1, "data": 2, "models": 2,
+    "markov": 3, "hankel": 3, "indicators": 3, "planning": 3, "reduction": 3, "_modal": 3, "order": 4,
+    "_simulator": 4, "era": 5, "refine": 5, "validation": 5, "search": 6, "control": 6, "identify": 7,
+    "closed_loop": 8, "benchmark": 8, "fleet": 9, "plots": 9, "report": 10, "cli": 11,
 }
+ROOT = SRC.parents[1]
 
 
 def test_public_api_is_pinned():
@@ -58,6 +60,21 @@ def test_imports_flow_one_way():
                 continue
             allowed = LAYERS[target] < here or (mod == "benchmark" and target in ("identify", "hankel"))
             assert allowed, f"{rel} imports {target} (layer {LAYERS[target]} >= {here})"
+
+
+def test_every_module_has_a_layer():
+    mods = {p.relative_to(SRC).parts[0].removesuffix(".py") for p in SRC.rglob("*.py")} - {"__init__", "__pycache__"}
+    assert mods == set(LAYERS)
+
+
+def test_no_module_imports_another_modules_private_name():
+    # private modules (_validation, _modal, ...) are fine; a private *name* from any module is not
+    files = [*SRC.rglob("*.py"), *(ROOT / "tests").glob("*.py"), *(ROOT / "benchmarks").glob("*.py")]
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                bad = [a.name for a in node.names if a.name.startswith("_") and not a.name.startswith("__")]
+                assert not bad, f"{path.relative_to(ROOT)} imports {bad} from {node.module}"
 
 
 def test_matplotlib_and_control_are_lazy():

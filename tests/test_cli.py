@@ -240,3 +240,24 @@ def test_control_bad_input(plant_file, tmp_path, capsys):
     one_line_error(code, out, err, "2 inputs")
     code, _, err = run(["benchmark", "plant", "--dead-times", "7.5,3", "-o", str(out)], capsys)
     one_line_error(code, out, err, "whole multiples")
+
+
+def test_identify_and_fleet_offer_the_same_options(capsys):
+    # one option list for both commands (they build one IdentifyOptions): no drift
+    import re
+
+    flags = {}
+    for name in ("identify", "fleet"):
+        with pytest.raises(SystemExit):
+            main([name, "--help"])
+        flags[name] = set(re.findall(r"(--[a-z][a-z-]+)", capsys.readouterr().out))
+    shared = {"--order", "--method", "--rows", "--cols", "--svd", "--max-order", "--no-refine", "--no-dead-times",
+              "--structure"}
+    assert shared <= flags["identify"] and shared <= flags["fleet"]
+
+
+def test_fleet_bad_option_is_one_line(tmp_path, capsys):
+    man = tmp_path / "m.csv"
+    man.write_text("unit,files,inputs,outputs\nu1,a.csv,valve,superheat\n")
+    code, _, err = run(["fleet", str(man), "-o", str(tmp_path / "out"), "--order", "0"], capsys)
+    assert code == 2 and err.strip().count("\n") == 0 and "--order must be a positive integer" in err

@@ -152,17 +152,21 @@ def test_paper_noise_order_beats_largest_gap():
     assert ident.model.n_states >= 4
 
 
-def test_reused_svds_answers_smaller_requests_from_a_larger_one():
-    from erakit.hankel import hankel_svd, reused_svds
+def test_svd_cache_answers_smaller_requests_from_a_larger_one():
+    from erakit.hankel import SvdCache, hankel_svd
 
     h = np.random.default_rng(0).normal(size=(81, 2, 2))
     big = hankel_svd(h, 40, 40, 10)
-    with reused_svds():
-        first = hankel_svd(h, 40, 40, 10)
-        again = hankel_svd(h, 40, 40, 4)
-        assert np.shares_memory(again.U, first.U)                                # shared, not recomputed
-        np.testing.assert_array_equal(again.s, first.s[:4])
-        assert not again.U.flags.writeable
+    cache = SvdCache()
+    first = hankel_svd(h, 40, 40, 10, cache=cache)
+    again = hankel_svd(h, 40, 40, 4, cache=cache)
+    assert np.shares_memory(again.U, first.U)                                # shared, not recomputed
+    np.testing.assert_array_equal(again.s, first.s[:4])
+    assert not again.U.flags.writeable
+    more = hankel_svd(h, 40, 40, 12, cache=cache)                          # a larger request is computed
+    assert not np.shares_memory(more.U, first.U) and more.s.size == 12
+    other = hankel_svd(h + 1e-9, 40, 40, 4, cache=cache)                   # another matrix: no hit
+    assert not np.shares_memory(other.U, first.U)
     outside = hankel_svd(h, 40, 40, 4)
-    assert outside.U.flags.writeable                                       # no sharing outside the block
+    assert outside.U.flags.writeable                                       # no sharing without the cache
     np.testing.assert_allclose(outside.s, big.s[:4], rtol=1e-12)

@@ -209,7 +209,7 @@ def test_fast_pole_beside_a_dead_time_is_flagged():
     # power that pole is the dead time having swallowed the start of the response (identify then
     # grows the model again without it); without a dead time it is only a fast pole
     from erakit import StateSpaceModel, analyze_experiment
-    from erakit.identify import _delay_absorbed
+    from erakit.search import SearchPolicy, absorbed_dead_times
     from erakit.refine import refine
 
     A = np.diag([0.98, 0.97, 0.95, 0.2])
@@ -221,4 +221,26 @@ def test_fast_pole_beside_a_dead_time_is_flagged():
     for delay, flagged in ((2.0, [(1, 1)]), (0.0, [])):
         m = StateSpaceModel(A, B, C, np.zeros((2, 2)), dt=1.0, output_delay_s=[0.0, delay])
         ref = refine(m, tests, infos, domain="raw", max_nfev=1, covariance=False)
-        assert _delay_absorbed(ref) == flagged
+        assert absorbed_dead_times(ref, policy=SearchPolicy()) == flagged
+
+
+def test_options_are_one_object_checked_once():
+    from erakit import IdentifyOptions, SearchPolicy
+
+    opts = IdentifyOptions(order=4, structure="shared")
+    ident = identify(simulate_step_tests(noise="measurement", level=0.02, seed=0), opts)
+    assert ident.options == opts and ident.model.n_states == 4
+    # keyword options are applied on top of an options object
+    assert identify(simulate_step_tests(), opts, order=6).options.order == 6
+    with pytest.raises(ParameterError, match="unknown identify option.*'ordr'.*the options are method, order"):
+        identify(simulate_step_tests(), ordr=6)
+    for bad, match in (({"order": 0}, "order must be a positive integer or 'auto'"),
+                       ({"order": "six"}, "order must be a positive integer"), ({"rows": 2.5}, "rows"),
+                       ({"svd": "fast"}, "svd must be one of"), ({"refine": "yes"}, "refine must be True or False"),
+                       ({"policy": {"race_budget": 3}}, "policy must be a SearchPolicy")):
+        with pytest.raises(ParameterError, match=match):
+            IdentifyOptions(**bad)
+    # the search policy is one of the options: a tighter scan span shows in the reason
+    tight = identify(simulate_step_tests(noise="measurement", level=0.02, seed=0), structure="shared",
+                     policy=SearchPolicy(scan_span=1))
+    assert "refined models of orders 3, 4 compared by BIC" in tight.era.order.reason

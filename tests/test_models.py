@@ -165,7 +165,6 @@ def test_simulation_by_blocks_matches_the_sample_loop(rng):
     # modal blocks (real, pair), a Jordan block and a coupled 3-state block, from a nonzero state
     from scipy.linalg import block_diag
 
-    from erakit.models import _lsim
     A = block_diag([[0.97]], [[0.8, -0.3], [0.3, 0.8]], [[0.9, 1.0], [0.0, 0.9]], 0.4 * rng.standard_normal((3, 3)),
                    [[-0.5]])
     n = A.shape[0]
@@ -176,7 +175,8 @@ def test_simulation_by_blocks_matches_the_sample_loop(rng):
         X[k] = x
         x = A @ x + B @ u[k]
     y = X @ C.T + u @ D.T
-    np.testing.assert_allclose(_lsim(A, B, C, D, u, x0), y, rtol=0, atol=1e-11 * np.abs(y).max())
+    sim = StateSpaceModel(A, B, C, D, dt=1.0).simulate(u, x0=x0, deviation=True)
+    np.testing.assert_allclose(sim, y, rtol=0, atol=1e-11 * np.abs(y).max())
 
 
 def test_coupled_groups_are_the_connected_components(rng):

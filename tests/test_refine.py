@@ -3,7 +3,8 @@ import pytest
 
 from erakit import Experiment, StateSpaceModel, analyze_experiment, identify, step_fit
 from erakit.benchmark import simulate_step_tests
-from erakit.refine import noise_domain, refine
+from erakit.markov import noise_domain
+from erakit.refine import refine
 
 
 def first_order_tests(seed, noise=0.02, n=400):
@@ -87,7 +88,8 @@ def test_measurement_noise_steps_take_the_deficit_path(plant_d):
 
 def _simulator_case(raw, general):
     """Two records of a 2x2 model with a real mode, a pair, D and dead times (step or random inputs)."""
-    from erakit.refine import _layout_from, _Simulator
+    from erakit._modal import layout_from
+    from erakit._simulator import Simulator
 
     A = np.array([[0.9, 0, 0], [0, 0.8, -0.3], [0, 0.3, 0.8]])
     B = np.array([[1.0, 0.5], [0.4, -0.2], [0.1, 0.3]])
@@ -100,10 +102,10 @@ def _simulator_case(raw, general):
     else:
         us = [np.outer(np.arange(n) >= 10, [1.0, 0]), np.outer(np.arange(n - 20) >= 5, [0, 2.0])]
     ys = [m.simulate(u, deviation=True) + [1.0, -2.0] for u in us]
-    lay, th, _ = _layout_from(m, np.array([[True, False], [False, False]]), 2)
+    lay, th, _ = layout_from(m, np.array([[True, False], [False, False]]), 2)
     if raw:
         th = np.concatenate([th, [1.0, -2.0, 1.0, -2.0]])
-    return _Simulator(lay, us, ys, 512, m.input_delay, m.output_delay, raw), th
+    return Simulator(lay, us, ys, 512, m.input_delay, m.output_delay, raw), th
 
 
 @pytest.mark.parametrize("raw", [True, False])
@@ -129,7 +131,7 @@ def _assert_jacobian(sim, at, skip=()):
 
 
 def test_levenberg_marquardt_solves_rosenbrock():
-    from erakit.refine import _levenberg_marquardt
+    from erakit._numerics import levenberg_marquardt
 
     def fun(x):
         return np.array([10 * (x[1] - x[0] ** 2), 1 - x[0]])
@@ -137,7 +139,7 @@ def test_levenberg_marquardt_solves_rosenbrock():
     def jac(x):
         return np.array([[-20 * x[0], 10.0], [-1.0, 0.0]])
 
-    x, nfev = _levenberg_marquardt(fun, jac, np.array([-1.2, 1.0]), max_nfev=200, ftol=1e-15, xtol=1e-12)
+    x, nfev = levenberg_marquardt(fun, jac, np.array([-1.2, 1.0]), max_nfev=200, ftol=1e-15, xtol=1e-12)
     np.testing.assert_allclose(x, [1.0, 1.0], atol=1e-8)
     assert nfev < 200
 
@@ -165,9 +167,9 @@ def _channel_case():
 
 
 def test_channel_structure_is_read_from_the_zeros_even_with_a_shared_pole_value():
-    from erakit.refine import _layout_from
+    from erakit._modal import layout_from
 
-    lay, th, fixed = _layout_from(_channel_case(), np.zeros((2, 2), bool), 2)
+    lay, th, fixed = layout_from(_channel_case(), np.zeros((2, 2), bool), 2)
     # every mode connects one input to one output, including the two modes with z = 0.9
     assert lay.outs.sum(axis=1).tolist() == [1] * 5 and lay.ins.sum(axis=1).tolist() == [1] * 5
     channels = sorted((int(np.argmax(o)), int(np.argmax(i)), k) for o, i, k in zip(lay.outs, lay.ins, lay.kinds))
@@ -180,16 +182,17 @@ def test_channel_structure_is_read_from_the_zeros_even_with_a_shared_pole_value(
 
 @pytest.mark.parametrize("raw", [True, False])
 def test_simulator_jacobian_of_a_channel_model(raw):
-    from erakit.refine import _layout_from, _Simulator
+    from erakit._modal import layout_from
+    from erakit._simulator import Simulator
 
     m = _channel_case()
     n = 150
     us = [np.outer(np.arange(n) >= 10, [1.0, 0]), np.outer(np.arange(n - 30) >= 5, [0, 2.0])]
     ys = [m.simulate(u, deviation=True) + [1.0, -2.0] for u in us]
-    lay, th, fixed = _layout_from(m, np.zeros((2, 2), bool), 2)
+    lay, th, fixed = layout_from(m, np.zeros((2, 2), bool), 2)
     if raw:
         th = np.concatenate([th, [1.0, -2.0, 1.0, -2.0]])
-    sim = _Simulator(lay, us, ys, 512, m.input_delay, m.output_delay, raw)
+    sim = Simulator(lay, us, ys, 512, m.input_delay, m.output_delay, raw)
     assert np.abs(sim.residuals(th)).max() < 1e-10
     # output 0 is linear in its two modes' residues only (and its offsets), not in output 1's modes
     assert sim.lin_cols[0].size == 3 + (2 if raw else 0)
@@ -199,7 +202,8 @@ def test_simulator_jacobian_of_a_channel_model(raw):
 
 
 def test_channel_growth_offer_is_the_projected_fit():
-    from erakit.refine import channel_model, extend_channels
+    from erakit.reduction import channel_model
+    from erakit.refine import extend_channels
 
     tests = simulate_step_tests(noise="measurement", level=0.02, seed=3)
     infos = [analyze_experiment(e) for e in tests]
@@ -226,7 +230,7 @@ def test_pole_at_the_clamp_has_no_finite_interval():
     ref = refine(rough, [e], [analyze_experiment(e)], domain="raw")
     assert np.isfinite(ref.time_constant_interval()[1][0])
     for r in (6.0, 8.0, -30.0):   # a pole at the origin, beyond it, and an integrator for all purposes
-        th = ref._theta.copy()
+        th = ref.parameters.copy()
         th[0] = r
         # the map is flat past the clamp: the delta method would claim a zero-width interval
-        assert np.isinf(replace(ref, _theta=th).time_constant_interval()[1][0])
+        assert np.isinf(replace(ref, parameters=th).time_constant_interval()[1][0])

@@ -4,21 +4,24 @@ The public API is what this module exports; implementation modules are private
 in spirit (import from ``erakit``, not from its submodules, except
 ``erakit.benchmark``).
 
-Layers, each importing only from those above it::
+Layers, each importing only from those above it (private modules hold one
+mechanism each and are used only by the layer below them)::
 
-    exceptions, _validation      errors and argument checks
-    data, models                 experiments (CSV) and state-space models (files)
-    markov                       Markov parameters from step / impulse tests
-    hankel, indicators           Hankel matrices and their SVD; modal indicators
-    reduction                    balanced / DC-matched / modal reduction, H-infinity norm
-    era, order                   the realization and its order choice
-    validation, identify         fits; the whole pipeline
-    control                      RGA pairing; PI (SIMC), LQI and MPC (OSQP) designs
-    closed_loop, benchmark       closed-loop tests and margins; the cooling plant and test simulators
-    plots, report, cli           figures, the HTML report, the command line
+    exceptions, _progress, _version   errors, the progress line, the version
+    _validation, _numerics            argument checks and files; robust noise, least squares, the solver
+    data, models                      records (CSV) and state-space models (files)
+    markov, hankel, indicators        Markov parameters, dead times, OKID; Hankel SVDs; modal indicators
+    reduction, planning, _modal       balanced / modal reduction and channel models; test plans;
+                                      the modal parameterization of the refinement
+    order, _simulator                 the order from the singular values; the refinement's simulator
+    era, refine, validation           ERA; the maximum-likelihood fit problem; fits and residual tests
+    search, control                   order / dead-time / structure searches; PI, LQI and MPC designs
+    identify                          the pipeline (IdentifyOptions: one options object for all entry points)
+    closed_loop, benchmark            closed-loop tests and margins; the cooling plant and test simulators
+    fleet, plots, report, cli         Dask fleets, figures, the HTML report, the command line
 """
 
-__version__ = "0.1.0"
+from ._version import __version__
 
 from .closed_loop import ControlStudy, LoopResult, Scenario, capacity_step, control_study, simulate_loop
 from .control import Interaction, Limits, LinearController, MpcController, design_lqi, design_mpc, design_pi, interaction
@@ -34,18 +37,19 @@ from .exceptions import (
     RealizationError,
 )
 from .hankel import HankelOperator, block_hankel, hankel_svd
-from .identify import Identification, identify
+from .identify import Identification, IdentifyOptions, identify
 from .markov import MarkovEstimate, markov_from_experiments
 from .models import Mode, ModalTable, StateSpaceModel, load_model
 from .order import OrderChoice, select_order
 from .planning import TestPlan, plan_test
 from .reduction import HinfNorm, Reduction, hankel_singular_values, hinf_norm, reduce
+from .search import SearchPolicy
 from .validation import fit_percent, simulation_fit, step_fit
 
 __all__ = sorted([
     "DataError", "EraResult", "ErakitError", "ExcitationError", "Experiment", "HankelOperator",
-    "Identification", "MarkovEstimate", "ModalTable", "Mode", "ModelError", "ModelFileError",
-    "OrderChoice", "ParameterError", "RealizationError", "StateSpaceModel", "TestInfo", "TestPlan",
+    "Identification", "IdentifyOptions", "MarkovEstimate", "ModalTable", "Mode", "ModelError", "ModelFileError",
+    "OrderChoice", "ParameterError", "RealizationError", "SearchPolicy", "StateSpaceModel", "TestInfo", "TestPlan",
     "__version__", "analyze_experiment", "block_hankel", "default_hankel_size", "era", "fit_percent",
     "hankel_svd", "identify", "load_csv", "load_model", "markov_from_experiments", "plan_test", "select_order",
     "simulation_fit", "step_fit",

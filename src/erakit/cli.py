@@ -16,9 +16,10 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from . import __version__
+from ._version import __version__
 from ._progress import Progress
 from .exceptions import ErakitError, ParameterError
+from .identify import METHODS, STRUCTURES, SVD_METHODS, IdentifyOptions
 
 __all__ = ["main"]
 
@@ -57,6 +58,28 @@ def _check_out(path: str) -> Path:
     return p
 
 
+def _add_identify_options(p: argparse.ArgumentParser) -> None:
+    """The options of :class:`~erakit.identify.IdentifyOptions`, for ``identify`` and ``fleet`` alike."""
+    p.add_argument("--order", default="auto", help="model order or 'auto' (default)")
+    p.add_argument("--method", default="auto", choices=METHODS,
+                   help="identification path; 'auto' recognises each record's test kind (general records go to okid)")
+    p.add_argument("--rows", type=int, help="Hankel block rows (default: from the data)")
+    p.add_argument("--cols", type=int, help="Hankel block columns (default: from the data)")
+    p.add_argument("--svd", default="auto", choices=SVD_METHODS, help="Hankel SVD engine (default auto)")
+    p.add_argument("--max-order", type=int, help="largest order the automatic choice may take")
+    p.add_argument("--no-refine", action="store_true", help="skip the maximum-likelihood refinement")
+    p.add_argument("--no-dead-times", action="store_true", help="do not estimate dead times (step tests)")
+    p.add_argument("--structure", default="auto", choices=STRUCTURES,
+                   help="modes shared by all channels, poles of their own per channel, or the better by BIC "
+                        "(default auto)")
+
+
+def _identify_options(args: argparse.Namespace) -> IdentifyOptions:
+    return IdentifyOptions(method=args.method, order=_order(args.order), rows=args.rows, cols=args.cols,
+                           svd=args.svd, max_order=args.max_order, refine=not args.no_refine,
+                           dead_times=not args.no_dead_times, structure=args.structure)
+
+
 def _build() -> _Parser:
     parser = _Parser(prog="erakit", description="Control-ready state-space models from plant tests (ERA).")
     parser.add_argument("--version", action="version", version=f"erakit {__version__}")
@@ -67,16 +90,7 @@ def _build() -> _Parser:
     p.add_argument("--inputs", required=True, help="input column names, comma-separated")
     p.add_argument("--outputs", required=True, help="output column names, comma-separated")
     p.add_argument("--time", default="time", help="time column (seconds; default 'time')")
-    p.add_argument("--order", default="auto", help="model order or 'auto' (default)")
-    p.add_argument("--method", default="auto", choices=["auto", "step", "impulse", "okid", "era-dc"],
-                   help="identification path; 'auto' recognises each record's test kind (general records go to okid)")
-    p.add_argument("--rows", type=int, help="Hankel block rows (default: from the data)")
-    p.add_argument("--cols", type=int, help="Hankel block columns (default: from the data)")
-    p.add_argument("--no-refine", action="store_true", help="skip the maximum-likelihood refinement")
-    p.add_argument("--no-dead-times", action="store_true", help="do not estimate dead times (step tests)")
-    p.add_argument("--structure", default="auto", choices=["auto", "shared", "channels"],
-                   help="modes shared by all channels, poles of their own per channel, or the better by BIC "
-                        "(default auto)")
+    _add_identify_options(p)
     p.add_argument("--validate", nargs="+", default=[], metavar="FILE",
                    help="held-out CSV records to score the model on (not used for fitting)")
     p.add_argument("-o", "--output", required=True, help="model file to write (JSON, erakit-model/1)")
@@ -112,9 +126,7 @@ def _build() -> _Parser:
     p.add_argument("-o", "--output", required=True, help="folder for models/, units/ and summary.parquet/.csv")
     p.add_argument("--scheduler", help="address of an existing Dask scheduler (default: a local cluster)")
     p.add_argument("--workers", type=int, default=2, help="local cluster worker processes (default 2)")
-    p.add_argument("--order", default="auto", help="model order or 'auto' (default), as for identify")
-    p.add_argument("--no-refine", action="store_true", help="skip the maximum-likelihood refinement")
-    p.add_argument("--no-dead-times", action="store_true", help="do not estimate dead times")
+    _add_identify_options(p)
     p.add_argument("--retry-failed", action="store_true", help="rerun units that failed before")
 
     p = sub.add_parser("benchmark", help="built-in benchmark material")
@@ -147,16 +159,14 @@ def _identify(args: argparse.Namespace) -> int:
     from .identify import identify
 
     inputs, outputs = _names(args.inputs, "inputs"), _names(args.outputs, "outputs")
-    order = _order(args.order)
+    options = _identify_options(args)
     out = _check_out(args.output)
     rep = _check_out(args.report) if args.report else None
     exps = [load_csv(f, inputs=inputs, outputs=outputs, time=args.time) for f in args.files]
     held = [load_csv(f, inputs=inputs, outputs=outputs, time=args.time) for f in args.validate]
     # long identifications (huge records) report their stage on a terminal
     with Progress(sys.stderr) if sys.stderr.isatty() else contextlib.nullcontext():
-        ident = identify(exps, method=args.method, order=order, rows=args.rows, cols=args.cols,
-                         refine=not args.no_refine, dead_times=not args.no_dead_times, structure=args.structure,
-                         validate=held)
+        ident = identify(exps, options, validate=held)
     html = None
     if rep is not None:
         from .report import identification_report
@@ -235,8 +245,8 @@ def _control(args: argparse.Namespace) -> int:
 def _fleet(args: argparse.Namespace) -> int:
     from .fleet import run_fleet
 
-    options = {"order": _order(args.order), "refine": not args.no_refine, "dead_times": not args.no_dead_times}
-    res = run_fleet(args.manifest, args.output, scheduler=args.scheduler, workers=args.workers, options=options,
+    res = run_fleet(args.manifest, args.output, scheduler=args.scheduler, workers=args.workers,
+                    options=_identify_options(args),
                     retry_failed=args.retry_failed)
     print(res.describe())
     print(f"wrote {res.summary_csv}" + (f" and {res.summary_parquet}" if res.summary_parquet else ""))

@@ -27,7 +27,8 @@ from numpy.typing import NDArray
 
 from .control import Limits, LinearController, MpcController
 from .exceptions import ModelError
-from .models import StateSpaceModel, _jsonable
+from ._validation import jsonable
+from .models import StateSpaceModel
 from .reduction import error_system, hinf_norm
 
 __all__ = ["ControlStudy", "DESIGNS", "LoopResult", "Scenario", "capacity_step", "control_study", "linearize_mpc",
@@ -406,7 +407,7 @@ class ControlStudy:
         else:
             out["controller"] = {"design": "mpc", "details": self.controller.details,
                                  "note": "MPC is not a linear map; the unconstrained law's margins are in stability"}
-        return _jsonable(out)  # JSON has no inf: limits that are absent are written as null
+        return jsonable(out)  # JSON has no inf: limits that are absent are written as null
 
 
 def _fmt(v: Any, spec: str = ".4g") -> str:

@@ -14,17 +14,18 @@ import csv
 import difflib
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ._numerics import diff_noise_std
 from ._validation import as_matrix, check_names, write_atomic
-from .exceptions import DataError, ExcitationError
+from .exceptions import DataError, ExcitationError, ParameterError
 
-__all__ = ["Experiment", "TestInfo", "analyze_experiment", "load_csv", "TEST_KINDS"]
+__all__ = ["Experiment", "Records", "TestInfo", "analyze_experiment", "load_csv", "TEST_KINDS"]
 
 #: The kinds of test :func:`analyze_experiment` recognises.
 TEST_KINDS = ("step", "impulse", "general")
@@ -239,8 +240,7 @@ def _input_tolerance(x: NDArray[np.float64]) -> float:
     scale = max(1.0, float(np.max(np.abs(x))))
     if np.unique(x).size <= max(10, x.size // 20):
         return 1e-9 * scale  # a commanded signal on a few levels: every change is a move
-    d = np.diff(x)
-    noise = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2) if d.size else 0.0
+    noise = float(diff_noise_std(x)) if x.size > 1 else 0.0
     return max(1e-9 * scale, 5.0 * noise)
 
 
@@ -332,6 +332,66 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
     return TestInfo(kind, moving, start, u0, y0, amplitude)
 
 
+@dataclass(frozen=True, eq=False)
+class Records:
+    """Experiments with their recognised tests: the material an identification works on.
+
+    Attributes
+    ----------
+    experiments : tuple of Experiment
+    tests : tuple of TestInfo
+        One per experiment (its kind, rest period and operating point).
+
+    Examples
+    --------
+    >>> from erakit.benchmark import simulate_step_tests
+    >>> from erakit.data import Records
+    >>> records = Records.analyze(simulate_step_tests())
+    >>> len(records), [t.kind for t in records.tests]
+    (2, ['step', 'step'])
+    """
+
+    experiments: tuple[Experiment, ...]
+    tests: tuple[TestInfo, ...]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "experiments", tuple(self.experiments))
+        object.__setattr__(self, "tests", tuple(self.tests))
+        if not self.experiments:
+            raise DataError("no experiment given")
+        if len(self.tests) != len(self.experiments):
+            raise ParameterError(f"{len(self.experiments)} experiment(s) need as many tests; got {len(self.tests)}")
+
+    @classmethod
+    def analyze(cls, experiments: Sequence[Experiment]) -> Records:
+        """The experiments with the tests :func:`analyze_experiment` recognises in them."""
+        exps = tuple(experiments)
+        return cls(exps, tuple(analyze_experiment(e) for e in exps))
+
+    def __len__(self) -> int:
+        return len(self.experiments)
+
+    def __iter__(self) -> Iterator[tuple[Experiment, TestInfo]]:
+        return iter(zip(self.experiments, self.tests))
+
+    def with_tests(self, tests: Sequence[TestInfo]) -> Records:
+        """The same experiments with other tests (e.g. operating points estimated by a regression)."""
+        return Records(self.experiments, tuple(tests))
+
+    @property
+    def longest(self) -> int:
+        """Samples of the longest record."""
+        return max(e.n_samples for e in self.experiments)
+
+    def input_deviations(self) -> list[NDArray[np.float64]]:
+        """Each record's inputs less its test's operating point, ``u - u0``."""
+        return [e.u - i.u0 for e, i in self]
+
+    def outputs(self) -> list[NDArray[np.float64]]:
+        """Each record's outputs as measured."""
+        return [np.asarray(e.y, dtype=float) for e in self.experiments]
+
+
 def _impulse_baseline(y: NDArray[np.float64], start: int, y_rest: NDArray[np.float64]) -> NDArray[np.float64]:
     """Rest level of an impulse test: the pre-pulse mean, pooled with the record's last fifth.
 
@@ -345,8 +405,7 @@ def _impulse_baseline(y: NDArray[np.float64], start: int, y_rest: NDArray[np.flo
     tail = y[N - max(N // 5, 1):]
     if tail.shape[0] < 10 or N - tail.shape[0] <= start:
         return y_rest
-    noise = 1.4826 * np.median(np.abs(np.diff(tail, axis=0) - np.median(np.diff(tail, axis=0), axis=0)),
-                               axis=0) / np.sqrt(2)
+    noise = diff_noise_std(tail, axis=0)
     t_mean = tail.mean(axis=0)
     # the tail must be noise only (its spread no larger than the sample-to-sample noise
     # says) and agree with the pre-pulse mean

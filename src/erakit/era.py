@@ -29,7 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 from ._progress import stage
 from ._validation import check_choice, check_int, check_positive
 from .exceptions import DataError, RealizationError
-from .hankel import HankelOperator, block_hankel, hankel_svd
+from .hankel import HankelOperator, SvdCache, block_hankel, hankel_svd
 from .indicators import modal_indicators
 from .markov import MarkovEstimate, markov_noise_std
 from .models import StateSpaceModel
@@ -117,7 +117,7 @@ def default_hankel_size(h: NDArray[np.float64], noise_std: NDArray[np.float64] |
 def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: int | None = None,
         cols: int | None = None, svd: str = "auto", max_order: int | None = None, dt: float = 1.0,
         inputs: Sequence[str] | None = None, outputs: Sequence[str] | None = None,
-        provenance: Mapping[str, Any] | None = None) -> EraResult:
+        provenance: Mapping[str, Any] | None = None, svd_cache: SvdCache | None = None) -> EraResult:
     """Identify a discrete state-space model from Markov parameters by ERA.
 
     Parameters
@@ -142,6 +142,9 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
         Names when ``markov`` is a plain array.
     provenance : mapping, optional
         Extra entries for the model's provenance record.
+    svd_cache : SvdCache, optional
+        Share the Hankel SVD with other realizations of the same Markov parameters (an
+        order scan); see :class:`erakit.hankel.SvdCache`.
 
     Returns
     -------
@@ -211,13 +214,13 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
     stage(f"ERA: SVD of the {rows * p} x {cols * q} Hankel matrix", "products")
     # an automatic choice first looks at the leading AUTO_FIRST triplets (the cost of the SVD grows
     # with the count); only a spectrum still above the floor near its end asks for all of them
-    sv = hankel_svd(h, rows, cols, min(k_full, AUTO_FIRST) if auto else k_full, method=svd)
+    sv = hankel_svd(h, rows, cols, min(k_full, AUTO_FIRST) if auto else k_full, method=svd, cache=svd_cache)
     # the floor is what the automatic choice needs; a given order skips its bootstrap
     floor = hankel_noise_floor(h, rows, cols) if auto else float("nan")
     choice = select_order(sv.spectrum, noise_floor=floor, max_order=want,
                           order=None if auto else int(order))
     if auto and sv.s.size < k_full and choice.order > sv.s.size - 5:
-        sv = hankel_svd(h, rows, cols, k_full, method=svd)
+        sv = hankel_svd(h, rows, cols, k_full, method=svd, cache=svd_cache)
         choice = select_order(sv.spectrum, noise_floor=floor, max_order=want)
     n = choice.order
     if sv.s[n - 1] <= 1e-14 * sv.s[0]:
@@ -260,7 +263,7 @@ def _align_indicators(model: StateSpaceModel, lam, ind) -> list[dict[str, float]
 
 def era_step_deficit(est: MarkovEstimate, deficit: NDArray[np.float64], *, order: int | str = "auto",
                      svd: str = "auto", max_order: int | None = None,
-                     provenance: Mapping[str, Any] | None = None) -> EraResult:
+                     provenance: Mapping[str, Any] | None = None, svd_cache: SvdCache | None = None) -> EraResult:
     """ERA on the step-response deficit ``g[k] = C A^k (I - A)^-1 B`` (see :func:`~erakit.markov.step_deficit`).
 
     ERA realizes ``g[k] = C A^(k-1) B_g`` for ``k >= 1`` with ``B_g = A (I - A)^-1 B``, so the
@@ -270,7 +273,7 @@ def era_step_deficit(est: MarkovEstimate, deficit: NDArray[np.float64], *, order
     g = np.array(deficit, dtype=float)
     g[0] = 0.0
     res = era(g, order=order, svd=svd, max_order=max_order, dt=est.dt, inputs=est.inputs, outputs=est.outputs,
-              provenance={**(provenance or {}), "markov": "step deficit"})
+              provenance={**(provenance or {}), "markov": "step deficit"}, svd_cache=svd_cache)
     m = res.model
     n = m.n_states
     try:

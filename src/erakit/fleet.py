@@ -35,6 +35,7 @@ import numpy as np
 
 from ._validation import write_atomic
 from .exceptions import DataError, ErakitError, ParameterError
+from .identify import IdentifyOptions
 
 __all__ = ["FleetResult", "FleetUnit", "read_manifest", "run_fleet", "identify_unit"]
 
@@ -92,8 +93,8 @@ def read_manifest(path: str | os.PathLike[str]) -> list[FleetUnit]:
     return units
 
 
-def identify_unit(unit: FleetUnit, options: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """Identify one unit; never raises. Returns ``{"row": summary row, "model": model dict or None}``."""
+def identify_unit(unit: FleetUnit, options: IdentifyOptions | Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Identify one unit with ``options``; never raises. Returns ``{"row": summary row, "model": model dict or None}``."""
     from .data import load_csv
     from .identify import identify
 
@@ -102,7 +103,7 @@ def identify_unit(unit: FleetUnit, options: Mapping[str, Any] | None = None) -> 
                            "time_constants_s": [], "error": "", "seconds": 0.0}
     try:
         exps = [load_csv(f, inputs=unit.inputs, outputs=unit.outputs, time=unit.time) for f in unit.files]
-        ident = identify(exps, **dict(options or {}))
+        ident = identify(exps, options)
         m = ident.model
         g = m.dc_gain()
         row.update(status="ok", order=m.n_states, fit_min_percent=float(np.min(ident.fits)),
@@ -215,7 +216,7 @@ def _write_summary(rows: list[dict[str, Any]], out: Path) -> tuple[Path, Path | 
 
 
 def run_fleet(manifest: str | os.PathLike[str], out_dir: str | os.PathLike[str], *, scheduler: str | None = None,
-              workers: int = 2, options: Mapping[str, Any] | None = None, progress: bool = True,
+              workers: int = 2, options: IdentifyOptions | Mapping[str, Any] | None = None, progress: bool = True,
               retry_failed: bool = False, stream=None) -> FleetResult:
     """Identify every unit of ``manifest`` on Dask and write models and the summary under ``out_dir``.
 
@@ -228,9 +229,11 @@ def run_fleet(manifest: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     scheduler : str, optional
         Address of an existing Dask scheduler; default a local cluster of ``workers``
         single-threaded processes.
-    options : mapping, optional
-        Keyword arguments of :func:`erakit.identify` (e.g. ``{"refine": False}``).
+    options : IdentifyOptions or mapping, optional
+        How every unit is identified, as ``erakit identify`` would (a mapping names the
+        fields of :class:`~erakit.identify.IdentifyOptions`, e.g. ``{"refine": False}``).
     """
+    options = IdentifyOptions.of(options)   # checked before any unit runs
     units = read_manifest(manifest)
     if workers < 1:
         raise ParameterError(f"--workers must be at least 1; got {workers}")
@@ -261,7 +264,7 @@ def run_fleet(manifest: str | os.PathLike[str], out_dir: str | os.PathLike[str],
 
         client, cluster = _client(scheduler, workers)
         try:
-            futures = client.map(identify_unit, todo, options=dict(options or {}), pure=False)
+            futures = client.map(identify_unit, todo, options=options, pure=False)
             done = failed = 0
             for fut in as_completed(futures):
                 res = fut.result()

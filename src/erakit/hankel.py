@@ -26,7 +26,6 @@ The SVD step is one replaceable piece, :func:`hankel_svd`, with two engines:
 from __future__ import annotations
 
 import contextlib
-import contextvars
 import os
 from dataclasses import dataclass, replace
 from typing import Any
@@ -40,7 +39,7 @@ from ._progress import tick
 from ._validation import check_choice, check_int
 from .exceptions import RealizationError
 
-__all__ = ["DENSE_MAX", "HankelOperator", "HankelSVD", "block_hankel", "hankel_svd"]
+__all__ = ["DENSE_MAX", "HankelOperator", "HankelSVD", "SvdCache", "block_hankel", "hankel_svd"]
 
 #: Largest smaller-dimension of a Hankel matrix the ``"auto"`` engine factors densely.
 DENSE_MAX = 400
@@ -228,7 +227,7 @@ class HankelSVD:
 
 
 def hankel_svd(h: NDArray[np.float64], rows: int, cols: int, rank: int, *, method: str = "auto",
-               tol: float = 1e-12, seed: int = 0) -> HankelSVD:
+               tol: float = 1e-12, seed: int = 0, cache: SvdCache | None = None) -> HankelSVD:
     """Leading ``rank`` singular triplets of the block Hankel matrix ``H(0)``.
 
     Parameters
@@ -248,6 +247,8 @@ def hankel_svd(h: NDArray[np.float64], rows: int, cols: int, rank: int, *, metho
         spectrum need not converge), or 60 iterations.
     seed : int
         Seed of the random test matrix (results are reproducible).
+    cache : SvdCache, optional
+        Answer from (and keep in) this cache: repeated requests on one matrix share one SVD.
 
     Returns
     -------
@@ -260,35 +261,50 @@ def hankel_svd(h: NDArray[np.float64], rows: int, cols: int, rank: int, *, metho
     rank = min(rank, M1, M2)
     if method == "auto":
         method = "dense" if min(M1, M2) <= DENSE_MAX else "randomized"
-    # inside reused_svds() (an order scan asks for the same matrix's triplets again and again),
-    # the leading triplets of a larger request answer a smaller one
-    cache = _REUSE.get()
-    key = None
-    if cache is not None and M1 + M2 <= _REUSE_MAX:
-        key = (np.ascontiguousarray(h).tobytes(), h.shape, rows, cols, method, tol, seed)
-        hit = cache.get(key)
-        if hit is not None and hit.s.size >= rank:
-            return replace(hit, U=hit.U[:, :rank], s=hit.s[:rank], V=hit.V[:, :rank])
+    key = cache.key(h, rows, cols, method, tol, seed) if cache is not None else None
+    hit = cache.get(key, rank) if key is not None else None
+    if hit is not None:
+        return hit
     out = _hankel_svd(h, rows, cols, rank, method, tol, seed)
     if key is not None:
-        for a in (out.U, out.s, out.V, out.spectrum):
-            a.setflags(write=False)      # shared with later callers: nobody may change it
-        cache[key] = out
+        cache.put(key, out)
     return out
 
 
-_REUSE: contextvars.ContextVar[dict | None] = contextvars.ContextVar("erakit_reused_svds", default=None)
-_REUSE_MAX = 20_000   # matrices with more rows + columns are not kept (their factors are large)
+class SvdCache:
+    """Leading singular triplets of Hankel matrices already factored, shared by later requests.
 
+    An order scan realizes one Hankel matrix at several orders: given to
+    :func:`hankel_svd` (or :func:`erakit.era`), the cache answers a request from an earlier,
+    larger one on the same matrix (keyed on the Markov parameters' bytes, so never a wrong
+    hit). Shared factors are read-only. Matrices with more than ``MAX_SIZE`` rows plus
+    columns are not kept (their factors are large). A plain call without a cache never sees
+    a cached factorization.
+    """
 
-@contextlib.contextmanager
-def reused_svds():
-    """Within the block, repeated :func:`hankel_svd` calls on the same small matrix share one SVD."""
-    token = _REUSE.set({} if _REUSE.get() is None else _REUSE.get())
-    try:
-        yield
-    finally:
-        _REUSE.reset(token)
+    MAX_SIZE = 20_000
+
+    def __init__(self) -> None:
+        self._store: dict[tuple, HankelSVD] = {}
+
+    def key(self, h: NDArray[np.float64], rows: int, cols: int, *options: Any) -> tuple | None:
+        """The key of a request, or None for a matrix too large to keep."""
+        L, p, q = h.shape
+        if rows * p + cols * q > self.MAX_SIZE:
+            return None
+        return (np.ascontiguousarray(h).tobytes(), h.shape, rows, cols, *options)
+
+    def get(self, key: tuple, rank: int) -> HankelSVD | None:
+        """The leading ``rank`` triplets, if a request for at least as many was kept."""
+        hit = self._store.get(key)
+        if hit is None or hit.s.size < rank:
+            return None
+        return replace(hit, U=hit.U[:, :rank], s=hit.s[:rank], V=hit.V[:, :rank])
+
+    def put(self, key: tuple, svd: HankelSVD) -> None:
+        for a in (svd.U, svd.s, svd.V, svd.spectrum):
+            a.setflags(write=False)      # shared with later callers: nobody may change it
+        self._store[key] = svd
 
 
 def _hankel_svd(h, rows, cols, rank, method, tol, seed) -> HankelSVD:

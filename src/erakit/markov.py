@@ -19,15 +19,17 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
+from ._numerics import diff_noise_std, robust_std
 from .data import Experiment, TestInfo, analyze_experiment
 from .exceptions import DataError, ExcitationError
 
-__all__ = ["DeadTimes", "MarkovEstimate", "OkidEstimate", "okid", "estimate_dead_times", "markov_from_experiments", "markov_noise_std",
-           "remove_dead_times", "step_deficit", "tail_residual"]
+__all__ = ["DeadTimes", "MarkovEstimate", "OkidEstimate", "estimate_dead_times", "fit_domain", "markov_from_experiments",
+           "markov_noise_std", "noise_domain", "okid", "remove_dead_times", "step_deficit", "tail_residual"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,7 +202,7 @@ def _fopdt_delay(s: NDArray[np.float64], max_delay: int) -> float:
     L = s.size
     tail = max(5, L // 10)
     s_inf = s[-tail:].mean()
-    noise = 1.4826 * np.median(np.abs(np.diff(s) - np.median(np.diff(s)))) / math.sqrt(2)
+    noise = float(diff_noise_std(s))
     if abs(s_inf) < 8 * noise / math.sqrt(tail) + 1e-300 or abs(s_inf) < 4 * noise:
         return float("nan")
     frac = s / s_inf
@@ -477,7 +479,36 @@ def markov_noise_std(h: NDArray[np.float64], *, tail: float = 0.25) -> NDArray[n
     if h.shape[0] < 8:
         return np.zeros(h.shape[1:])
     res = tail_residual(h, tail=tail)
-    mad = 1.4826 * np.median(np.abs(res - np.median(res, axis=0)), axis=0)
-    d = np.diff(res, axis=0)
-    mad_d = 1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0) / math.sqrt(2)
-    return np.minimum(mad, mad_d).reshape(h.shape[1:])
+    return np.minimum(robust_std(res), diff_noise_std(res)).reshape(h.shape[1:])
+
+
+def noise_domain(h: NDArray[np.float64]) -> Literal["raw", "differenced"]:
+    """Where the noise of ``h`` entered: ``"raw"`` if its tail looks differenced, else ``"differenced"``.
+
+    Differencing white noise on a measured step output makes MA(1) noise on the Markov
+    parameters, with lag-1 autocorrelation -0.5; noise on the Markov parameters themselves
+    (the founding paper's setting) is white. The median over the channels of the tail's
+    lag-1 correlation decides, at -0.25.
+    """
+    res = tail_residual(h)
+    num = np.sum(res[1:] * res[:-1], axis=0)
+    den = np.sum(res * res, axis=0)
+    ok = den > 0
+    if not ok.any():
+        return "raw"
+    rho = float(np.median(num[ok] / den[ok]))
+    return "raw" if rho < -0.25 else "differenced"
+
+
+def fit_domain(h: NDArray[np.float64], tests: Sequence[TestInfo]) -> Literal["raw", "differenced"]:
+    """Which records to fit so that the fitted errors are white.
+
+    The Markov parameters of a step test are the differenced record, those of an
+    impulse test the record itself. If their noise is white (noise on the Markov
+    parameters, the paper's setting), step records are fitted differenced;
+    if it looks differenced (noise on the measured outputs), or for impulse and
+    general records, the records are fitted as measured.
+    """
+    if all(i.kind == "step" for i in tests) and noise_domain(h) == "differenced":
+        return "differenced"
+    return "raw"

@@ -32,7 +32,7 @@ import numpy as np
 import scipy.linalg as la
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_matrix, check_names, check_positive, write_atomic
+from ._validation import as_matrix, check_names, check_positive, jsonable, write_atomic
 from .exceptions import ModelError, ModelFileError, ParameterError
 
 __all__ = ["Mode", "ModalTable", "StateSpaceModel", "load_model", "FORMAT"]
@@ -588,8 +588,8 @@ class StateSpaceModel:
             "output_delay": self.output_delay.tolist(),
             "hankel_singular_values": self.hankel_singular_values.tolist(),
             "modes": [m.to_dict() for m in self.modes()],
-            "provenance": _jsonable(self.provenance),
-            "uncertainty": _jsonable(self.uncertainty),
+            "provenance": jsonable(self.provenance),
+            "uncertainty": jsonable(self.uncertainty),
         }
 
     def save(self, path: str | os.PathLike[str]) -> Path:
@@ -598,24 +598,6 @@ class StateSpaceModel:
 
 
 # ---------------------------------------------------------------- helpers
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, (str, int, bool)) or obj is None:
-        return obj
-    return str(obj)
-
-
 def _mode(z: complex, dt: float) -> Mode:
     if dt > 0:
         stable = abs(z) < 1

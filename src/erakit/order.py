@@ -53,6 +53,10 @@ class OrderChoice:
         Estimated largest singular value of the noise part of ``H(0)``.
     gap_order : int
         What the largest log-gap rule would choose, for comparison.
+    noise_free : bool
+        The automatic rule found the data noise-free (a cliff in the spectrum, or no
+        noise above the numerical floor): ERA's realization is then exact. False for a
+        given order (the spectrum is only described).
     """
 
     order: int
@@ -60,6 +64,7 @@ class OrderChoice:
     reason: str
     noise_floor: float
     gap_order: int
+    noise_free: bool = False
 
 
 def hankel_noise_floor(h: NDArray[np.float64], rows: int, cols: int, *, tail: float = 0.25,
@@ -155,9 +160,10 @@ def select_order(singular_values: NDArray[np.float64], *, noise_floor: float,
         n = int(cliffs[0]) + 1
         reason = (f"the singular values fall by {1 / ratios[n - 1]:.2g}x after s_{n} (noise-free data): order {n}"
                   f" (s_{n} = {s[n - 1]:.3g}, s_{n + 1} = {s[n]:.3g}); the largest log-gap rule would give {gap_order}")
-        return OrderChoice(n, "noise-floor", reason, noise_floor, gap_order)
+        return OrderChoice(n, "noise-floor", reason, noise_floor, gap_order, noise_free=True)
     n = max(1, min(count, max_order))
-    if noise_floor > NUMERICAL_FLOOR * s1:
+    noise_free = not noise_floor > NUMERICAL_FLOOR * s1
+    if not noise_free:
         floor_txt = f"the estimated noise floor {noise_floor:.3g} (x {FLOOR_MARGIN})"
     else:
         floor_txt = f"the numerical floor {NUMERICAL_FLOOR:g} s_1 (the data look noise-free)"
@@ -166,4 +172,4 @@ def select_order(singular_values: NDArray[np.float64], *, noise_floor: float,
               f"; the largest log-gap rule would give {gap_order}")
     if count > max_order:
         reason += f"; capped at the largest order allowed, {max_order}"
-    return OrderChoice(n, "noise-floor", reason, noise_floor, gap_order)
+    return OrderChoice(n, "noise-floor", reason, noise_floor, gap_order, noise_free=noise_free)

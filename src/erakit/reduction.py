@@ -21,6 +21,7 @@ all-pass factor, ``||G - G_r||_inf`` is the same with or without them.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,9 +30,10 @@ from numpy.typing import NDArray
 
 from ._validation import check_choice, check_int
 from .exceptions import ModelError
-from .models import StateSpaceModel
+from .models import StateSpaceModel, coupled_groups
 
-__all__ = ["HinfNorm", "Reduction", "REDUCTION_METHODS", "hankel_singular_values", "hinf_norm", "reduce"]
+__all__ = ["HinfNorm", "Reduction", "REDUCTION_METHODS", "channel_model", "hankel_singular_values", "hinf_norm",
+           "reduce", "truncate_balanced"]
 
 #: Values of ``method`` accepted by :func:`reduce`.
 REDUCTION_METHODS = ("balanced", "dc-matched", "modal")
@@ -265,6 +267,35 @@ def _balanced_parts(model: StateSpaceModel, r: int, residualize: bool, balance):
     return A[:r, :r], B[:r], C[:, :r], D
 
 
+def truncate_balanced(model: StateSpaceModel, order: int, *, dc_matched: bool = False) -> StateSpaceModel:
+    """``model`` reduced to at most ``order`` states by balanced truncation, without bounds or norms.
+
+    Never more states than the model's numerically minimal order (Hankel singular values
+    above ``1e-12 sigma_1``); ``dc_matched`` residualizes the weak states (the DC gain is
+    kept). The building block of :func:`reduce`, for callers that need the reduced model alone
+    (e.g. one channel of a model, :func:`channel_model`). Dead times are kept.
+
+    Examples
+    --------
+    >>> from erakit.benchmark import cooling_plant
+    >>> from erakit.reduction import truncate_balanced
+    >>> truncate_balanced(cooling_plant(dt=1.0), 3, dc_matched=True).n_states
+    3
+    """
+    _require_stable(model, "balanced truncation")
+    order = check_int(order, "order", minimum=0)
+    if model.n_states == 0:
+        return model
+    balance = _balance(model)
+    hsv = balance[0]
+    r = int(min(order, np.sum(hsv > _MINIMAL_TOL * hsv[0]) if hsv[0] > 0 else 0))
+    if r == 0:
+        return model.replace(A=np.zeros((0, 0)), B=np.zeros((0, model.n_inputs)), C=np.zeros((model.n_outputs, 0)),
+                             hankel_singular_values=None, mode_indicators=())
+    A, B, C, D = _balanced_parts(model, r, dc_matched, balance)
+    return model.replace(A=A, B=B, C=C, D=D, hankel_singular_values=hsv[:r], mode_indicators=())
+
+
 def _modal_parts(model: StateSpaceModel, r: int):
     lam, V = np.linalg.eig(model.A)
     if np.linalg.cond(V) > 1e10:
@@ -368,3 +399,57 @@ def reduce(model: StateSpaceModel, order: int, *, method: str = "balanced") -> R
     prov["reduction"]["hinf_error"] = err.value
     return Reduction(model=reduced, method=method, full_order=n, hankel_singular_values=hsv,
                      lower_bound=float(hsv[order]) if order < n else 0.0, error_bound=bound, hinf_error=err)
+
+
+def channel_model(model: StateSpaceModel | Sequence[StateSpaceModel],
+                  orders: NDArray[np.int64]) -> StateSpaceModel:
+    """The model rebuilt with poles of its own for every channel (a transfer-function matrix).
+
+    Channel ``(a, j)`` (output a, input j) keeps its own states if it has exactly
+    ``orders[a, j]`` of them already, and is otherwise reduced on its own to that many by
+    DC-matched balanced truncation (fewer where the channel has fewer); the channels
+    are stacked block-diagonally, each block driven by its input alone and seen by its
+    output alone, and :func:`erakit.refine.refine` keeps that structure (it reads it from the zeros).
+    Given a sequence of models, output ``a``'s channels and D row come from ``model[a]``.
+
+    Thermal and process plants are often like this: each path (valve to superheat, speed
+    to power) has its own time constants, which a shared-mode model must spend extra
+    states (and parameters) on.
+    """
+    models = [model] if isinstance(model, StateSpaceModel) else list(model)
+    first = models[0]
+    p, q = first.n_outputs, first.n_inputs
+    source = models if len(models) == p else models * p
+    orders = np.asarray(orders, dtype=np.int64).reshape(p, q)
+    As, Bs, Cs = [], [], []
+    D = np.array([source[a].D[a] for a in range(p)])
+    for a in range(p):
+        m = source[a]
+        groups = coupled_groups(m.A)
+        for j in range(q):
+            if orders[a, j] <= 0:
+                continue
+            for Ab, b, c in _channel_blocks(m, groups, a, j, int(orders[a, j])):
+                As.append(Ab)
+                Bs.append(np.outer(b, np.arange(q) == j))
+                Cs.append(np.outer(np.arange(p) == a, c))
+    A = la.block_diag(*As) if As else np.zeros((0, 0))
+    B = np.vstack(Bs) if Bs else np.zeros((0, q))
+    C = np.hstack(Cs) if Cs else np.zeros((p, 0))
+    prov = dict(first.provenance)
+    prov["structure"] = "channels, orders " + str(orders.tolist())
+    return first.replace(A=A, B=B, C=C, D=D, mode_indicators=(), uncertainty={}, provenance=prov)
+
+
+def _channel_blocks(m: StateSpaceModel, groups: list[NDArray[np.int64]], a: int, j: int, order: int):
+    """Channel (a, j) of ``m`` as blocks ``(A, b, c)``: its own blocks if it has exactly ``order``
+    states of its own, else its DC-matched balanced truncation to at most ``order`` states."""
+    touching = [g for g in groups if np.any(m.C[a, g]) and np.any(m.B[g, j])]
+    own = [g for g in touching if not np.any(np.delete(m.C[:, g], a, axis=0))
+           and not np.any(np.delete(m.B[g], j, axis=1))]
+    if len(own) == len(touching) and sum(g.size for g in own) == order:
+        return [(m.A[np.ix_(g, g)], m.B[g, j], m.C[a, g]) for g in own]
+    siso = StateSpaceModel(m.A, m.B[:, [j]], m.C[[a]], np.zeros((1, 1)), dt=m.dt)
+    reduced = truncate_balanced(siso, order, dc_matched=True)
+    return [(reduced.A, reduced.B[:, 0], reduced.C[0])] if reduced.n_states else []
+

@@ -13,9 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__
+from ._version import __version__
 from .identify import Identification
-from .models import StateSpaceModel, _jsonable
+from ._validation import jsonable
+from .models import StateSpaceModel
 from .order import hankel_noise_floor
 from .plots import (figure_png, plot_closed_loop, plot_experiment, plot_frequency_response, plot_poles_zeros,
                     plot_response_grid, plot_rga, plot_singular_values, plot_stabilization)
@@ -328,7 +329,7 @@ def control_sections(study: Any, *, units: Mapping[str, str] | None = None) -> l
 def _json(obj: Any) -> str:
     import json
 
-    return json.dumps(_jsonable(obj), indent=1)
+    return json.dumps(jsonable(obj), indent=1)
 
 
 def control_report(study: Any, *, units: Mapping[str, str] | None = None,

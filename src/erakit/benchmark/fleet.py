@@ -21,7 +21,7 @@ import scipy.signal as sig
 
 from .._validation import check_int, check_positive, write_atomic
 from ..models import StateSpaceModel
-from .plant import COOLING_INPUTS, COOLING_OUTPUTS, _stack, simulate_step_tests
+from .plant import COOLING_INPUTS, COOLING_OUTPUTS, simulate_step_tests, stack_channels
 
 __all__ = ["BROKEN_KINDS", "cooling_variant", "make_fleet"]
 
@@ -40,7 +40,7 @@ def cooling_variant(rng: np.random.Generator, *, spread: float = 0.3) -> StateSp
         (1, 0): (k21 * np.array([-z21, 1.0]), np.polymul([t21a, 1.0], [t21b, 1.0])),
         (1, 1): (k22 * np.array([z22, 1.0]), np.polymul([t22a, 1.0], [t22b, 1.0])),
     }
-    A, B, C, D = _stack({k: sig.tf2ss(*v) for k, v in entries.items()}, 2, 2)
+    A, B, C, D = stack_channels({k: sig.tf2ss(*v) for k, v in entries.items()}, 2, 2)
     u0 = (float(rng.uniform(30, 50)), float(rng.uniform(45, 65)))
     y0 = (float(rng.uniform(6, 10)), float(rng.uniform(1200, 1800)))
     return StateSpaceModel(A, B, C, D, dt=0.0, inputs=COOLING_INPUTS, outputs=COOLING_OUTPUTS, u0=u0, y0=y0,

@@ -37,7 +37,7 @@ from ..models import StateSpaceModel
 __all__ = [
     "COOLING_INPUTS", "COOLING_OUTPUTS", "COOLING_OPERATING_POINT", "COOLING_TIME_CONSTANTS_S",
     "cooling_entries", "cooling_plant", "simulate_impulse_tests", "simulate_random_binary_test",
-    "simulate_staggered_test", "simulate_step_tests",
+    "simulate_staggered_test", "simulate_step_tests", "stack_channels",
 ]
 
 COOLING_INPUTS = ("valve", "speed")
@@ -58,7 +58,10 @@ def cooling_entries() -> dict[tuple[int, int], tuple[NDArray[np.float64], NDArra
     }
 
 
-def _stack(blocks: dict[tuple[int, int], tuple[NDArray, ...]], p: int, q: int):
+def stack_channels(blocks: dict[tuple[int, int], tuple[NDArray, ...]], p: int,
+                   q: int) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """``(A, B, C, D)`` of the channels' realizations ``blocks[(output, input)] = (a, b, c, d)``
+    (SISO each, e.g. ``scipy.signal.tf2ss``) stacked block-diagonally, channels in sorted order."""
     n = sum(b[0].shape[0] for b in blocks.values())
     A = np.zeros((n, n))
     B = np.zeros((n, q))
@@ -112,10 +115,10 @@ def cooling_plant(*, dt: float = 0.0, output_delay_s: ArrayLike = (0.0, 0.0),
             while nd.size > 1 and abs(nd[0]) <= 1e-12 * np.max(np.abs(nd)):
                 nd = nd[1:]
             blocks[key] = sig.tf2ss(nd, dd)
-        A, B, C, D = _stack(blocks, 2, 2)
+        A, B, C, D = stack_channels(blocks, 2, 2)
         cont = None
     else:
-        A, B, C, D = _stack({k: sig.tf2ss(*v) for k, v in entries.items()}, 2, 2)
+        A, B, C, D = stack_channels({k: sig.tf2ss(*v) for k, v in entries.items()}, 2, 2)
         cont = StateSpaceModel(A, B, C, D, dt=0.0)
     u0, y0 = COOLING_OPERATING_POINT if operating_point else ((0.0, 0.0), (0.0, 0.0))
     kw = dict(inputs=COOLING_INPUTS, outputs=COOLING_OUTPUTS, u0=u0, y0=y0,

@@ -1,0 +1,234 @@
+"""The real modal parameterization of the refinement (private to :mod:`erakit.refine`).
+
+A real pole is ``z = exp(-exp(r))`` (so ``0 < z < 1``), a complex pair
+``z = exp(-exp(r) + i w)``; each mode has an output vector ``c`` and an input vector ``b``
+(complex for a pair), so the Markov parameters are
+
+    h[0] = D,  h[k] = sum over real modes  c b^T z^(k-1)  + sum over pairs 2 Re(c b^T z^(k-1))  (k >= 1).
+
+Well conditioned and stable by construction. The scale ambiguity between ``c`` and ``b`` is
+removed by fixing each mode's largest input-vector entry at its start value. A mode may
+connect only some channels: the entries of ``c`` and ``b`` that are exactly zero in the
+starting model (read block by block from ``A``'s coupling) stay zero and are not parameters.
+The parameter vector is ``[modes..., free D entries (row-major), offsets (experiment-major)]``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg as la
+from numpy.typing import NDArray
+
+from .models import StateSpaceModel, coupled_groups
+
+__all__ = ["Layout", "R_MAX", "R_MIN", "balanced_residue", "clamp", "dc_gain", "feedthrough", "layout_from",
+           "markov", "modal_blocks", "modes", "to_model"]
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where each mode's parameters sit in the parameter vector, and which channels each mode drives.
+
+    ``outs[m]`` and ``ins[m]`` are the outputs and inputs mode ``m`` connects: every one for
+    a shared mode (ERA's realization), one of each for a mode of a single channel (the
+    transfer-function-matrix structure, :func:`erakit.refine.channel_model`). Entries outside them stay
+    exactly zero and are not parameters.
+    """
+    kinds: tuple[str, ...]      # "real" or "pair" per mode
+    offsets: tuple[int, ...]    # start of each mode's block
+    n_modal: int                # parameters of the modes
+    d_mask: NDArray[np.bool_]   # which D entries are free
+    p: int
+    q: int
+    n_exp: int
+    outs: NDArray[np.bool_]     # (modes, p)
+    ins: NDArray[np.bool_]      # (modes, q)
+
+    @property
+    def n_params(self) -> int:
+        return self.n_modal + int(self.d_mask.sum()) + self.n_exp * self.p
+
+    def free_per_output(self) -> NDArray[np.int64]:
+        """Identifiable parameters that shape each output: its modes' poles, output and input
+        vectors (less the one entry that fixes the scale), its D row and offsets. A mode shared
+        by several outputs is counted once, at the first of them, so the sum is the total."""
+        k = self.d_mask.sum(axis=1) + self.n_exp
+        for kind, o, i in zip(self.kinds, self.outs, self.ins):
+            w = 1 if kind == "real" else 2
+            k[int(np.argmax(o))] += w * (1 + int(o.sum()) + int(i.sum()) - 1)
+        return k.astype(np.int64)
+
+    def with_real_mode(self, outs: NDArray[np.bool_], ins: NDArray[np.bool_]) -> Layout:
+        """This layout with one more real mode after the others, connecting ``outs`` and ``ins``."""
+        return Layout(self.kinds + ("real",), self.offsets + (self.n_modal,), self.n_modal + 1 + self.p + self.q,
+                      self.d_mask, self.p, self.q, self.n_exp, np.vstack([self.outs, outs]),
+                      np.vstack([self.ins, ins]))
+
+
+def modal_blocks(model: StateSpaceModel):
+    """Eigenvalues, modal input rows, output columns and each mode's channel masks.
+
+    The states are split into the groups ``A`` couples (connected components of its
+    nonzero pattern) and each group is diagonalized on its own: a block-diagonal model
+    of separate channels then keeps its exact zeros even where two channels share a
+    pole value (an eigenvector basis of a repeated eigenvalue would mix them).
+    """
+    groups = coupled_groups(model.A)
+    lams, Bms, Cms, outs, ins = [], [], [], [], []
+    for idx in groups:
+        lam, Psi = np.linalg.eig(model.A[np.ix_(idx, idx)]) if idx.size > 1 else (model.A[idx, idx], np.eye(1))
+        Bb, Cb = model.B[idx], model.C[:, idx]
+        lams.append(lam)
+        Bms.append(np.linalg.solve(Psi, Bb))
+        Cms.append(Cb @ Psi)
+        outs += [np.any(Cb != 0, axis=1)] * idx.size
+        ins += [np.any(Bb != 0, axis=0)] * idx.size
+    return (np.concatenate(lams), np.vstack(Bms), np.hstack(Cms), np.array(outs).reshape(-1, model.n_outputs),
+            np.array(ins).reshape(-1, model.n_inputs), np.repeat(np.arange(len(groups)), [g.size for g in groups]))
+
+
+def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_],
+                n_exp: int) -> tuple[Layout, NDArray[np.float64], NDArray[np.bool_]]:
+    """The layout of ``model`` (modes slowest first), its modal parameters and D entries, and which
+    of those are fixed (outside a mode's channels, or the entry that fixes a mode's scale)."""
+    lam, Bm, Cm, out_mask, in_mask, group = modal_blocks(model)
+    p, q = model.n_outputs, model.n_inputs
+    order = np.argsort(-np.abs(lam), kind="stable")
+    kinds, offsets, theta, done, outs, ins = [], [], [], set(), [], []
+    pos = 0
+    for i in order:
+        if i in done:
+            continue
+        z = lam[i]
+        done.add(i)
+        o_m, i_m = out_mask[i], in_mask[i]
+        if abs(z.imag) > 1e-9 * max(1, abs(z)):
+            j = next(k for k in order if k not in done and group[k] == group[i]
+                     and abs(lam[k] - np.conj(z)) < 1e-6 * max(1, abs(z)))
+            done.add(j)
+            if z.imag < 0:
+                i, z = j, lam[j]
+            s = np.log(z)
+            r = math.log(max(-s.real, 1e-4))  # unstable pairs start just inside the unit circle
+            c, b = balanced_residue(Cm[:, i] * o_m, Bm[i] * i_m)
+            theta += [r, s.imag, *c.real, *c.imag, *b.real, *b.imag]
+            kinds.append("pair")
+            offsets.append(pos)
+            pos += 2 + 2 * p + 2 * q
+        else:
+            # an unstable or aliased ERA pole (noise) starts inside the stable, non-aliased range:
+            # the parameterization keeps it there and the fit decides where it goes
+            zr = float(np.clip(abs(z.real), 1e-3, 1 - 1e-4))
+            r = math.log(-math.log(zr))
+            c, b = balanced_residue(Cm[:, i].real * o_m, Bm[i].real * i_m)
+            theta += [r, *c, *b]
+            kinds.append("real")
+            offsets.append(pos)
+            pos += 1 + p + q
+        outs.append(o_m)
+        ins.append(i_m)
+    theta += list(model.D[free_d])
+    lay = Layout(tuple(kinds), tuple(offsets), pos, free_d, p, q, n_exp,
+                 np.array(outs, dtype=bool).reshape(-1, p), np.array(ins, dtype=bool).reshape(-1, q))
+    theta = np.array(theta, dtype=float)
+    # c b^T is invariant under c -> a c, b -> b / a: fix the largest entry of each b; entries
+    # outside a mode's channels are not parameters at all
+    fixed = np.zeros(theta.size, bool)
+    for kind, o, om, im in zip(kinds, offsets, lay.outs, lay.ins):
+        w = 1 if kind == "real" else 2
+        jc, jb = o + w, o + w + w * p
+        fixed[jc: jb] = ~np.tile(om, w)
+        fixed[jb: jb + w * q] = ~np.tile(im, w)
+        if kind == "real":
+            fixed[jb + int(np.argmax(np.abs(theta[jb: jb + q])))] = True
+        else:
+            mag = np.hypot(theta[jb: jb + q], theta[jb + q: jb + 2 * q])
+            j = int(np.argmax(mag))
+            fixed[jb + j] = fixed[jb + q + j] = True
+    return lay, theta, fixed
+
+
+R_MIN, R_MAX = -30.0, 6.0   # the pole parameter's usable range (see clamp)
+
+
+def clamp(r: Any) -> Any:
+    """The pole parameter's usable range (a number or an array): above 6 the pole is at the origin
+    for all purposes, below -30 it is an integrator for all purposes (tau = 1e13 samples) but
+    still 1 - z > 0."""
+    return np.clip(r, R_MIN, R_MAX)
+
+
+def balanced_residue(c: NDArray, b: NDArray) -> tuple[NDArray, NDArray]:
+    """c and b scaled to equal largest magnitudes (their product, the residue, unchanged)."""
+    mc, mb = np.abs(c).max(initial=0), np.abs(b).max(initial=0)
+    if mc > 0 and mb > 0:
+        a = math.sqrt(mb / mc)
+        return c * a, b / a
+    return c, b
+
+
+def modes(th: NDArray[np.float64], lay: Layout) -> Iterator[tuple[str, Any, NDArray, NDArray]]:
+    """Per mode (layout order): its kind, pole ``z``, output vector ``c`` and input vector ``b``."""
+    p, q = lay.p, lay.q
+    for kind, o in zip(lay.kinds, lay.offsets):
+        if kind == "real":
+            z = math.exp(-math.exp(clamp(th[o])))
+            yield kind, z, th[o + 1: o + 1 + p], th[o + 1 + p: o + 1 + p + q]
+        else:
+            z = np.exp(complex(-math.exp(clamp(th[o])), th[o + 1]))
+            c = th[o + 2: o + 2 + p] + 1j * th[o + 2 + p: o + 2 + 2 * p]
+            b = th[o + 2 + 2 * p: o + 2 + 2 * p + q] + 1j * th[o + 2 + 2 * p + q: o + 2 + 2 * p + 2 * q]
+            yield kind, z, c, b
+
+
+def feedthrough(th: NDArray[np.float64], lay: Layout) -> NDArray[np.float64]:
+    """D (p, q): the free entries from ``th``, zero elsewhere."""
+    D = np.zeros((lay.p, lay.q))
+    D[lay.d_mask] = th[lay.n_modal: lay.n_modal + int(lay.d_mask.sum())]
+    return D
+
+
+def markov(th: NDArray[np.float64], lay: Layout, n: int) -> NDArray[np.float64]:
+    """The first ``n`` Markov parameters (n, p, q), ``h[0] = D``."""
+    h = np.zeros((n, lay.p, lay.q))
+    h[0] = feedthrough(th, lay)
+    k = np.arange(n - 1)
+    for kind, z, c, b in modes(th, lay):
+        zk = z ** k
+        R = np.outer(c, b)
+        if kind == "real":
+            h[1:] += zk[:, None, None] * R[None]
+        else:
+            h[1:] += 2 * np.real(zk[:, None, None] * R[None])
+    return h
+
+
+def dc_gain(th: NDArray[np.float64], lay: Layout) -> NDArray[np.float64]:
+    """The DC gain (p, q)."""
+    G = feedthrough(th, lay).astype(complex)
+    for kind, z, c, b in modes(th, lay):
+        R = np.outer(c, b) / (1 - z)
+        G = G + (R if kind == "real" else 2 * R.real)
+    return G.real
+
+
+def to_model(th: NDArray[np.float64], lay: Layout, template: StateSpaceModel, **changes: Any) -> StateSpaceModel:
+    """``template`` with the parameters' A (real block-diagonal, one block per mode), B, C and D."""
+    blocks_A, Bs, Cs = [], [], []
+    for kind, z, c, b in modes(th, lay):
+        if kind == "real":
+            blocks_A.append(np.array([[z]]))
+            Bs.append(b[None, :])
+            Cs.append(c[:, None])
+        else:
+            # real form of the pair: states (Re x, Im x) with x' = z x + b u, y = 2 Re(c x)
+            blocks_A.append(np.array([[z.real, -z.imag], [z.imag, z.real]]))
+            Bs.append(np.vstack([b.real, b.imag]))
+            Cs.append(np.column_stack([2 * c.real, -2 * c.imag]))
+    A = la.block_diag(*blocks_A)
+    return template.replace(A=A, B=np.vstack(Bs), C=np.hstack(Cs), D=feedthrough(th, lay), **changes)

@@ -1,0 +1,147 @@
+"""Numerical helpers shared by the estimators: robust noise levels, least squares, the solver.
+
+- :func:`robust_std` and :func:`diff_noise_std`: noise levels that outliers (a step, a
+  pulse, what is left of a response) do not inflate;
+- :func:`least_squares_rows`: the linear solve of every refinement evaluation;
+- :func:`levenberg_marquardt`: the compact solver of the refinement;
+- :func:`inverse_normal`: the square root of the asymptotic covariance.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import scipy.linalg as la
+from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import solve_triangular
+
+from ._progress import tick
+
+__all__ = ["MAD_TO_STD", "diff_noise_std", "inverse_normal", "least_squares_rows", "levenberg_marquardt",
+           "robust_std"]
+
+#: The median absolute deviation of Gaussian noise times this is its standard deviation.
+MAD_TO_STD = 1.4826
+
+
+def robust_std(x: ArrayLike, axis: int = 0) -> NDArray[np.float64]:
+    """Standard deviation from the median absolute deviation along ``axis`` (Gaussian-consistent)."""
+    x = np.asarray(x, dtype=float)
+    return MAD_TO_STD * np.median(np.abs(x - np.median(x, axis=axis, keepdims=True)), axis=axis)
+
+
+def diff_noise_std(x: ArrayLike, axis: int = 0) -> NDArray[np.float64]:
+    """White-noise standard deviation from the sample-to-sample changes of ``x`` along ``axis``.
+
+    A difference of white noise has twice its variance, hence the ``/ sqrt 2``; a smooth
+    response barely changes from one sample to the next and a step is one outlier to the
+    median, so neither counts as noise.
+    """
+    return robust_std(np.diff(np.asarray(x, dtype=float), axis=axis), axis=axis) / math.sqrt(2)
+
+
+def least_squares_rows(Phi: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[NDArray[np.float64],
+                                                                                  NDArray[np.float64]]:
+    """``argmin ||y - x @ Phi||`` for a wide ``Phi`` (k, N), and an orthonormal basis (rows) of its row space.
+
+    Householder QR of ``Phi^T`` (backward stable, no squared condition number); an SVD with
+    a rank cut where the QR shows a (nearly) dependent column, e.g. a mode without response.
+    """
+    k = Phi.shape[0]
+    if k == 0:
+        return np.zeros(0), np.zeros((0, Phi.shape[1]))
+    # LAPACK directly (geqrf on the Fortran-ordered Phi^T, orgqr): this runs at every evaluation,
+    # and scipy.linalg.qr's checks and wrapping cost more than the factorization of k x N
+    qr, tau, _, info = la.lapack.dgeqrf(Phi.T)
+    R = np.triu(qr[:k])
+    d = np.abs(np.diag(R))
+    if info == 0 and d.min() > 1e-10 * d.max():
+        Q, _, info = la.lapack.dorgqr(qr, tau, overwrite_a=1)
+        if info == 0:
+            Qt = Q.T
+            return la.lapack.dtrtrs(R, Qt @ y)[0], Qt
+    W, sv, Vt = np.linalg.svd(Phi, full_matrices=False)
+    keep = sv > sv[0] * 1e-10 if sv[0] > 0 else np.zeros(sv.size, bool)
+    W, sv, Vt = W[:, keep], sv[keep], Vt[keep]
+    return W @ ((Vt @ y) / sv), Vt
+
+
+def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+                        jac: Callable[[NDArray[np.float64]], NDArray[np.float64]], x0: NDArray[np.float64], *,
+                        max_nfev: int, ftol: float, xtol: float) -> tuple[NDArray[np.float64], int]:
+    """Minimise ``||fun(x)||^2`` by Levenberg-Marquardt (Nielsen's damping, Marquardt's scaling).
+
+    Few parameters against many residuals: each iteration forms the small normal matrix of the
+    column-scaled Jacobian and solves the damped system by Cholesky, far cheaper than the SVD of
+    the whole Jacobian a general trust-region solver takes. Stops when an accepted step lowers
+    the cost by less than ``ftol`` of it, the step is below ``xtol`` of ``x``, or after
+    ``max_nfev`` evaluations. Returns the minimiser and the number of evaluations.
+    """
+    x = np.array(x0, dtype=float)
+    r = fun(x)
+    f = float(r @ r)
+    nfev = 1
+    J = jac(x)
+    d = np.maximum(np.linalg.norm(J, axis=0), 1e-300)
+    lam, nu = None, 2.0
+    while nfev < max_nfev:
+        Js = J / d                       # scaled variables: unit-norm columns
+        A = Js.T @ Js
+        g = Js.T @ r
+        if lam is None:
+            lam = 1e-3 * float(np.max(np.diag(A)))
+        # LAPACK directly (Cholesky and its solve): these small systems run at every iteration, and the
+        # wrappers' checks cost more than the factorizations
+        L, info = la.lapack.dpotrf(A + lam * np.eye(A.shape[0]), lower=1)
+        if info != 0:
+            lam, nu = lam * nu, nu * 2
+            continue
+        step = -la.lapack.dpotrs(L, g, lower=1)[0]
+        dx = step / d
+        tiny = np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol)
+        x_new = x + dx
+        r_new = fun(x_new)
+        nfev += 1
+        tick()
+        f_new = float(r_new @ r_new)
+        predicted = float(step @ (A @ step) + 2 * lam * (step @ step))
+        rho = (f - f_new) / predicted if predicted > 0 and np.isfinite(f_new) else -1.0
+        if rho > 0:
+            small = f - f_new <= ftol * f
+            x, r, f = x_new, r_new, f_new
+            if small or tiny:
+                break
+            J = jac(x)
+            d = np.maximum(d, np.linalg.norm(J, axis=0))
+            lam *= max(1 / 3, 1 - (2 * rho - 1) ** 3)
+            nu = 2.0
+        elif tiny:
+            break            # not even a tiny step lowers the cost: at the minimum to rounding
+        else:
+            lam, nu = lam * nu, nu * 2
+    return x, nfev
+
+
+def inverse_normal(J: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """A square root S of (J^T J)^-1 = S S^T through the QR factors of J, and a null-space basis.
+
+    The condition number is not squared and variances ``||S^T g||^2`` cannot come out
+    negative by round-off. A nearly unidentifiable direction (two almost equal poles with
+    large, opposite residues) then gets the large variance it has, where a truncated
+    pseudo-inverse of J^T J would drop it and report a falsely narrow interval. A singular J
+    gives the pseudo-inverse and a basis of its null space (empty otherwise).
+    """
+    P = J.shape[1]
+    if P == 0:
+        return np.zeros((0, 0)), np.zeros((0, 0))
+    R = np.linalg.qr(J, mode="r")
+    d = np.abs(np.diag(R))
+    if d.min() > 1e-13 * d.max():
+        return solve_triangular(R, np.eye(P)), np.zeros((P, 0))
+    # singular: the data say nothing along the null directions (a mode with no output, a pole
+    # at the origin); what depends on them gets no finite interval
+    _, s, Vt = np.linalg.svd(J, full_matrices=False)
+    keep = s > 1e-10 * s[0]
+    return Vt[keep].T / s[keep], Vt[~keep].T

@@ -1,0 +1,271 @@
+"""Simulation of the modal model on the records, with its Jacobian (private to :mod:`erakit.refine`).
+
+:class:`Simulator` gives the outputs on all records and their derivatives from each
+mode's scalar responses to each input, so one evaluation costs O(N) per mode and input;
+:func:`project` solves every output's linear parameters at given poles (variable projection).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import fft as sfft
+
+from ._modal import Layout, clamp
+from ._numerics import least_squares_rows
+
+__all__ = ["Response", "Simulator", "linear_columns", "project"]
+
+
+class Response:
+    """Zero-state responses of one record's input deviations to a batch of scalar sequences.
+
+    Piecewise-constant inputs with few changes (step tests, staircases) are a sum of
+    shifted, scaled step responses: ``x[k] = sum_c S[k - k_c] du_c`` with ``S`` the cumulative
+    sequence, O(N) per change and exact. Anything else goes through one FFT convolution.
+    """
+
+    # a change costs about one pass over the sequences; an FFT convolution about a dozen
+    MAX_CHANGES = 12
+
+    def __init__(self, du: NDArray[np.float64], n_fft: int):
+        self.N, self.q = du.shape
+        jumps = np.diff(du, axis=0, prepend=np.zeros((1, self.q)))
+        at = np.flatnonzero(np.any(jumps != 0, axis=1))
+        self.changes = [(int(k), jumps[k]) for k in at] if at.size <= self.MAX_CHANGES else None
+        self.n_fft = n_fft
+        self.moving = [j for j in range(self.q) if np.any(du[:, j])]
+        if self.changes is None:
+            self.Uf = sfft.rfft(du, n=n_fft, axis=0).T     # (q, F)
+
+    def __call__(self, g: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Sequences g of shape (S, n >= N) -> each input's response, (S, q, N)."""
+        N = self.N
+        x = np.zeros((g.shape[0], self.q, N))
+        if not self.moving:
+            return x
+        g = g[:, :N]
+        if self.changes is not None:
+            S = np.cumsum(g, axis=1)
+            for k, jump in self.changes:
+                for j in self.moving:
+                    if jump[j]:
+                        x[:, j, k:] += jump[j] * S[:, : N - k]
+            return x
+        Gf = sfft.rfft(g, n=self.n_fft, axis=1)
+        for j in self.moving:
+            x[:, j] = sfft.irfft(Gf * self.Uf[j], n=self.n_fft, axis=1)[:, :N]
+        return x
+
+
+class Simulator:
+    """The modal model's outputs on all records and their derivatives, from a few scalar responses.
+
+    Each channel of a mode is ``c_a b_j`` times input j's response through the mode's filter
+    ``1 / (q - z)``, and its derivative in the pole is the response through ``1 / (q - z)^2``.
+    With every input's responses to the sequences ``z^(k-1)`` and ``(k-1) z^(k-2)`` (real and
+    imaginary parts for a pair), the outputs and the whole Jacobian are products and sums of
+    those: O(N) per mode and input, however many outputs. Dead times shift each
+    (output, input) channel within its record.
+
+    The records are stacked in time (the last axis of every array, so that each output's
+    sequence is contiguous) and fitted as measured (``raw``) or differenced within each
+    record. Each output is linear in its own parameters ``lin_cols[a]`` (output vectors,
+    D row, offsets): ``model_a = theta[lin_cols[a]] @ Phi_a(theta_nonlin)``, residual ``Y - model``.
+    """
+
+    def __init__(self, lay: Layout, dus, ys, n_fft: int, din, dout, raw: bool):
+        self.lay, self.raw = lay, raw
+        p, q = lay.p, lay.q
+        self.responses = [Response(du, n_fft) for du in dus]
+        sizes = [du.shape[0] for du in dus]
+        self.n_seq = max(sizes) + 1
+        start = np.cumsum([0] + sizes)
+        self.n_rows = int(start[-1])
+        n_d = int(lay.d_mask.sum())
+        self.n_params = lay.n_modal + n_d + (len(dus) * p if raw else 0)
+        # dead times: output a sees input j's response d = din[j] + dout[a] samples late, within
+        # each record (zero before): one slice copy per (output, input, record)
+        d = np.asarray(din, dtype=np.int64)[None, :] + np.asarray(dout, dtype=np.int64)[:, None]   # (p, q)
+        self.shifts = None
+        if d.any():
+            # an input that does not move in a record has no response there: nothing to copy
+            self.shifts = [[(j, int(s0), int(s1), int(min(d[a, j], s1 - s0))) for j in range(q)
+                            for s0, s1, resp in zip(start[:-1], start[1:], self.responses) if j in resp.moving]
+                           for a in range(p)]
+        # differencing within records: the difference across a record boundary is dropped
+        self.keep = None if raw else np.setdiff1d(np.arange(self.n_rows - 1), start[1:-1] - 1)
+        self.Y = self.fitted(np.concatenate(ys, axis=0).T)              # (p, fitted rows)
+        self.sizes = [n if raw else n - 1 for n in sizes]
+        self.lin_cols = linear_columns(lay, len(dus) if raw else 0)
+        self.lin = np.zeros(self.n_params, bool)
+        for cols in self.lin_cols:
+            self.lin[cols] = True
+        # the constant columns of each output: its D entries (the delayed input) and offsets
+        du_seen = self.seen(np.concatenate(dus, axis=0).T[None])[:, 0]    # (p or 1, q, rows)
+        self.const = []
+        for a in range(p):
+            cols = [du_seen[min(a, du_seen.shape[0] - 1), j] for a_, j in np.argwhere(lay.d_mask) if a_ == a]
+            if raw:
+                cols += [np.repeat(np.eye(len(dus))[e], sizes) for e in range(len(dus))]
+            self.const.append(self.fitted(np.array(cols).reshape(-1, self.n_rows)))
+        real = [i for i, k in enumerate(lay.kinds) if k == "real"]
+        pair = [i for i, k in enumerate(lay.kinds) if k == "pair"]
+        seq = np.cumsum([0] + [2 if k == "real" else 4 for k in lay.kinds])[:-1]
+        pos = np.cumsum([0] + [1 if k == "real" else 2 for k in lay.kinds])
+        self.n_lin_modal = int(pos[-1])
+        self.r_off = np.array([lay.offsets[i] for i in real], dtype=np.int64)
+        self.p_off = np.array([lay.offsets[i] for i in pair], dtype=np.int64)
+        self.r_seq, self.p_seq = seq[real], seq[pair]
+        self.r_pos, self.p_pos = pos[:-1][real], pos[:-1][pair]
+        # the rows of the modal block each output sees (a single-channel mode drives one output)
+        width = np.diff(pos)
+        self.lin_rows = [np.concatenate([pos[m] + np.arange(width[m]) for m in range(len(lay.kinds))
+                                         if lay.outs[m, a]] + [np.zeros(0, np.int64)]) for a in range(p)]
+        self._key: tuple | None = None
+        self._cache = np.zeros(0)
+
+    def fitted(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Stacked raw rows (last axis) -> the fitted rows."""
+        return x if self.keep is None else np.diff(x, axis=-1)[..., self.keep]
+
+    def seen(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Responses (S, q, rows) -> (p, S, q, rows) as each output sees them (dead times applied);
+        (1, S, q, rows) when there are no dead times: every output sees the same, and the products
+        below broadcast over outputs instead of repeating the work p times."""
+        p = self.lay.p
+        if self.shifts is None:
+            return x[None]
+        out = np.zeros((p, *x.shape))
+        for a, cuts in enumerate(self.shifts):
+            for j, s0, s1, dj in cuts:
+                out[a, :, j, s0 + dj: s1] = x[:, j, s0: s1 - dj]
+        return out
+
+    def _basis(self, th) -> NDArray[np.float64]:
+        """The responses of the modes' sequences as the outputs see them, (p or 1, S, q, rows) as
+        :meth:`seen` gives them; cached on the poles."""
+        ro, po = self.r_off, self.p_off
+        key = (th[ro].tobytes(), th[po].tobytes(), th[po + 1].tobytes())
+        if key == self._key:
+            return self._cache
+        n = self.n_seq
+        k = np.arange(n - 1)
+        seqs = np.zeros((2 * ro.size + 4 * po.size, n))
+        if ro.size:
+            zk = np.exp(-np.exp(clamp(th[ro])))[:, None] ** k          # z^(k-1), k >= 1
+            seqs[self.r_seq, 1:] = zk
+            seqs[self.r_seq + 1, 2:] = k[1:] * zk[:, :-1]                            # (k-1) z^(k-2)
+        if po.size:
+            zk = np.exp(-np.exp(clamp(th[po])) + 1j * th[po + 1])[:, None] ** k
+            seqs[self.p_seq, 1:], seqs[self.p_seq + 1, 1:] = zk.real, zk.imag
+            dz = k[1:] * zk[:, :-1]
+            seqs[self.p_seq + 2, 2:], seqs[self.p_seq + 3, 2:] = dz.real, dz.imag
+        self._key, self._cache = key, self.seen(self.stacked(seqs))
+        return self._cache
+
+    def stacked(self, seqs: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Every record's input responses to the sequences ``seqs`` (S, n_seq), stacked in time: (S, q, rows)."""
+        return np.concatenate([resp(seqs) for resp in self.responses], axis=-1)
+
+    def _vectors(self, th):
+        p, q = self.lay.p, self.lay.q
+        ro, po = self.r_off, self.p_off
+        cr = th[ro[:, None] + 1 + np.arange(p)].T                                   # (p, R)
+        br = th[ro[:, None] + 1 + p + np.arange(q)]                                 # (R, q)
+        cp = (th[po[:, None] + 2 + np.arange(p)] + 1j * th[po[:, None] + 2 + p + np.arange(p)]).T
+        bp = th[po[:, None] + 2 + 2 * p + np.arange(q)] + 1j * th[po[:, None] + 2 + 2 * p + q + np.arange(q)]
+        return cr, br, cp, bp
+
+    def linear(self, th) -> list[NDArray[np.float64]]:
+        """Per output a, ``d model_a / d theta[lin_cols[a]]`` transposed: (len(lin_cols[a]), fitted rows)."""
+        p = self.lay.p
+        X = self._basis(th)
+        _, br, _, bp = self._vectors(th)
+        M = np.empty((X.shape[0], self.n_lin_modal, self.n_rows))
+        if self.r_off.size:
+            M[:, self.r_pos] = np.einsum("rj,arjn->arn", br, X[:, self.r_seq])
+        if self.p_off.size:
+            w = np.einsum("rj,arjn->arn", bp, X[:, self.p_seq] + 1j * X[:, self.p_seq + 1])
+            M[:, self.p_pos] = 2 * w.real
+            M[:, self.p_pos + 1] = -2 * w.imag
+        M = self.fitted(M)
+        return [np.vstack([M[min(a, M.shape[0] - 1), self.lin_rows[a]], self.const[a]]) for a in range(p)]
+
+    def nonlinear(self, th, cols: NDArray[np.int64]) -> NDArray[np.float64]:
+        """``d model / d theta[cols]`` for modal columns ``cols`` (poles, input vectors): (len(cols), p, rows)."""
+        lay, p, q = self.lay, self.lay.p, self.lay.q
+        X = self._basis(th)
+        cr, br, cp, bp = self._vectors(th)
+        G = np.zeros((lay.n_modal, p, self.n_rows))
+        ro, po = self.r_off, self.p_off
+        if ro.size:
+            rate = -np.exp(clamp(th[ro]))
+            G[ro] = (cr.T * (rate * np.exp(rate))[:, None])[:, :, None] * \
+                np.einsum("rj,arjn->ran", br, X[:, self.r_seq + 1])
+            jb = ro[:, None] + 1 + p + np.arange(q)
+            if np.isin(jb, cols).any():  # single-channel modes have no free input-vector entry
+                G[jb] = cr.T[:, None, :, None] * X[:, self.r_seq].transpose(1, 2, 0, 3)
+        if po.size:
+            rate = -np.exp(clamp(th[po]))
+            zp = np.exp(rate + 1j * th[po + 1])
+            Xp = X[:, self.p_seq + 2] + 1j * X[:, self.p_seq + 3]
+            dp = (cp.T * zp[:, None])[:, :, None] * np.einsum("rj,arjn->ran", bp, Xp)
+            G[po] = 2 * (rate[:, None, None] * dp).real
+            G[po + 1] = -2 * dp.imag
+            jb = po[:, None] + 2 + 2 * p + np.arange(q)
+            if np.isin(np.concatenate([jb, jb + q]), cols).any():
+                cx = cp.T[:, None, :, None] * (X[:, self.p_seq] + 1j * X[:, self.p_seq + 1]).transpose(1, 2, 0, 3)
+                G[jb] = 2 * cx.real
+                G[jb + q] = -2 * cx.imag
+        return self.fitted(G[cols])
+
+    def residuals(self, th, phis: list[NDArray[np.float64]] | None = None) -> NDArray[np.float64]:
+        """``Y - model``, (p, fitted rows); ``phis`` may be :meth:`linear` at ``th``."""
+        phis = self.linear(th) if phis is None else phis
+        return self.Y - np.array([th[c] @ P for P, c in zip(phis, self.lin_cols)])
+
+    def jacobian(self, th) -> NDArray[np.float64]:
+        """``d residual / d theta``, (p, fitted rows, n_params)."""
+        J = np.zeros((self.lay.p, self.Y.shape[1], self.n_params))
+        for a, (P, c) in enumerate(zip(self.linear(th), self.lin_cols)):
+            J[a][:, c] = -P.T
+        modal = np.flatnonzero(~self.lin[: self.lay.n_modal])
+        J[:, :, modal] = -self.nonlinear(th, modal).transpose(1, 2, 0)
+        return J
+
+    def split(self, r: NDArray[np.float64]) -> list[NDArray[np.float64]]:
+        """Stacked rows (last axis) -> one array per record."""
+        return np.split(r, np.cumsum(self.sizes)[:-1], axis=-1)
+
+
+def project(sim: Simulator, th: NDArray[np.float64]):
+    """Each output's linear parameters solved at ``th``'s nonlinear ones.
+
+    Returns the completed parameter vector, the outputs' ``Phi_a`` (:meth:`Simulator.linear`),
+    orthonormal bases of their row spaces, and the residuals.
+    """
+    th = th.copy()
+    phis = sim.linear(th)
+    bases = []
+    for a, (Phi, cols) in enumerate(zip(phis, sim.lin_cols)):
+        th[cols], basis = least_squares_rows(Phi, sim.Y[a])
+        bases.append(basis)
+    return th, phis, bases, sim.residuals(th, phis)
+
+
+def linear_columns(lay: Layout, n_exp_offsets: int) -> list[NDArray[np.int64]]:
+    """Per output, the parameters its response is linear in: output vectors, D row, offsets."""
+    p, q = lay.p, lay.q
+    d_idx = np.flatnonzero(lay.d_mask.ravel())      # free D entries, row-major like theta
+    n_d = d_idx.size
+    cols = []
+    for a in range(p):
+        c = []
+        for kind, o, drives in zip(lay.kinds, lay.offsets, lay.outs[:, a]):
+            if drives:
+                c += [o + 1 + a] if kind == "real" else [o + 2 + a, o + 2 + p + a]
+        c += [lay.n_modal + m for m, flat_ in enumerate(d_idx) if flat_ // q == a]
+        c += [lay.n_modal + n_d + e * p + a for e in range(n_exp_offsets)]
+        cols.append(np.array(c, dtype=np.int64))
+    return cols

@@ -1,0 +1,422 @@
+"""Model selection: the searches over orders, dead times and model structures.
+
+ERA gives a first model; the likelihood decides what the singular values cannot. Each
+search here is a named function over a fit problem (:class:`erakit.refine.FitProblem`:
+the records, the fitted domain and the weights, with ``fit``, ``weighted``, ``extend``,
+``extend_channels`` and ``response_swing``), so it can be tested on a stub problem:
+
+- :func:`scan_orders`: refined models of the orders at and above ERA's, compared by BIC;
+- :func:`walk_dead_times`: every dead time settled by likelihood, one sample at a time;
+- :func:`grow_channels`: a transfer-function-matrix model (poles of its own per channel)
+  grown by BIC, and :func:`compete_channels`, which lets it compete with the shared modes.
+
+Every search returns a :class:`Selected` record: the fit it chose, its BIC, what it
+tried, why, and why candidates failed. The budgets, margins and spans are the fields of
+one :class:`SearchPolicy`.
+
+BIC = sum over outputs of N log(SSE / N) + k log(N_total), with k the identifiable
+parameters (:func:`erakit.refine.bic_per_output`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ._progress import stage
+from .era import EraResult
+from .exceptions import ErakitError
+from .models import StateSpaceModel
+from .reduction import channel_model
+from .refine import FitProblem, Refinement, bic_per_output
+
+__all__ = ["SearchPolicy", "Selected", "absorbed_dead_times", "compete_channels", "grow_channels", "scan_orders",
+           "walk_dead_times"]
+
+
+@dataclass(frozen=True)
+class SearchPolicy:
+    """The budgets, margins and spans of the model-selection searches.
+
+    Attributes
+    ----------
+    race_budget : int
+        Evaluations each of two competing starts of one order gets (ERA's realization and
+        the best lower order grown by a mode) before only the better is refined on: the
+        better basin shows within a few Gauss-Newton steps, and refining both costs double.
+    fit_budget : int
+        Evaluations of a competing fit refined to convergence (it stops earlier on its
+        tolerance; the budget only bounds a fit that crawls).
+    scan_span, scan_patience : int
+        From the noise-floor order (step and impulse tests), orders up to ``scan_span``
+        above it are tried, until BIC has risen ``scan_patience`` times in a row: the floor
+        is measured, so only the weak modes just below it are in doubt.
+    climb_span, climb_patience : int
+        From order 1 (general records: OKID's Markov parameters carry no sample noise to
+        measure a floor on), the scan climbs further and tolerates one rise more, since BIC
+        can plateau while a pair's second state is found.
+    delay_budget : int
+        Evaluations of a dead-time candidate, warm-started next to the optimum: a better
+        dead time shows within a few Gauss-Newton steps.
+    delay_lr_margin : float
+        Cost margin to leave or reach a zero dead time: a likelihood-ratio test at 1 %
+        (chi-square, 1 degree of freedom, 6.63 in the normalised costs).
+    delay_move_margin : float
+        Cost margin to move between non-zero dead times (models of one size): a likelihood
+        ratio of at least e (2 in these costs), which keeps the walk off noise without
+        holding on to the first estimate.
+    merge_budget : int
+        Evaluations that settle a channel model merged from outputs that are each at their
+        optimum already (the outputs share no parameters).
+    drop_budget : int
+        Evaluations of a channel model with one channel's single pole removed.
+    drop_swing : float
+        A channel whose single pole moves its output by more than this many residual
+        levels within the records is coupled for certain, and its removal is not tried.
+    fast_pole_samples : float
+        A single-channel pole faster than this many samples beside a dead time means the
+        dead time took the start of that channel's response (:func:`compete_channels`).
+    max_channels : int
+        With ``structure="auto"``, per-channel models compete only up to this many channels
+        (outputs x inputs): beyond, a transfer-function matrix is not a model anyone designs
+        on, and it costs a pole per channel.
+    poles_per_channel : int
+        The channel search's default state budget: this many poles per channel, or the
+        shared model's states plus one per channel where that is more (thermal and process
+        channels rarely need more than second order plus a lead).
+    """
+
+    race_budget: int = 10
+    fit_budget: int = 100
+    scan_span: int = 3
+    scan_patience: int = 1
+    climb_span: int = 12
+    climb_patience: int = 2
+    delay_budget: int = 8
+    delay_lr_margin: float = 6.63
+    delay_move_margin: float = 2.0
+    merge_budget: int = 3
+    drop_budget: int = 5
+    drop_swing: float = 10.0
+    fast_pole_samples: float = 2.0
+    max_channels: int = 16
+    poles_per_channel: int = 3
+
+
+@dataclass(frozen=True, eq=False)
+class Selected:
+    """What a search chose, and why.
+
+    Attributes
+    ----------
+    refinement : Refinement or None
+        The chosen fit (None: no candidate could be fitted, see ``failures``).
+    bic : float
+        Its BIC (``inf`` without a fit).
+    tried : tuple
+        The candidates tried: orders (:func:`scan_orders`), dead times as
+        ``(output delays, input delays)`` in samples (:func:`walk_dead_times`), channel
+        orders (:func:`grow_channels`).
+    reason : str
+        A sentence for the summary.
+    failures : tuple of str
+        Why candidates could not be fitted.
+    realization : EraResult or None
+        :func:`scan_orders`: ERA's realization at the chosen order, its order choice updated.
+    channel_orders : ndarray of int, shape (p, q), or None
+        :func:`grow_channels`: poles per channel (outputs by rows).
+    changed : bool
+        The search moved away from the model it started from.
+    """
+
+    refinement: Refinement | None
+    bic: float
+    tried: tuple[Any, ...]
+    reason: str
+    failures: tuple[str, ...] = ()
+    realization: EraResult | None = None
+    channel_orders: NDArray[np.int64] | None = None
+    changed: bool = True
+
+
+def _try_fit(problem: FitProblem, start: StateSpaceModel, failures: list[str], what: str,
+             **kw: Any) -> Refinement | None:
+    """``problem.fit(start)``, or None with the reason kept in ``failures``."""
+    try:
+        return problem.fit(start, **kw)
+    except ErakitError as exc:
+        failures.append(f"{what}: {exc}")
+        return None
+
+
+def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], EraResult], *, auto: bool,
+                climb: bool = False, policy: SearchPolicy = SearchPolicy()) -> Selected:
+    """Refine ERA's model; with an automatic order also the next orders, keeping the best BIC.
+
+    Near the noise floor the singular values cannot tell a weak mode from noise; the
+    likelihood can. Orders are tried upwards from ``start``'s (within the Hankel rank, at
+    most ``scan_span`` more, or ``climb_span`` with ``climb``) until BIC has risen
+    ``scan_patience`` (``climb_patience``) times in a row. Above the starting order two starts
+    compete, ERA's realization (``realize(n)``) and the best lower-order model grown by a
+    mode: each gets ``race_budget`` evaluations, and only the better is refined to
+    convergence. A fit that ends above its own start is not a candidate.
+    """
+    n0 = start.order.order
+    p, q = start.model.n_outputs, start.model.n_inputs
+    span, patience = (policy.climb_span, policy.climb_patience) if climb else (policy.scan_span, policy.scan_patience)
+    candidates = list(range(n0, min(start.rows * p, start.cols * q, n0 + span) + 1)) if auto else [n0]
+    best: tuple[float, int, EraResult, Refinement] | None = None
+    failures: list[str] = []
+    tried: list[int] = []
+    rises = 0
+    for n in candidates:
+        tried.append(n)
+        r_n = start if n == n0 else realize(n)
+        # after the realization, whose ERA reports its own stage (Hankel products)
+        stage(f"maximum-likelihood refinement, order {n}", "evaluations")
+        grown = problem.extend(best[3]).model.replace(provenance=r_n.model.provenance) \
+            if best is not None and best[1] == n - 1 else None
+        ref = _race(problem, [r_n.model] + ([grown] if grown is not None else []), failures, f"order {n}", policy)
+        if ref is None:
+            continue
+        if ref.cost > ref.initial_cost:
+            failures.append(f"order {n}: the refinement ended above its start")
+            continue
+        bic = ref.bic()
+        if best is not None and bic >= best[0]:
+            rises += 1
+            if rises >= patience:
+                break  # BIC rose: higher orders only fit noise
+            continue
+        rises = 0
+        best = (bic, n, r_n, ref)
+    if best is None:
+        return Selected(None, float("inf"), tuple(tried), "maximum-likelihood refinement did not improve on ERA; "
+                        "the ERA model is used" + (f" ({'; '.join(failures)})" if failures else ""),
+                        tuple(failures), start, changed=False)
+    bic, n, r_n, ref = best
+    reason = r_n.order.reason
+    if auto and n != n0:
+        reason = (f"{start.order.reason}; refined models of orders {', '.join(map(str, tried))} compared by "
+                  f"BIC (maximum likelihood): order {n} is best")
+        r_n = replace(r_n, order=replace(r_n.order, rule="bic", reason=reason, noise_floor=start.order.noise_floor))
+        ref = replace(ref, model=ref.model.replace(provenance={**ref.model.provenance, "order_rule": "bic",
+                                                               "order_reason": reason}))
+    return Selected(ref, bic, tuple(tried), reason, tuple(failures), r_n)
+
+
+def _race(problem: FitProblem, starts: list[StateSpaceModel], failures: list[str], what: str,
+          policy: SearchPolicy) -> Refinement | None:
+    """The better of the starts' fits (by the product of the residual stds), refined to convergence."""
+    ref = None
+    for start in starts:
+        # two starts race on a budget; only the better one is refined to the end
+        trial = _try_fit(problem, start, failures, what,
+                         budget=policy.race_budget if len(starts) > 1 else policy.fit_budget)
+        if trial is not None and (ref is None or np.sum(np.log(trial.noise_std)) < np.sum(np.log(ref.noise_std))):
+            ref = trial
+    if ref is not None and not ref.converged:
+        ref = _try_fit(problem, ref.model, failures, what, budget=policy.fit_budget)
+    return ref
+
+
+def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolicy = SearchPolicy()) -> Selected:
+    """Settle every dead time by likelihood, walking one sample at a time from ``ref``'s.
+
+    The step-response estimates are within a sample or two on noisy data and can be
+    fooled by noise; the refined model, warm-started, tells which neighbour fits the
+    records better. The parameter count does not change, so costs compare directly:
+    reaching zero (no dead time) needs only not to fit worse by ``delay_lr_margin``,
+    leaving it must beat that margin, a move between non-zero dead times must beat
+    ``delay_move_margin``. No jump straight to zero from a longer dead time: the model
+    without it has had the delay absorbed by a fast mode, and such a jump on measured data
+    is wrong more often than right.
+
+    The refinement chosen is ``ref`` itself if no dead time moved (``changed`` False), else
+    the last accepted candidate: a screening fit at ``ref``'s weights, which the caller
+    refits to convergence with weights of its own.
+    """
+    model = ref.model
+    # every trial is weighed with the incumbent's residual std, at which the incumbent's own
+    # cost is exactly its number of residuals, and has the incumbent's free D entries (a longer
+    # dead time with a feedthrough is a shorter one in disguise): costs then compare directly
+    weighted = problem.weighted(ref.noise_std).with_feedthrough(ref.free_feedthrough)
+    best, best_cost = ref, float(ref.n_residuals)
+    failures: list[str] = []
+    tried: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
+
+    def attempt(d: list[NDArray[np.int64]], margin: float) -> bool:
+        nonlocal best, best_cost
+        if min(d[0].min(initial=0), d[1].min(initial=0)) < 0:
+            return False
+        tried.append((tuple(d[0].tolist()), tuple(d[1].tolist())))
+        trial = _try_fit(weighted, best.model.replace(output_delay_s=d[0] * model.dt, input_delay_s=d[1] * model.dt),
+                         failures, f"dead times {tried[-1]}", budget=policy.delay_budget)
+        if trial is not None and trial.cost < best_cost - margin:
+            best, best_cost = trial, trial.cost
+            return True
+        return False
+
+    lr, move = policy.delay_lr_margin, policy.delay_move_margin
+    for side, count in ((0, model.n_outputs), (1, model.n_inputs)):
+        for i in range(count):
+            for step in (-1, 1):
+                while True:
+                    d = [best.model.output_delay.copy(), best.model.input_delay.copy()]
+                    d[side][i] += step
+                    new = d[side][i]
+                    if not attempt(d, -lr if new == 0 else (lr if new - step == 0 else move)):
+                        break
+    m = best.model
+    reason = (f"dead times in samples: outputs {m.output_delay.tolist()}, inputs {m.input_delay.tolist()} "
+              f"({len(tried)} neighbours tried by likelihood)")
+    return Selected(best, best.bic(), tuple(tried), reason, tuple(failures), changed=best is not ref)
+
+
+class _Offer(NamedTuple):
+    """One more pole in channel (output a, ``input``) of a channel model, and the BIC it gains for output a."""
+    gain: float
+    input: int
+    model: StateSpaceModel
+
+
+def grow_channels(problem: FitProblem, shared: Refinement, *, max_states: int,
+                  policy: SearchPolicy = SearchPolicy()) -> Selected:
+    """The best transfer-function-matrix model (poles of its own per channel), grown by BIC.
+
+    Starts from one pole per channel (each channel of the refined shared-mode model reduced
+    on its own, :func:`~erakit.refine.channel_model`). Each round offers every channel one
+    more real pole (``problem.extend_channels``, which places it with the other poles held:
+    an upper bound of the refined cost), takes for each output the channel whose offer
+    lowers that output's BIC most, and refines the grown model; an output whose refined BIC
+    did not fall keeps its former channels. The outputs share no parameters, so their
+    choices are independent. Last, a channel whose single pole the data do not need is
+    dropped. Every fit is weighed as the shared model's fit was (the outputs decouple, so
+    the weights do not move the optimum; they keep the solver's tolerances comparable).
+    """
+    p, q = shared.model.n_outputs, shared.model.n_inputs
+    weighted = problem.weighted(shared.noise_std)
+    failures: list[str] = []
+    orders = np.ones((p, q), dtype=np.int64)
+    tried = [orders.tolist()]
+    best = _try_fit(weighted, channel_model(shared.model, orders), failures, "one pole per channel",
+                    budget=policy.fit_budget)
+    if best is None:
+        return Selected(None, float("inf"), tuple(tried), "no channel model could be fitted", tuple(failures),
+                        changed=False)
+    crit = best.bic_per_output()
+    while orders.sum() < max_states:
+        offers: list[_Offer | None] = [None] * p
+        for (a, j), g in weighted.extend_channels(best).items():
+            gain = crit[a] - bic_per_output(g.residual_rms, g.n_parameters, best.n_residuals)[a]
+            if gain > 0 and (offers[a] is None or gain > offers[a].gain):
+                offers[a] = _Offer(gain, j, g.model)
+        if not any(offers):
+            break
+        new_orders = orders.copy()
+        for a, o in enumerate(offers):
+            if o is not None:
+                new_orders[a, o.input] += 1
+        tried.append(new_orders.tolist())
+        trial = _try_fit(weighted, channel_model([o.model if o else best.model for o in offers], new_orders),
+                         failures, f"orders {new_orders.tolist()}", budget=policy.fit_budget)
+        if trial is None:
+            break
+        offered = np.array([o is not None for o in offers])
+        better = offered & (trial.bic_per_output() < crit)
+        if not better.any():
+            break
+        # outputs whose BIC did not fall keep their channels (and fit) from the incumbent; those
+        # not offered anything were refitted from where they were
+        orders = np.where(better[:, None], new_orders, orders)
+        if not np.array_equal(better, offered):
+            # every output of the merged model is at its own optimum already: a short fit settles it
+            trial = _try_fit(weighted, channel_model([trial.model if b else best.model for b in better], orders),
+                             failures, f"orders {orders.tolist()}", budget=policy.merge_budget)
+            if trial is None:
+                return Selected(None, float("inf"), tuple(tried), "the channel model could not be fitted",
+                                tuple(failures), changed=False)
+        best = trial
+        crit = best.bic_per_output()
+    best, crit, orders = _drop_uncoupled(problem, weighted, best, crit, orders, failures, policy)
+    # its own residual std as the weights from here on (the dead-time search and the final fit
+    # weigh by them), not the shared model's
+    return Selected(replace(best, noise_std=best.residual_rms), float(crit.sum()), tuple(tried),
+                    f"orders {orders.tolist()}", tuple(failures), channel_orders=orders)
+
+
+def _drop_uncoupled(problem: FitProblem, weighted: FitProblem, best: Refinement, crit: NDArray[np.float64],
+                    orders: NDArray[np.int64], failures: list[str], policy: SearchPolicy):
+    """A channel the data show no coupling in is better without its pole; on measured records, one
+    whose single pole moves its output by many noise levels within the record (a first-order
+    step response is largest at its end) cannot be, and is not tried."""
+    p, q = orders.shape
+    swing = problem.response_swing(best.model) if best.domain == "raw" else np.zeros((p, q))
+    for a, j in np.argwhere(orders == 1):
+        fewer = orders.copy()
+        fewer[a, j] = 0
+        if not fewer[a].any() or swing[a, j] > policy.drop_swing * best.residual_rms[a]:
+            continue
+        trial = _try_fit(weighted, channel_model(best.model, fewer), failures, f"orders {fewer.tolist()}",
+                         budget=policy.drop_budget)
+        if trial is not None and trial.bic_per_output()[a] < crit[a]:
+            best, crit, orders = trial, trial.bic_per_output(), fewer
+    return best, crit, orders
+
+
+def compete_channels(problem: FitProblem, shared: Refinement, *, forced: bool = False, recheck_delays: bool = False,
+                     max_states: int | None = None, policy: SearchPolicy = SearchPolicy()) -> Selected:
+    """The per-channel model against the shared one: ``changed`` where it wins by BIC (or is ``forced``).
+
+    Grows the channel model (:func:`grow_channels`, at most ``max_states`` states: by
+    default ``poles_per_channel`` per channel or the shared model's states plus one per channel). With
+    ``recheck_delays``, where it needs a pole faster than ``fast_pole_samples`` in a channel
+    with a dead time, the dead time (settled on the shared model, which can absorb it) took
+    the start of that channel's response: the shared model is refitted without those dead
+    times, the channel model grown again from it, and the better BIC stays.
+    Returns ``shared`` itself (``changed`` False) where the shared modes stay.
+    """
+    p, q = shared.model.n_outputs, shared.model.n_inputs
+    cap = max_states or max(policy.poles_per_channel * p * q, shared.model.n_states + p * q)
+    found = grow_channels(problem, shared, max_states=cap, policy=policy)
+    absorbed = absorbed_dead_times(found.refinement, policy=policy) if found.refinement is not None and recheck_delays else []
+    failures = list(found.failures)
+    if absorbed:
+        m, dt = found.refinement.model, shared.model.dt
+        din, dout = m.input_delay.copy(), m.output_delay.copy()
+        for a, j in absorbed:
+            if dout[a] > 0:
+                dout[a] = 0
+            else:
+                din[j] = 0
+        again_shared = _try_fit(problem, shared.model.replace(input_delay_s=din * dt, output_delay_s=dout * dt),
+                                failures, "shared modes without the absorbed dead times", budget=policy.fit_budget)
+        if again_shared is not None:
+            again = grow_channels(problem, again_shared, max_states=cap, policy=policy)
+            failures += again.failures
+            if again.refinement is not None and again.bic < found.bic:
+                found = again
+    shared_bic = shared.bic()
+    if found.refinement is None or not (forced or found.bic < shared_bic):
+        why = "no channel model could be fitted" if found.refinement is None else (
+            f"shared modes fit better by BIC ({shared_bic:.1f} against {found.bic:.1f} with poles per channel, "
+            f"{found.reason})")
+        return Selected(shared, shared_bic, found.tried, why, tuple(failures), changed=False)
+    how = "asked for" if forced else (f"fit better by BIC ({found.bic:.1f} against {shared_bic:.1f} with "
+                                      f"{shared.model.n_states} shared modes)")
+    return Selected(found.refinement, found.bic, found.tried,
+                    f"poles of their own per channel (orders {found.channel_orders.tolist()}, outputs by rows) {how}",
+                    tuple(failures), channel_orders=found.channel_orders)
+
+
+def absorbed_dead_times(ref: Refinement, *, policy: SearchPolicy = SearchPolicy()) -> list[tuple[int, int]]:
+    """The channels (output, input) with a dead time in which a single-channel real mode is
+    faster than ``fast_pole_samples``: the dead time has taken the start of that channel's response."""
+    m = ref.model
+    delay = m.input_delay[None, :] + m.output_delay[:, None]
+    return [(a, j) for a, j, tau in ref.channel_time_constants()
+            if tau < policy.fast_pole_samples * m.dt and delay[a, j] > 0]

@@ -1,0 +1,306 @@
+"""Each model-selection search on its own, against a stub fit problem whose likelihoods are set by hand.
+
+The stubs answer in microseconds, so every branch of a search (patience, races, failures, margins,
+growth and drops) is checked exactly; the end-to-end behaviour on real fits is in test_identify.py.
+"""
+
+import copy
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from erakit import StateSpaceModel
+from erakit.exceptions import RealizationError
+from erakit.models import coupled_groups
+from erakit.order import OrderChoice
+from erakit.refine import Growth, bic_per_output
+from erakit.search import SearchPolicy, compete_channels, grow_channels, scan_orders, walk_dead_times
+
+N_RES = 2000  # residuals of every stub fit
+
+
+@dataclass(frozen=True, eq=False)
+class StubFit:
+    """What the searches read of a Refinement."""
+    model: StateSpaceModel
+    residual_rms: np.ndarray
+    n_params: np.ndarray
+    cost: float = 0.0
+    initial_cost: float = 1.0
+    converged: bool = True
+    domain: str = "raw"
+    n_residuals: int = N_RES
+    noise_std: np.ndarray = None
+    free_feedthrough: np.ndarray = field(default_factory=lambda: np.zeros((2, 2), bool))
+
+    def __post_init__(self):
+        if self.noise_std is None:
+            object.__setattr__(self, "noise_std", self.residual_rms)
+
+    def parameters_per_output(self):
+        return self.n_params
+
+    def bic_per_output(self):
+        return bic_per_output(self.residual_rms, self.n_params, self.n_residuals)
+
+    def bic(self):
+        return float(np.sum(self.bic_per_output()))
+
+    def channel_time_constants(self):
+        return []
+
+
+def diag_model(n, p=2, q=2, **kw):
+    return StateSpaceModel(np.diag(np.linspace(0.9, 0.5, n)), np.ones((n, q)), np.ones((p, n)), np.zeros((p, q)),
+                           dt=1.0, **kw)
+
+
+@dataclass(frozen=True)
+class StubRealization:
+    model: StateSpaceModel
+    order: OrderChoice
+    rows: int = 50
+    cols: int = 50
+
+
+def realization(n):
+    return StubRealization(diag_model(n), OrderChoice(n, "noise-floor", f"ERA order {n}", 1.0, n))
+
+
+class OrderProblem:
+    """BIC by the model's order (a table); a grown start (marked by y0 = 1: the scan gives it ERA's
+    provenance) fits ``grown_gain`` better."""
+
+    def __init__(self, bics, fail=(), grown_gain=0.0, worse_than_start=()):
+        self.bics, self.fail, self.grown_gain, self.worse = bics, set(fail), grown_gain, set(worse_than_start)
+        self.calls = []
+
+    def fit(self, model, *, budget=100, covariance=False):
+        n, grown = model.n_states, bool(model.y0[0] == 1.0)
+        self.calls.append((n, grown, budget))
+        if n in self.fail:
+            raise RealizationError(f"no fit at order {n}")
+        bic = self.bics[n] - (self.grown_gain if grown else 0.0)
+        # residual rms with this BIC at n (p + q) = 4n parameters, two outputs
+        k = np.array([2 * n, 2 * n])
+        rms = np.full(2, np.exp((bic - k.sum() * np.log(N_RES)) / N_RES / 2))
+        return StubFit(model, rms, k, cost=2.0 if n in self.worse else 0.0, initial_cost=1.0, converged=budget >= 100)
+
+    def extend(self, ref):
+        grown = diag_model(ref.model.n_states + 1, y0=[1.0, 1.0])
+        return Growth(grown, ref.residual_rms, ref.n_params + 2)
+
+
+def test_scan_stops_when_bic_rises_and_keeps_the_best_order():
+    problem = OrderProblem({3: -100.0, 4: -130.0, 5: -120.0, 6: -200.0})
+    sel = scan_orders(problem, realization(3), realization, auto=True)
+    assert sel.tried == (3, 4, 5)                      # 5 is worse than 4: patience 1 stops there
+    assert sel.refinement.model.n_states == 4 and sel.bic == pytest.approx(-130.0)
+    assert sel.realization.order.order == 4 and sel.realization.order.rule == "bic"
+    assert "orders 3, 4, 5 compared by BIC" in sel.reason and sel.changed
+    # with more patience the scan looks past one rise and finds order 6
+    sel = scan_orders(problem, realization(3), realization, auto=True, policy=SearchPolicy(scan_patience=2))
+    assert sel.tried == (3, 4, 5, 6) and sel.refinement.model.n_states == 6
+
+
+def test_scan_span_and_given_order():
+    problem = OrderProblem({n: -10.0 * n for n in range(1, 30)})
+    sel = scan_orders(problem, realization(2), realization, auto=True, policy=SearchPolicy(scan_span=2))
+    assert sel.tried == (2, 3, 4)                      # BIC keeps falling: the span ends it
+    sel = scan_orders(problem, realization(2), realization, auto=True, climb=True)
+    assert sel.tried == tuple(range(2, 15))            # the climb span (12) from order 1 paths
+    sel = scan_orders(problem, realization(5), realization, auto=False)
+    assert sel.tried == (5,) and sel.realization.order.rule == "noise-floor"
+
+
+def test_scan_races_two_starts_and_refines_only_the_better():
+    problem = OrderProblem({3: -100.0, 4: -90.0}, grown_gain=50.0)
+    sel = scan_orders(problem, realization(3), realization, auto=True, policy=SearchPolicy(scan_span=1))
+    # order 4: ERA's start and the grown order-3 model race on 10 evaluations; the grown one wins
+    # and alone is refined to convergence (100)
+    assert problem.calls == [(3, False, 100), (4, False, 10), (4, True, 10), (4, True, 100)]
+    assert sel.refinement.model.y0[0] == 1.0
+    assert sel.refinement.model.n_states == 4
+
+
+def test_scan_records_failures_instead_of_swallowing_them():
+    problem = OrderProblem({3: -100.0, 4: -130.0, 5: -140.0}, fail=[4], worse_than_start=[5])
+    sel = scan_orders(problem, realization(3), realization, auto=True, policy=SearchPolicy(scan_span=2))
+    assert sel.refinement.model.n_states == 3
+    assert any("order 4: no fit at order 4" in f for f in sel.failures)
+    assert any("order 5: the refinement ended above its start" in f for f in sel.failures)
+    nothing = scan_orders(OrderProblem({3: 0.0}, fail=[3]), realization(3), realization, auto=False)
+    assert nothing.refinement is None and not nothing.changed and "no fit at order 3" in nothing.reason
+
+
+class DelayProblem:
+    """Cost (at the incumbent's weights) from a bowl around the true dead times; records how it is asked."""
+
+    def __init__(self, true_out, true_in, curvature=20.0, weights=None, feedthrough=None):
+        self.true_out, self.true_in, self.k = np.array(true_out), np.array(true_in), curvature
+        self.weights, self.feedthrough = weights, feedthrough
+        self.asked = []
+
+    def weighted(self, w):
+        return self._with(weights=w)
+
+    def with_feedthrough(self, free):
+        return self._with(feedthrough=free)
+
+    def _with(self, **kw):
+        other = copy.copy(self)        # shares the record of what was asked
+        other.__dict__.update(kw)
+        return other
+
+    def f(self, model):
+        return self.k * (np.sum((model.output_delay - self.true_out) ** 2)
+                         + np.sum((model.input_delay - self.true_in) ** 2))
+
+    def fit(self, model, *, budget=100, covariance=False):
+        self.asked.append((model.output_delay.tolist(), model.input_delay.tolist(), budget,
+                           None if self.weights is None else self.weights.tolist(), self.feedthrough))
+        return StubFit(model, np.ones(2), np.array([5, 5]), cost=N_RES + self.f(model) - self.start)
+
+
+def walk_from(out, inp, problem):
+    m = diag_model(2, output_delay_s=out, input_delay_s=inp)
+    problem.start = problem.f(m)
+    ref = StubFit(m, np.ones(2), np.array([5, 5]), cost=N_RES, noise_std=np.array([0.5, 2.0]),
+                  free_feedthrough=np.array([[True, False], [False, False]]))
+    return ref, walk_dead_times(problem, ref)
+
+
+def test_walk_settles_each_dead_time_at_the_likelihood_minimum():
+    problem = DelayProblem([3, 0], [0, 1])
+    ref, sel = walk_from([1.0, 0.0], [0.0, 2.0], problem)
+    m = sel.refinement.model
+    assert m.output_delay.tolist() == [3, 0] and m.input_delay.tolist() == [0, 1] and sel.changed
+    # every trial at the incumbent's weights and free D entries, on the screening budget
+    assert all(a[2] == 8 and a[3] == [0.5, 2.0] and a[4].tolist() == [[True, False], [False, False]]
+               for a in problem.asked)
+    ref, sel = walk_from([3.0, 0.0], [0.0, 1.0], DelayProblem([3, 0], [0, 1]))
+    assert sel.refinement is ref and not sel.changed
+
+
+def test_walk_margins_keep_it_off_noise():
+    # a shallow bowl: moving 5 -> 4 between non-zero dead times gains 1.5 < 2, so superheat stays;
+    # reaching zero from the true 1 costs 0.5, within 6.63, so power's dead time goes (no dead
+    # time unless the data need one)
+    flat = DelayProblem([3, 1], [0, 0], curvature=0.5)
+    _, sel = walk_from([5.0, 1.0], [0.0, 0.0], flat)
+    assert sel.refinement.model.output_delay.tolist() == [5, 0]
+    # leaving zero must pass the likelihood-ratio test: a gain of 4 (> 2, < 6.63) is not enough, 10 is
+    _, sel = walk_from([5.0, 0.0], [0.0, 0.0], DelayProblem([5, 1], [0, 0], curvature=4.0))
+    assert sel.refinement.model.output_delay.tolist() == [5, 0] and not sel.changed
+    _, sel = walk_from([5.0, 0.0], [0.0, 0.0], DelayProblem([5, 1], [0, 0], curvature=10.0))
+    assert sel.refinement.model.output_delay.tolist() == [5, 1] and sel.changed
+    steep = DelayProblem([3, 0], [0, 0], curvature=20.0)
+    _, sel = walk_from([5.0, 0.0], [0.0, 0.0], steep)
+    assert sel.refinement.model.output_delay.tolist() == [3, 0]
+
+
+def test_walk_never_jumps_to_zero_from_a_longer_dead_time():
+    # the truth is 0, but from 4 the walk only steps through 3, 2, 1: each step must pay its way
+    problem = DelayProblem([0, 0], [0, 0], curvature=0.1)
+    _, sel = walk_from([4.0, 0.0], [0.0, 0.0], problem)
+    assert sel.refinement.model.output_delay.tolist() == [4, 0]
+    assert all(t[0][0] in (3, 4, 5) for t in sel.tried)
+
+
+# ------------------------------------------------------------------ channel structure
+BASE = StateSpaceModel(np.diag([0.95, 0.9, 0.8, 0.6]), np.array([[1.0, 0.5], [0.7, 1.0], [0.4, -0.6], [1.0, 0.3]]),
+                       np.array([[1.0, 0.6, -0.5, 0.2], [0.3, 1.0, 0.8, -0.4]]), np.zeros((2, 2)), dt=1.0)
+
+
+def channel_orders(model):
+    """Poles per channel of a channel model (each coupled group drives one input and one output)."""
+    orders = np.zeros((model.n_outputs, model.n_inputs), dtype=int)
+    for g in coupled_groups(model.A):
+        a = int(np.flatnonzero(np.any(model.C[:, g] != 0, axis=1))[0])
+        j = int(np.flatnonzero(np.any(model.B[g] != 0, axis=0))[0])
+        orders[a, j] += g.size
+    return orders
+
+
+class ChannelProblem:
+    """Residual level by the channels' pole deficit against ``true`` orders; parameters 2 per pole + 1."""
+
+    def __init__(self, true, swing=0.0):
+        self.true, self.swing = np.array(true), swing
+        self.fits = []
+
+    def weighted(self, w):
+        return self
+
+    def rms_params(self, orders):
+        rms = 1.0 + 5.0 * np.maximum(self.true - orders, 0).sum(axis=1)
+        return rms, 2 * orders.sum(axis=1) + 1
+
+    def fit(self, model, *, budget=100, covariance=False):
+        orders = channel_orders(model)
+        self.fits.append(orders.tolist())
+        rms, k = self.rms_params(orders)
+        return StubFit(model, rms, k)
+
+    def extend_channels(self, ref):
+        orders = channel_orders(ref.model)
+        out = {}
+        for a in range(2):
+            for j in range(2):
+                grown = orders.copy()
+                grown[a, j] += 1
+                rms, k = self.rms_params(grown)
+                out[(a, j)] = Growth(_channels(grown), rms, k)
+        return out
+
+    def response_swing(self, model):
+        return np.full((2, 2), self.swing)
+
+
+def _channels(orders):
+    from erakit.reduction import channel_model
+    return channel_model(BASE, orders)
+
+
+def shared_fit(bic_gap=0.0):
+    rms = np.array([1.0, 1.0]) * np.exp(bic_gap / N_RES)
+    return StubFit(BASE, rms, np.array([12, 0]), noise_std=np.array([0.3, 0.4]))
+
+
+def test_channel_growth_finds_each_channels_order_and_drops_an_uncoupled_one():
+    problem = ChannelProblem([[1, 0], [2, 1]])
+    sel = grow_channels(problem, shared_fit(), max_states=12)
+    assert sel.channel_orders.tolist() == [[1, 0], [2, 1]]
+    assert channel_orders(sel.refinement.model).tolist() == [[1, 0], [2, 1]]
+    assert sel.tried[:2] == ([[1, 1], [1, 1]], [[1, 1], [2, 1]])
+    # the chosen fit carries its own residual level as weights from here on
+    np.testing.assert_array_equal(sel.refinement.noise_std, sel.refinement.residual_rms)
+    assert sel.bic == pytest.approx(sel.refinement.bic())
+
+
+def test_channel_growth_keeps_a_channel_that_visibly_moves_its_output():
+    problem = ChannelProblem([[1, 0], [2, 1]], swing=100.0)   # > 10 residual levels: coupled for certain
+    sel = grow_channels(problem, shared_fit(), max_states=12)
+    assert sel.channel_orders.tolist() == [[1, 1], [2, 1]]
+    assert [1, 0] not in [f[0] for f in problem.fits]       # the drop was never tried
+
+
+def test_channel_growth_respects_the_state_budget():
+    problem = ChannelProblem([[3, 3], [3, 3]])
+    sel = grow_channels(problem, shared_fit(), max_states=5)
+    # from 4 states one round grows each output once (6 states); then the budget stops it
+    assert sel.channel_orders.tolist() == [[2, 1], [2, 1]]
+
+
+def test_channels_compete_with_shared_modes_by_bic():
+    problem = ChannelProblem([[1, 0], [2, 1]])
+    grown = grow_channels(problem, shared_fit(), max_states=12)
+    # shared_fit(g) has the BIC of shared_fit(0) + 2 g (two outputs)
+    win = compete_channels(problem, shared_fit(bic_gap=(grown.bic + 100.0 - shared_fit().bic()) / 2))
+    assert win.changed and "orders [[1, 0], [2, 1]]" in win.reason and "fit better by BIC" in win.reason
+    lose_shared = shared_fit(bic_gap=(grown.bic - 100.0 - shared_fit().bic()) / 2)
+    lose = compete_channels(problem, lose_shared)
+    assert not lose.changed and lose.refinement is lose_shared and "shared modes fit better" in lose.reason
+    forced = compete_channels(problem, lose_shared, forced=True)
+    assert forced.changed and "asked for" in forced.reason
