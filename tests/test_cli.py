@@ -261,3 +261,47 @@ def test_fleet_bad_option_is_one_line(tmp_path, capsys):
     man.write_text("unit,files,inputs,outputs\nu1,a.csv,valve,superheat\n")
     code, _, err = run(["fleet", str(man), "-o", str(tmp_path / "out"), "--order", "0"], capsys)
     assert code == 2 and err.strip().count("\n") == 0 and "--order must be a positive integer" in err
+
+
+def test_compare_scores_a_record_that_starts_anywhere(tmp_path, capsys):
+    from erakit.benchmark import simulate_random_binary_test
+
+    rec = simulate_random_binary_test(seed=0, n_samples=3000)
+    f = str(rec.to_csv(tmp_path / "rbs.csv"))
+    model = tmp_path / "m.json"
+    code, out, err = run(["identify", f, *IO, "-o", str(model), "--split", "0.67"], capsys)
+    assert code == 0, err
+    assert "validation on" in out and "[2010:3000]" in out
+    val = float(out.split("validation on")[1].split("power ")[1].split(" %")[0])
+    assert val > 90.0     # the held-out third, from its estimated initial state
+    mid = str(rec.part(1500).to_csv(tmp_path / "mid.csv"))
+    fit_csv, rep = tmp_path / "fit.csv", tmp_path / "cmp.html"
+    code, out, err = run(["compare", str(model), mid, "-o", str(fit_csv), "--report", str(rep)], capsys)
+    assert code == 0, err
+    assert "initial state estimated" in out and fit_csv.read_text().startswith(
+        "time,superheat_measured,power_measured,superheat_simulated,power_simulated")
+    assert rep.read_text().startswith("<!DOCTYPE html>") and "Fit per output" in rep.read_text()
+    code, out, _ = run(["compare", str(model), mid, "--initial-state", "zero"], capsys)
+    assert code == 0 and "from rest" in out
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--split", "1.5"], "split must be a fraction"),
+    (["--split", "0.001"], "fewer than 2 samples"),
+])
+def test_split_bad_values(step_files, tmp_path, capsys, args, match):
+    code, _, err = run(["identify", *step_files, *IO, "-o", str(tmp_path / "m.json"), *args], capsys)
+    assert code == 2 and match in err and err.count("\n") == 1 and not (tmp_path / "m.json").exists()
+
+
+def test_compare_bad_input(step_files, tmp_path, capsys):
+    model = tmp_path / "m.json"
+    assert main(["identify", *step_files, *IO, "-o", str(model)]) == 0
+    capsys.readouterr()
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time,valve,speed\n0,1,2\n1,1,2\n")
+    code, _, err = run(["compare", str(model), str(bad)], capsys)
+    assert code == 2 and "superheat" in err and err.count("\n") == 1
+    code, _, err = run(["compare", str(model), step_files[0], "-o", str(tmp_path / "x.csv"),
+                        "--report", str(tmp_path / "x.csv")], capsys)
+    assert code == 2 and "same file" in err and not (tmp_path / "x.csv").exists()

@@ -112,3 +112,56 @@ def test_clean_records_at_rest_and_converged_are_not_frozen():
 
     for e in simulate_step_tests(n_samples=3000, step_time_s=200.0):  # long rest, fully converged tail
         assert analyze_experiment(e).kind == "step"
+
+
+def test_an_input_moving_at_every_sample_is_an_excitation_not_noise():
+    # its sample-to-sample changes are the signal: no rest to measure a noise on (exchanger-like)
+    rng = np.random.default_rng(3)
+    t = np.arange(400.0)
+    u = np.r_[np.full(60, 0.3), 0.3 + 0.1 * rng.standard_normal(340)]
+    info = analyze_experiment(Experiment(t, u, np.cumsum(u)[:, None]))
+    assert info.kind == "general" and info.start == 60 and info.moving_inputs == (0,)
+    # a filtered (low-frequency) excitation beside a step also moves; white sensor noise does not
+    slow = np.convolve(rng.standard_normal(460), np.ones(60) / 60, mode="valid")[:400] + 55
+    step = np.where(t >= 100, 42.0, 40.0)
+    assert analyze_experiment(Experiment(t, np.c_[step, slow], np.zeros(400))).moving_inputs == (0, 1)
+    noisy = 55 + 0.01 * rng.standard_normal(400)
+    info = analyze_experiment(Experiment(t, np.c_[step, noisy], np.zeros(400)))
+    assert info.kind == "step" and info.moving_inputs == (0,)
+
+
+def test_a_step_at_the_first_sample_is_accepted_and_said():
+    # a step already applied at sample 0 (inputs as deviations from the level before it)
+    t = np.arange(100.0)
+    u = np.c_[np.zeros(100), np.ones(100)]
+    y = 3.0 + np.r_[0.0, 1 - 0.9 ** np.arange(1, 100)][:, None] * [2.0, -1.0]
+    e = Experiment(t, u, y, inputs=["a", "b"], outputs=["y1", "y2"])
+    info = analyze_experiment(e)
+    assert (info.kind, info.start, info.moving_inputs, info.at_first_sample) == ("step", 0, (1,), True)
+    np.testing.assert_array_equal(info.u0, [0.0, 0.0])
+    np.testing.assert_array_equal(info.y0, [3.0, 3.0])
+    assert "at the first sample" in info.describe(e) and info.amplitude[1] == 1.0
+    # outputs that do not move are no step: a constant record is still refused, with the hint
+    with pytest.raises(ExcitationError, match="deviations from their level before the step"):
+        analyze_experiment(Experiment(t, u, np.full((100, 1), 3.0)))
+
+
+def test_general_records_know_whether_they_start_at_rest():
+    from erakit.benchmark import simulate_random_binary_test
+
+    full = simulate_random_binary_test(seed=0, n_samples=1500)
+    at_rest = analyze_experiment(full)
+    assert at_rest.kind == "general" and at_rest.at_rest
+    np.testing.assert_allclose(at_rest.u0, [40.0, 55.0])          # the rest level
+    mid = analyze_experiment(full.part(500))
+    assert mid.kind == "general" and not mid.at_rest
+    np.testing.assert_allclose(mid.u0, full.u[500:].mean(axis=0))  # a starting value: the means
+
+
+def test_records_split_and_part():
+    t = np.arange(30.0)
+    e = Experiment(t, t, 2 * t, inputs=["u"], outputs=["y"], source="r")
+    a, b = e.split(2 / 3)
+    assert (a.n_samples, b.n_samples, b.time[0], b.source) == (20, 10, 20.0, "r[20:30]")
+    with pytest.raises(DataError, match="fewer than 2 samples"):
+        e.split(0.99)

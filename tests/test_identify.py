@@ -244,3 +244,41 @@ def test_options_are_one_object_checked_once():
     tight = identify(simulate_step_tests(noise="measurement", level=0.02, seed=0), structure="shared",
                      policy=SearchPolicy(scan_span=1))
     assert "refined models of orders 3, 4 compared by BIC" in tight.era.order.reason
+
+
+@pytest.mark.parametrize("noise", ["white", "coloured"])
+def test_a_record_that_starts_mid_sequence_is_identified_as_well_as_one_from_rest(noise):
+    # the bar: the step fit against the truth within 2 points of the record that starts at rest
+    from erakit import Experiment
+    from erakit.benchmark import simulate_random_binary_test
+
+    plant = cooling_plant(dt=2.0)
+    full = simulate_random_binary_test(seed=2, n_samples=3500, level=0.0)
+    rng = np.random.default_rng(5)
+    e = rng.standard_normal(full.y.shape) * 0.05 * np.ptp(full.y, axis=0)
+    if noise == "coloured":   # first-order low-pass noise, same variance
+        from scipy.signal import lfilter
+        e = lfilter([np.sqrt(1 - 0.8 ** 2)], [1, -0.8], e, axis=0)
+    noisy = Experiment(full.time, full.u, full.y + e, inputs=full.inputs, outputs=full.outputs)
+    # cut two samples after an input switch: the plant is mid-transient at the record's first sample
+    switch = 500 + int(np.argmax(np.any(np.diff(full.u[500:], axis=0) != 0, axis=1))) + 1
+    rest, mid = noisy.part(0, 3000), noisy.part(switch + 2, switch + 2 + 3000)
+    # (coloured noise over the rest period can look like drift: the record from rest may take that path too)
+    assert analyze_experiment_kind(mid) == (False,)
+    fit_rest = step_fit(identify(rest).model, plant).min()
+    mid_ident = identify(mid)
+    assert mid_ident.refinement.initial_states
+    assert step_fit(mid_ident.model, plant).min() >= fit_rest - 2.0
+
+
+def analyze_experiment_kind(e):
+    from erakit import analyze_experiment
+    return (analyze_experiment(e).at_rest,)
+
+
+def test_the_search_never_keeps_a_mode_slower_than_the_record_allows():
+    from erakit.benchmark import simulate_random_binary_test
+
+    ident = identify(simulate_random_binary_test(seed=0, n_samples=2010, level=0.05).part(0, 2010))
+    longest = 2010 * 2.0
+    assert max(ident.model.modes().time_constants_s) <= 10 * longest

@@ -15,8 +15,11 @@ def test_okid_recovers_markov_parameters_on_clean_data():
     plant = cooling_plant(dt=1.0)
     est = okid([e], [analyze_experiment(e)])
     ref = plant.markov_parameters(600)
-    np.testing.assert_allclose(est.markov.h[:600], ref, atol=1e-8)
-    np.testing.assert_allclose(est.markov.y0, [8.0, 1500.0], atol=1e-6)
+    # exact to the regression's rounding (1e-6 of the largest Markov parameter, 0.14)
+    np.testing.assert_allclose(est.markov.h[:600], ref, atol=1e-7)
+    # a general record's operating point is estimated about its mean input: y0 is the plant's output there
+    y0 = np.array([8.0, 1500.0]) + plant.dc_gain() @ (est.markov.u0 - np.array([40.0, 55.0]))
+    np.testing.assert_allclose(est.markov.y0, y0, atol=1e-6)
 
 
 def test_okid_observer_markov_matches_the_observer_gain():

@@ -234,3 +234,65 @@ def test_pole_at_the_clamp_has_no_finite_interval():
         th[0] = r
         # the map is flat past the clamp: the delta method would claim a zero-width interval
         assert np.isinf(replace(ref, parameters=th).time_constant_interval()[1][0])
+
+
+def test_simulator_jacobian_with_initial_states():
+    from erakit._modal import layout_from
+    from erakit._simulator import Simulator
+
+    # a real mode and a pair, D, offsets, and the initial states of two records of random inputs
+    A = np.array([[0.9, 0, 0], [0, 0.8, -0.3], [0, 0.3, 0.8]])
+    B = np.array([[1.0, 0.5], [0.4, -0.2], [0.1, 0.3]])
+    C = np.array([[1.0, 0.5, -0.3], [0.2, 1.0, 0.7]])
+    m = StateSpaceModel(A, B, C, [[0.1, 0], [0, 0]], dt=1.0)
+    lay, th, _ = layout_from(m, np.array([[True, False], [False, False]]), 2, True)
+    rng = np.random.default_rng(4)
+    th = np.concatenate([th, [1.0, -2.0, 1.0, -2.0], rng.standard_normal(lay.n_x0)])
+    us = [r.T for r in (rng.standard_normal((2, 120)), rng.standard_normal((2, 100)))]
+    sim = Simulator(lay, us, [rng.standard_normal((u.shape[0], 2)) for u in us], 512, m.input_delay,
+                    m.output_delay, True)
+    assert lay.n_x0 == 2 * 3 and sim.n_params == th.size
+    _assert_jacobian(sim, th + 0.01)
+
+
+def test_records_that_start_anywhere_are_fitted_exactly_with_their_initial_states():
+    from erakit.data import Records
+    from erakit.refine import FitProblem
+
+    A = np.array([[0.9, 0, 0], [0, 0.8, -0.3], [0, 0.3, 0.8]])
+    m = StateSpaceModel(A, [[1.0, 0.5], [0.4, -0.2], [0.1, 0.3]], [[1.0, 0.5, -0.3], [0.2, 1.0, 0.7]],
+                        np.zeros((2, 2)), dt=1.0)
+    rng = np.random.default_rng(1)
+    us = [rng.standard_normal((300, 2)), rng.standard_normal((250, 2))]
+    exps = [Experiment(np.arange(u.shape[0], dtype=float), u, m.simulate(u, x0=5 * rng.standard_normal(3)) + [1, -2])
+            for u in us]
+    records = Records.analyze(exps)
+    assert not any(i.at_rest for i in records.tests)
+    with_x0 = FitProblem(records, "raw", initial_states=True).fit(m, covariance=True)
+    without = FitProblem(records, "raw").fit(m)
+    assert with_x0.residual_rms.max() < 1e-9 < without.residual_rms.min()
+    np.testing.assert_allclose(np.sort(np.abs(with_x0.model.poles())), np.sort(np.abs(m.poles())), atol=1e-9)
+    # BIC counts the initial states: one per real mode and two per pair, per record
+    assert with_x0.parameters_per_output().sum() == without.parameters_per_output().sum() + 2 * 3
+
+
+def test_records_with_their_own_noise_levels_are_weighed_apart():
+    from erakit.data import Records
+    from erakit.refine import FitProblem
+
+    truth, e1 = first_order_tests(0, noise=0.002)
+    _, e2 = first_order_tests(1, noise=0.05)
+    _, e3 = first_order_tests(2, noise=0.0025)
+    rough = StateSpaceModel([[0.9]], [[0.15]], [[1.0]], [[0.0]], dt=1.0, u0=[0.0], y0=[3.0])
+    apart = FitProblem(Records.analyze([e1, e2]), "raw").fit(rough, covariance=True)
+    # 25 x apart: each record weighed by its own level (ML with a variance per record)
+    assert apart.weights.shape == (2, 1)
+    np.testing.assert_allclose(apart.record_noise_std[:, 0], [0.004, 0.1], rtol=0.15)
+    n = apart.n_residuals / 2
+    expected = n * np.log(apart.record_rms[:, 0] ** 2).sum() + apart.parameters_per_output() * np.log(2 * n)
+    np.testing.assert_allclose(apart.bic_per_output(), expected, rtol=1e-12)
+    alike = FitProblem(Records.analyze([e1, e3]), "raw").fit(rough)
+    assert alike.weights.shape == (1,)                               # alike within 2x: one weight
+    # the quiet record decides: the pole is as good as from it alone
+    alone = FitProblem(Records.analyze([e1]), "raw").fit(rough)
+    assert abs(apart.model.poles()[0] - alone.model.poles()[0]) < 3e-4

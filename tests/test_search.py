@@ -33,10 +33,18 @@ class StubFit:
     n_residuals: int = N_RES
     noise_std: np.ndarray = None
     free_feedthrough: np.ndarray = field(default_factory=lambda: np.zeros((2, 2), bool))
+    record_noise_std: np.ndarray = None     # one record: the weights are the noise std
+    record_rms: np.ndarray = None
 
     def __post_init__(self):
         if self.noise_std is None:
             object.__setattr__(self, "noise_std", self.residual_rms)
+        object.__setattr__(self, "record_noise_std", np.atleast_2d(self.noise_std))
+        object.__setattr__(self, "record_rms", np.atleast_2d(self.residual_rms))
+
+    @property
+    def weights(self):
+        return self.noise_std
 
     def parameters_per_output(self):
         return self.n_params
@@ -72,8 +80,9 @@ class OrderProblem:
     """BIC by the model's order (a table); a grown start (marked by y0 = 1: the scan gives it ERA's
     provenance) fits ``grown_gain`` better."""
 
-    def __init__(self, bics, fail=(), grown_gain=0.0, worse_than_start=()):
+    def __init__(self, bics, fail=(), grown_gain=0.0, worse_than_start=(), unresolved=()):
         self.bics, self.fail, self.grown_gain, self.worse = bics, set(fail), grown_gain, set(worse_than_start)
+        self.unresolved_orders = set(unresolved)
         self.calls = []
 
     def fit(self, model, *, budget=100, covariance=False):
@@ -87,9 +96,12 @@ class OrderProblem:
         rms = np.full(2, np.exp((bic - k.sum() * np.log(N_RES)) / N_RES / 2))
         return StubFit(model, rms, k, cost=2.0 if n in self.worse else 0.0, initial_cost=1.0, converged=budget >= 100)
 
+    def unresolved(self, model, factor):
+        return [1e9] if model.n_states in self.unresolved_orders else []
+
     def extend(self, ref):
         grown = diag_model(ref.model.n_states + 1, y0=[1.0, 1.0])
-        return Growth(grown, ref.residual_rms, ref.n_params + 2)
+        return Growth(grown, ref.residual_rms, ref.n_params + 2, ref.bic_per_output())
 
 
 def test_scan_stops_when_bic_rises_and_keeps_the_best_order():
@@ -125,9 +137,11 @@ def test_scan_races_two_starts_and_refines_only_the_better():
 
 
 def test_scan_records_failures_instead_of_swallowing_them():
-    problem = OrderProblem({3: -100.0, 4: -130.0, 5: -140.0}, fail=[4], worse_than_start=[5])
-    sel = scan_orders(problem, realization(3), realization, auto=True, policy=SearchPolicy(scan_span=2))
+    problem = OrderProblem({3: -100.0, 4: -130.0, 5: -140.0, 6: -150.0}, fail=[4], worse_than_start=[5],
+                           unresolved=[6])
+    sel = scan_orders(problem, realization(3), realization, auto=True, policy=SearchPolicy(scan_span=3))
     assert sel.refinement.model.n_states == 3
+    assert any("order 6: a mode of 1e+09 s, slower than the record" in f for f in sel.failures)
     assert any("order 4: no fit at order 4" in f for f in sel.failures)
     assert any("order 5: the refinement ended above its start" in f for f in sel.failures)
     nothing = scan_orders(OrderProblem({3: 0.0}, fail=[3]), realization(3), realization, auto=False)
@@ -251,11 +265,14 @@ class ChannelProblem:
                 grown = orders.copy()
                 grown[a, j] += 1
                 rms, k = self.rms_params(grown)
-                out[(a, j)] = Growth(_channels(grown), rms, k)
+                out[(a, j)] = Growth(_channels(grown), rms, k, bic_per_output(rms, k, N_RES))
         return out
 
     def response_swing(self, model):
         return np.full((2, 2), self.swing)
+
+    def unresolved(self, model, factor):
+        return []
 
 
 def _channels(orders):

@@ -52,6 +52,9 @@ def least_squares_rows(Phi: NDArray[np.float64], y: NDArray[np.float64]) -> tupl
     k = Phi.shape[0]
     if k == 0:
         return np.zeros(0), np.zeros((0, Phi.shape[1]))
+    if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(y))):
+        # a trial step that overflowed: no solution, and a non-finite cost the solver rejects
+        return np.full(k, np.nan), np.linalg.qr(np.nan_to_num(Phi.T, nan=0.0, posinf=0.0, neginf=0.0))[0].T
     # LAPACK directly (geqrf on the Fortran-ordered Phi^T, orgqr): this runs at every evaluation,
     # and scipy.linalg.qr's checks and wrapping cost more than the factorization of k x N
     qr, tau, _, info = la.lapack.dgeqrf(Phi.T)

@@ -72,6 +72,9 @@ class Simulator:
     sequence is contiguous) and fitted as measured (``raw``) or differenced within each
     record. Each output is linear in its own parameters ``lin_cols[a]`` (output vectors,
     D row, offsets): ``model_a = theta[lin_cols[a]] @ Phi_a(theta_nonlin)``, residual ``Y - model``.
+    With initial states (raw records), a mode's state in record e also has the free part
+    ``x0 z^k`` from the record's first sample: the sequence ``z^(k-1)`` one sample on (no
+    convolution), its pole derivative ``k z^(k-1)`` the derivative sequence one sample on.
     """
 
     def __init__(self, lay: Layout, dus, ys, n_fft: int, din, dout, raw: bool):
@@ -83,7 +86,13 @@ class Simulator:
         start = np.cumsum([0] + sizes)
         self.n_rows = int(start[-1])
         n_d = int(lay.d_mask.sum())
-        self.n_params = lay.n_modal + n_d + (len(dus) * p if raw else 0)
+        if lay.initial_states and not raw:
+            raise ValueError("initial states are fitted with the raw records only")
+        self.n_params = lay.n_modal + n_d + (len(dus) * p if raw else 0) + lay.n_x0
+        self.starts = start
+        # initial states: record e's block of theta starts at x0_base + e * x0_width
+        self.x0_base, self.x0_width = lay.n_modal + n_d + len(dus) * p, lay.n_x0 // max(len(dus), 1)
+        x0_off = lay.x0_offsets()
         # dead times: output a sees input j's response d = din[j] + dout[a] samples late, within
         # each record (zero before): one slice copy per (output, input, record)
         d = np.asarray(din, dtype=np.int64)[None, :] + np.asarray(dout, dtype=np.int64)[:, None]   # (p, q)
@@ -118,6 +127,7 @@ class Simulator:
         self.p_off = np.array([lay.offsets[i] for i in pair], dtype=np.int64)
         self.r_seq, self.p_seq = seq[real], seq[pair]
         self.r_pos, self.p_pos = pos[:-1][real], pos[:-1][pair]
+        self.r_x0, self.p_x0 = x0_off[real], x0_off[pair]
         # the rows of the modal block each output sees (a single-channel mode drives one output)
         width = np.diff(pos)
         self.lin_rows = [np.concatenate([pos[m] + np.arange(width[m]) for m in range(len(lay.kinds))
@@ -161,8 +171,28 @@ class Simulator:
             seqs[self.p_seq, 1:], seqs[self.p_seq + 1, 1:] = zk.real, zk.imag
             dz = k[1:] * zk[:, :-1]
             seqs[self.p_seq + 2, 2:], seqs[self.p_seq + 3, 2:] = dz.real, dz.imag
-        self._key, self._cache = key, self.seen(self.stacked(seqs))
+        self._key, self._cache, self._seqs = key, self.seen(self.stacked(seqs)), seqs
         return self._cache
+
+    def _free(self, rows: NDArray[np.int64], x0: NDArray | None = None) -> NDArray:
+        """Free responses ``seqs[rows]`` one sample on, from each record's first sample: with ``x0``
+        (records, len(rows)) their weighted sum (len(rows), n_rows); without, one block per record
+        (records, len(rows), n_rows), zero outside the record."""
+        S = self._seqs[rows]
+        n_rec = len(self.responses)
+        out = np.zeros((len(rows), self.n_rows) if x0 is not None else (n_rec, len(rows), self.n_rows),
+                       dtype=S.dtype if x0 is None else np.result_type(S, x0))
+        for e, (s0, s1) in enumerate(zip(self.starts[:-1], self.starts[1:])):
+            if x0 is not None:
+                out[:, s0:s1] = x0[e][:, None] * S[:, 1: s1 - s0 + 1]
+            else:
+                out[e, :, s0:s1] = S[:, 1: s1 - s0 + 1]
+        return out
+
+    def _x0(self, th, off: NDArray[np.int64], pair: bool) -> NDArray:
+        """Initial states (records, modes) of the real modes at ``off`` or (complex) the pairs."""
+        idx = self.x0_base + np.arange(len(self.responses))[:, None] * self.x0_width + off[None, :]
+        return th[idx] + 1j * th[idx + 1] if pair else th[idx]
 
     def stacked(self, seqs: NDArray[np.float64]) -> NDArray[np.float64]:
         """Every record's input responses to the sequences ``seqs`` (S, n_seq), stacked in time: (S, q, rows)."""
@@ -183,10 +213,16 @@ class Simulator:
         X = self._basis(th)
         _, br, _, bp = self._vectors(th)
         M = np.empty((X.shape[0], self.n_lin_modal, self.n_rows))
+        x0 = self.lay.initial_states
         if self.r_off.size:
             M[:, self.r_pos] = np.einsum("rj,arjn->arn", br, X[:, self.r_seq])
+            if x0:
+                M[:, self.r_pos] += self._free(self.r_seq, self._x0(th, self.r_x0, False))[None]
         if self.p_off.size:
             w = np.einsum("rj,arjn->arn", bp, X[:, self.p_seq] + 1j * X[:, self.p_seq + 1])
+            if x0:
+                zk = self._free(self.p_seq).astype(complex) + 1j * self._free(self.p_seq + 1)
+                w = w + np.einsum("er,ern->rn", self._x0(th, self.p_x0, True), zk)[None]
             M[:, self.p_pos] = 2 * w.real
             M[:, self.p_pos + 1] = -2 * w.imag
         M = self.fitted(M)
@@ -197,12 +233,17 @@ class Simulator:
         lay, p, q = self.lay, self.lay.p, self.lay.q
         X = self._basis(th)
         cr, br, cp, bp = self._vectors(th)
-        G = np.zeros((lay.n_modal, p, self.n_rows))
+        x0 = lay.initial_states
+        G = np.zeros((self.n_params if x0 else lay.n_modal, p, self.n_rows))
         ro, po = self.r_off, self.p_off
         if ro.size:
             rate = -np.exp(clamp(th[ro]))
-            G[ro] = (cr.T * (rate * np.exp(rate))[:, None])[:, :, None] * \
-                np.einsum("rj,arjn->ran", br, X[:, self.r_seq + 1])
+            forced = np.einsum("rj,arjn->ran", br, X[:, self.r_seq + 1])
+            if x0:
+                forced = forced + self._free(self.r_seq + 1, self._x0(th, self.r_x0, False))[:, None]
+            G[ro] = (cr.T * (rate * np.exp(rate))[:, None])[:, :, None] * forced
+            if x0:
+                self._x0_columns(G, cr.T, self.r_seq, self.r_x0, None)
             jb = ro[:, None] + 1 + p + np.arange(q)
             if np.isin(jb, cols).any():  # single-channel modes have no free input-vector entry
                 G[jb] = cr.T[:, None, :, None] * X[:, self.r_seq].transpose(1, 2, 0, 3)
@@ -210,7 +251,12 @@ class Simulator:
             rate = -np.exp(clamp(th[po]))
             zp = np.exp(rate + 1j * th[po + 1])
             Xp = X[:, self.p_seq + 2] + 1j * X[:, self.p_seq + 3]
-            dp = (cp.T * zp[:, None])[:, :, None] * np.einsum("rj,arjn->ran", bp, Xp)
+            forced = np.einsum("rj,arjn->ran", bp, Xp)
+            if x0:
+                kz = self._free(self.p_seq + 2).astype(complex) + 1j * self._free(self.p_seq + 3)
+                forced = forced + np.einsum("er,ern->rn", self._x0(th, self.p_x0, True), kz)[:, None]
+                self._x0_columns(G, cp.T, self.p_seq, self.p_x0, True)
+            dp = (cp.T * zp[:, None])[:, :, None] * forced
             G[po] = 2 * (rate[:, None, None] * dp).real
             G[po + 1] = -2 * dp.imag
             jb = po[:, None] + 2 + 2 * p + np.arange(q)
@@ -219,6 +265,18 @@ class Simulator:
                 G[jb] = 2 * cx.real
                 G[jb + q] = -2 * cx.imag
         return self.fitted(G[cols])
+
+    def _x0_columns(self, G, c, seq, off, pair) -> None:
+        """``d model / d x0`` into ``G``: the mode's output vector ``c`` (modes, p) times its free response
+        in the record (for a pair, ``2 Re(c z^k)`` and ``-2 Im(c z^k)`` for the real and imaginary part)."""
+        free = self._free(seq).astype(complex) + 1j * self._free(seq + 1) if pair else self._free(seq)
+        for e in range(len(self.responses)):
+            cols = self.x0_base + e * self.x0_width + off
+            val = c[:, :, None] * free[e][:, None, :]                  # (modes, p, rows)
+            if pair:
+                G[cols], G[cols + 1] = 2 * val.real, -2 * val.imag
+            else:
+                G[cols] = val
 
     def residuals(self, th, phis: list[NDArray[np.float64]] | None = None) -> NDArray[np.float64]:
         """``Y - model``, (p, fitted rows); ``phis`` may be :meth:`linear` at ``th``."""
@@ -230,8 +288,8 @@ class Simulator:
         J = np.zeros((self.lay.p, self.Y.shape[1], self.n_params))
         for a, (P, c) in enumerate(zip(self.linear(th), self.lin_cols)):
             J[a][:, c] = -P.T
-        modal = np.flatnonzero(~self.lin[: self.lay.n_modal])
-        J[:, :, modal] = -self.nonlinear(th, modal).transpose(1, 2, 0)
+        nonlin = np.flatnonzero(~self.lin)
+        J[:, :, nonlin] = -self.nonlinear(th, nonlin).transpose(1, 2, 0)
         return J
 
     def split(self, r: NDArray[np.float64]) -> list[NDArray[np.float64]]:
@@ -239,17 +297,22 @@ class Simulator:
         return np.split(r, np.cumsum(self.sizes)[:-1], axis=-1)
 
 
-def project(sim: Simulator, th: NDArray[np.float64]):
+def project(sim: Simulator, th: NDArray[np.float64], weights: NDArray[np.float64] | None = None):
     """Each output's linear parameters solved at ``th``'s nonlinear ones.
 
-    Returns the completed parameter vector, the outputs' ``Phi_a`` (:meth:`Simulator.linear`),
-    orthonormal bases of their row spaces, and the residuals.
+    ``weights`` (p, rows), optional, weigh the rows of each output's least squares (records with
+    noise levels of their own). Returns the completed parameter vector, the outputs' ``Phi_a``
+    (:meth:`Simulator.linear`), orthonormal bases of their (weighted) row spaces, and the residuals
+    (unweighted).
     """
     th = th.copy()
     phis = sim.linear(th)
     bases = []
     for a, (Phi, cols) in enumerate(zip(phis, sim.lin_cols)):
-        th[cols], basis = least_squares_rows(Phi, sim.Y[a])
+        if weights is None:
+            th[cols], basis = least_squares_rows(Phi, sim.Y[a])
+        else:
+            th[cols], basis = least_squares_rows(Phi * weights[a], sim.Y[a] * weights[a])
         bases.append(basis)
     return th, phis, bases, sim.residuals(th, phis)
 

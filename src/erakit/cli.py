@@ -1,6 +1,6 @@
 """The ``erakit`` command line: a thin layer over the library.
 
-Commands: ``identify``, ``simulate``, ``reduce``, ``control``, ``fleet``, ``plan-test``, ``benchmark``,
+Commands: ``identify``, ``compare``, ``simulate``, ``reduce``, ``control``, ``fleet``, ``plan-test``, ``benchmark``,
 ``demo``. Every failure the user can fix
 ends with one line ``erakit: error: ...`` on stderr and exit status 2; nothing
 is written unless everything succeeded (files are written atomically, after
@@ -93,8 +93,19 @@ def _build() -> _Parser:
     _add_identify_options(p)
     p.add_argument("--validate", nargs="+", default=[], metavar="FILE",
                    help="held-out CSV records to score the model on (not used for fitting)")
+    p.add_argument("--split", type=float, metavar="F",
+                   help="identify on the first fraction F of each record and score the model on the rest")
     p.add_argument("-o", "--output", required=True, help="model file to write (JSON, erakit-model/1)")
     p.add_argument("--report", help="also write an HTML report")
+
+    p = sub.add_parser("compare", help="score a model on a record: fit per output, initial state estimated")
+    p.add_argument("model", help="model file (erakit-model/1)")
+    p.add_argument("file", help="CSV record with the model's input and output columns and a time column")
+    p.add_argument("--time", default="time", help="time column (default 'time')")
+    p.add_argument("--initial-state", default="estimate", choices=["estimate", "zero"],
+                   help="estimate the record's initial state by least squares (default) or start from rest")
+    p.add_argument("-o", "--output", help="CSV file to write (time, measured and simulated outputs)")
+    p.add_argument("--report", help="also write an HTML report with the plot")
 
     p = sub.add_parser("simulate", help="simulate a model on the inputs of a CSV file")
     p.add_argument("model", help="model file (erakit-model/1)")
@@ -164,6 +175,9 @@ def _identify(args: argparse.Namespace) -> int:
     rep = _check_out(args.report) if args.report else None
     exps = [load_csv(f, inputs=inputs, outputs=outputs, time=args.time) for f in args.files]
     held = [load_csv(f, inputs=inputs, outputs=outputs, time=args.time) for f in args.validate]
+    if args.split is not None:
+        parts = [e.split(args.split) for e in exps]
+        exps, held = [a for a, _ in parts], held + [b for _, b in parts]
     # long identifications (huge records) report their stage on a terminal
     with Progress(sys.stderr) if sys.stderr.isatty() else contextlib.nullcontext():
         ident = identify(exps, options, validate=held)
@@ -184,6 +198,46 @@ def _finish(out, rep, html: str | None, summary: str) -> int:
         write_atomic(rep, html)
     print(summary)
     print(f"wrote {out}" + (f" and {rep}" if rep else ""))
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from .data import Experiment, load_csv
+    from .models import load_model
+    from .validation import compare
+
+    model = load_model(args.model)
+    out = _check_out(args.output) if args.output else None
+    rep = _check_out(args.report) if args.report else None
+    if out is not None and rep is not None and out.resolve() == rep.resolve():
+        raise ParameterError("-o and --report name the same file; give two names")
+    exp = load_csv(args.file, inputs=list(model.inputs), outputs=list(model.outputs), time=args.time)
+    if abs(exp.dt - model.dt) > 1e-6 * model.dt:
+        raise ParameterError(f"{args.file} is sampled at dt={exp.dt:g} s but the model has dt={model.dt:g} s; "
+                             "resample the record to the model's sample time")
+    cmp = compare(model, exp, initial_state=args.initial_state)
+    html = None
+    if rep is not None:
+        from .report import comparison_report
+
+        html = comparison_report(model, exp, cmp)
+    how = "initial state estimated" if args.initial_state == "estimate" else "from rest"
+    summary = (f"{exp.source}: simulation fit ({how}): "
+               + ", ".join(f"{n} {f:.2f} %" for n, f in zip(model.outputs, cmp.fit)))
+    written = []
+    if out is not None:
+        names = [f"{n}_measured" for n in model.outputs] + [f"{n}_simulated" for n in model.outputs]
+        Experiment(exp.time, exp.y, cmp.simulated, inputs=names[: model.n_outputs], outputs=names[model.n_outputs:],
+                   source=str(out)).to_csv(out, time_column=args.time)
+        written.append(str(out))
+    if rep is not None:
+        from ._validation import write_atomic
+
+        write_atomic(rep, html)
+        written.append(str(rep))
+    print(summary)
+    if written:
+        print("wrote " + " and ".join(written))
     return 0
 
 
@@ -364,7 +418,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return 2
-        commands = {"identify": _identify, "simulate": _simulate, "reduce": _reduce, "control": _control,
+        commands = {"identify": _identify, "compare": _compare, "simulate": _simulate, "reduce": _reduce, "control": _control,
                     "fleet": _fleet, "benchmark": _benchmark, "demo": _demo, "plan-test": _plan}
         return commands[args.command](args)
     except ErakitError as exc:

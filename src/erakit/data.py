@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._numerics import diff_noise_std
+from ._numerics import diff_noise_std, robust_std
 from ._validation import as_matrix, check_names, write_atomic
 from .exceptions import DataError, ExcitationError, ParameterError
 
@@ -110,6 +110,22 @@ class Experiment:
     def n_samples(self) -> int:
         """Number of samples N."""
         return self.time.size
+
+    def part(self, start: int, stop: int | None = None) -> Experiment:
+        """Samples ``start .. stop-1`` as a record of their own (e.g. an identification / validation split)."""
+        stop = self.n_samples if stop is None else stop
+        return Experiment(self.time[start:stop], self.u[start:stop], self.y[start:stop], inputs=self.inputs,
+                          outputs=self.outputs, source=f"{self.source}[{start}:{stop}]")
+
+    def split(self, fraction: float) -> tuple[Experiment, Experiment]:
+        """The first ``floor(fraction N)`` samples and the rest (the convention of a validation split)."""
+        if not 0 < fraction < 1:
+            raise ParameterError(f"the split must be a fraction between 0 and 1; got {fraction!r}")
+        k = int(np.floor(fraction * self.n_samples))
+        if k < 2 or self.n_samples - k < 2:
+            raise DataError(f"{self.source}: a split at {fraction:g} of {self.n_samples} samples leaves a part "
+                            "of fewer than 2 samples; use a longer record or another fraction")
+        return self.part(0, k), self.part(k)
 
     def to_csv(self, path: str | os.PathLike[str], *, time_column: str = "time") -> Path:
         """Write the record as CSV (header row, time column first), atomically."""
@@ -213,6 +229,13 @@ class TestInfo:
     amplitude : ndarray, shape (q,)
         Step size (step test) or pulse area in input-units x samples (impulse
         test) for each input; zero for inputs that do not move.
+    at_first_sample : bool
+        A step already applied at the record's first sample (no rest period was recorded).
+    at_rest : bool
+        The record starts at rest (always for step and impulse tests; for a general record,
+        where its inputs hold and its outputs are steady first). A general record that does not
+        starts anywhere: its operating point (here the means, a starting value) and its initial
+        state are estimated.
     """
 
     __test__ = False  # not a pytest test class, despite the name
@@ -223,6 +246,8 @@ class TestInfo:
     u0: NDArray[np.float64]
     y0: NDArray[np.float64]
     amplitude: NDArray[np.float64]
+    at_first_sample: bool = False
+    at_rest: bool = True
 
     def describe(self, exp: Experiment) -> str:
         """One sentence, e.g. ``"step of +2 on valve at t = 50 s"``."""
@@ -232,7 +257,11 @@ class TestInfo:
         j = self.moving_inputs[0]
         t = exp.time[self.start]
         what = "step of" if self.kind == "step" else "pulse of area"
-        return f"{what} {self.amplitude[j]:+.4g} on {exp.inputs[j]} at t = {t:.6g} s"
+        text = f"{what} {self.amplitude[j]:+.4g} on {exp.inputs[j]} at t = {t:.6g} s"
+        if self.at_first_sample:
+            text += (f" (at the first sample: the level before it taken as 0 for {exp.inputs[j]} and as the first "
+                     "sample for the outputs)")
+        return text
 
 
 def _input_tolerance(x: NDArray[np.float64]) -> float:
@@ -287,49 +316,130 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
     A **step test** moves exactly one input, once, to a new level it then holds.
     An **impulse test** moves one input away from rest for at most
     ``max(5, N/50)`` samples and back. Anything else with moving inputs is a
-    **general** record. The rest period is everything before the first change.
+    **general** record. The rest period is everything before the first change; a general
+    record that does not start at rest (inputs held for ``REST_MIN`` samples, outputs without
+    drift) starts mid-excitation, and its operating point, only a starting value (identification
+    estimates it with the record's initial state), is the inputs' and outputs' means.
+
+    An input moves when it leaves its first value by more than its noise (sample-to-sample
+    changes, robustly, where it takes many values; any change where it holds a few commanded
+    levels). An input that changes at nearly every sample has no rest to measure a noise on:
+    where no input steps out of its noise, every input that varies at all moves (an excitation
+    throughout the record), and beside a stepped input, one whose spread is well above its
+    sample-to-sample noise (a low-frequency excitation) does.
+
+    A record whose inputs are all constant, one of them nonzero, and whose outputs move away
+    from their first sample is a step at the first sample (the input given as its deviation from
+    the level before the step): the level before it is 0 for the input and the first sample for
+    the outputs.
 
     Raises
     ------
     ExcitationError
-        If no input moves at all. (The first sample always counts as rest: a
-        record must start before the test does.)
+        If no input moves at all (and the record is no step at its first sample).
     DataError
         If an output is frozen (one exact value for a long run while it is noisy elsewhere).
     """
     N, q = exp.u.shape
-    first = np.full(q, N)
-    tols = np.empty(q)
-    for j in range(q):
-        x = exp.u[:, j]
-        tols[j] = _input_tolerance(x)
-        moved = np.nonzero(np.abs(x - x[0]) > tols[j])[0]
-        if moved.size:
-            first[j] = moved[0]
+    first, tols = _first_moves(exp)
     moving = tuple(int(j) for j in np.nonzero(first < N)[0])
     if not moving:
-        raise ExcitationError(f"{exp.source}: no input moves in this record ({', '.join(exp.inputs)} "
-                              "are constant); a test needs a step, a pulse or another excitation")
+        info = _step_at_first_sample(exp)
+        if info is None:
+            raise ExcitationError(f"{exp.source}: no input moves in this record ({', '.join(exp.inputs)} "
+                                  "are constant); a test needs a step, a pulse or another excitation (a record "
+                                  "that starts with the step already applied needs its inputs as deviations "
+                                  "from their level before the step)")
+        _check_frozen_outputs(exp)
+        return info
     _check_frozen_outputs(exp)
     start = int(first[list(moving)].min())
     u0 = exp.u[:start].mean(axis=0)
     y0 = exp.y[:start].mean(axis=0)
     amplitude = np.zeros(q)
-    kind = "general"
     if len(moving) == 1:
         j = moving[0]
         dev = exp.u[start:, j] - u0[j]
         tol = tols[j]
         level = float(np.median(dev))
         if abs(level) > tol and np.all(np.abs(dev - level) <= max(tol, 1e-6 * abs(level))):
-            kind, amplitude[j] = "step", float(np.mean(dev))
-        else:
-            active = np.nonzero(np.abs(dev) > tol)[0]
-            span = active[-1] + 1
-            if span <= max(MAX_PULSE_SAMPLES, N // 50) and abs(dev[:span].sum()) > tol:
-                kind, amplitude[j] = "impulse", float(dev[:span].sum())
-                y0 = _impulse_baseline(exp.y, start, y0)
-    return TestInfo(kind, moving, start, u0, y0, amplitude)
+            amplitude[j] = float(np.mean(dev))
+            return TestInfo("step", moving, start, u0, y0, amplitude)
+        active = np.nonzero(np.abs(dev) > tol)[0]
+        span = active[-1] + 1 if active.size else N
+        if span <= max(MAX_PULSE_SAMPLES, N // 50) and abs(dev[:span].sum()) > tol:
+            amplitude[j] = float(dev[:span].sum())
+            return TestInfo("impulse", moving, start, u0, _impulse_baseline(exp.y, start, y0), amplitude)
+    if _at_rest(exp.y, start):
+        return TestInfo("general", moving, start, u0, y0, amplitude, at_rest=True)
+    # starts mid-excitation: the operating point is estimated with the initial state (the means start it)
+    return TestInfo("general", moving, start, exp.u.mean(axis=0), exp.y.mean(axis=0), amplitude, at_rest=False)
+
+
+#: A general record starts at rest when its inputs hold for at least this many samples first
+#: and the outputs do not drift over them (beyond their noise).
+REST_MIN = 10
+
+
+def _at_rest(y: NDArray[np.float64], start: int) -> bool:
+    """Whether the outputs are steady over the first ``start`` samples (no drift beyond 6 noise levels
+    of a fitted slope): the plant rests, and the record's first samples give its operating point."""
+    if start < REST_MIN:
+        return False
+    noise = diff_noise_std(y, axis=0)
+    rest = y[:start]
+    t = np.arange(start) - (start - 1) / 2
+    drift = np.abs((t @ (rest - rest.mean(axis=0))) / (t @ t)) * start
+    return bool(np.all(drift <= np.maximum(6 * noise / np.sqrt(start / 12), 1e-12 * np.abs(rest).max(initial=0))))
+
+
+#: Beside a stepped input, another counts as an excitation where its spread exceeds its
+#: sample-to-sample noise this many times (sensor noise on a held input has a ratio near 1).
+EXCITATION_SPREAD = 3.0
+
+
+def _first_moves(exp: Experiment) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Per input, the first sample where it moves (N where it never does) and its noise tolerance."""
+    N, q = exp.u.shape
+    first = np.full(q, N)
+    tols = np.empty(q)
+    varies = np.zeros(q, bool)
+    changed = np.full(q, N)
+    for j in range(q):
+        x = exp.u[:, j]
+        tols[j] = _input_tolerance(x)
+        moved = np.nonzero(np.abs(x - x[0]) > tols[j])[0]
+        if moved.size:
+            first[j] = moved[0]
+        any_change = np.nonzero(np.abs(x - x[0]) > 1e-9 * max(1.0, float(np.max(np.abs(x)))))[0]
+        if any_change.size:
+            varies[j], changed[j] = True, any_change[0]
+    stepped = first < N
+    for j in np.nonzero(varies & ~stepped)[0]:
+        x = exp.u[:, j]
+        # an input moving at every sample: its "noise" is the signal itself
+        if not stepped.any() or float(robust_std(x)) > EXCITATION_SPREAD * float(diff_noise_std(x)):
+            first[j] = changed[j]
+    return first, tols
+
+
+def _step_at_first_sample(exp: Experiment) -> TestInfo | None:
+    """A step already applied at sample 0 (see :func:`analyze_experiment`), or None."""
+    u = exp.u
+    nonzero = np.nonzero(np.abs(u[0]) > 0)[0]
+    if nonzero.size != 1 or exp.n_samples < 10:
+        return None
+    y = exp.y
+    noise = diff_noise_std(y, axis=0)
+    swing = np.max(np.abs(y - y[0]), axis=0)
+    # the outputs must move clearly away from their first sample (a response, not noise)
+    if not np.any(swing > 10 * noise + 1e-12 * np.maximum(np.abs(y[0]), 1e-300)):
+        return None
+    j = int(nonzero[0])
+    amplitude = np.zeros(u.shape[1])
+    amplitude[j] = float(u[0, j])
+    return TestInfo("step", (j,), 0, np.zeros(u.shape[1]), y[0].astype(float).copy(), amplitude,
+                    at_first_sample=True)
 
 
 @dataclass(frozen=True, eq=False)

@@ -31,7 +31,7 @@ from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, fit_doma
 from .models import StateSpaceModel
 from .refine import FitProblem, Refinement
 from .search import SearchPolicy, compete_channels, scan_orders, walk_dead_times
-from .validation import ResidualTests, residual_tests, simulation_fit
+from .validation import ResidualTests, compare, residual_tests, simulation_fit
 
 __all__ = ["Identification", "IdentifyOptions", "METHODS", "Method", "STRUCTURES", "Structure", "SVD_METHODS",
            "identify"]
@@ -277,12 +277,22 @@ def identify(experiments: Experiment | Sequence[Experiment],
     real = Realizations.first_of(est, est_raw, records, okid_est, opts, prov, (din, dout))
     res, refinement, notes = real.first, None, []
     if opts.refine and not real.noise_free:
-        problem = FitProblem(records, "raw" if general else fit_domain(est.h, records.tests), est_raw.h)
+        # a general record may start anywhere: where one does not start at rest, every record's initial
+        # state is estimated with its offsets
+        at_rest = all(i.at_rest for i in records.tests)
+        problem = FitProblem(records, "raw" if general else fit_domain(est.h, records.tests), est_raw.h,
+                             initial_states=general and not at_rest)
         res, refinement, notes = _select(problem, real, opts, general=general,
                                          search_delays=opts.dead_times and all_steps)
+        if general and at_rest and refinement is not None:
+            # at rest, the records' first samples give the operating point; the likelihood says whether
+            # estimating it with the initial states (a nonlinear plant's better linearization) is worth it
+            alt = _select(replace(problem, initial_states=True), real, opts, general=True, search_delays=False)
+            if alt[1] is not None and alt[1].bic() < refinement.bic():
+                res, refinement, notes = alt
     model = refinement.model if refinement is not None else res.model
     stage("fits and residual tests")
-    fits = np.array([simulation_fit(model, e, u0=i.u0, y0=i.y0) for e, i in records])
+    fits = np.array([_record_fit(model, e, i, refinement, k) for k, (e, i) in enumerate(records)])
     resid = residual_tests(model, records.experiments, [(i.u0, i.y0) for i in records.tests],
                            domain=refinement.domain if refinement is not None else "raw")
     held = tuple(_validation(model, e) for e in validate)
@@ -428,7 +438,7 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
     res, ref = scan.realization, scan.refinement
     # the weights of the final fit: the selected fit's residual std, estimated afresh (None) where
     # the dead-time walk ends on a screening fit weighed for the dead times it started from
-    weights: NDArray[np.float64] | None = ref.noise_std
+    weights: NDArray[np.float64] | None = ref.weights
     moved = False
     if search_delays:
         stage("dead times by likelihood", "evaluations")
@@ -439,7 +449,7 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
     if o.structure == "channels" or (o.structure == "auto" and o.order == "auto" and 1 < n_ch <= policy.max_channels):
         if moved:  # the walk's screening fit, converged, to compare BICs fairly
             ref = problem.fit(ref.model, budget=policy.fit_budget)
-            weights = ref.noise_std
+            weights = ref.weights
         stage("per-channel models (transfer-function matrix)", "evaluations")
         comp = compete_channels(problem, ref, forced=o.structure == "channels", recheck_delays=search_delays,
                                 max_states=o.max_order, policy=policy)
@@ -449,19 +459,32 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
                                              reason=reason))
             ref = replace(comp.refinement, model=comp.refinement.model.replace(provenance={
                 **comp.refinement.model.provenance, "order_rule": "bic", "order_reason": reason}))
-            weights = ref.noise_std
+            weights = ref.weights
     # the searches compare fits without their covariances: the chosen one is fitted once more
     # with it (a warm start, a few evaluations)
     final = problem.weighted(weights).fit(ref.model, budget=policy.fit_budget, covariance=True)
     return res, replace(final, model=final.model.replace(uncertainty=final.uncertainty())), []
 
 
+def _record_fit(model: StateSpaceModel, e: Experiment, i: TestInfo, ref: Refinement | None,
+                k: int) -> NDArray[np.float64]:
+    """The fit per output on record ``k`` it was built from: from rest at its fitted operating point,
+    or, where its initial state was estimated, from that state (least squares, as :func:`compare`)."""
+    y0 = ref.y0[k] if ref is not None else i.y0
+    if ref is not None and ref.initial_states:
+        return compare(model.replace(u0=i.u0, y0=y0), e).fit
+    return simulation_fit(model, e, u0=i.u0, y0=y0)
+
+
 def _validation(model: StateSpaceModel, e: Experiment) -> tuple[Experiment, TestInfo, NDArray[np.float64]]:
-    """A held-out record, its test and the model's fit per output on it."""
+    """A held-out record, its test and the model's fit per output on it: from rest at its own operating
+    point where it starts at rest, else from its initial state estimated by least squares."""
     if e.inputs != model.inputs or e.outputs != model.outputs or abs(e.dt - model.dt) > 1e-6 * model.dt:
         raise DataError(f"validation record {e.source} must have the signals {list(model.inputs)} -> "
                         f"{list(model.outputs)} and dt={model.dt:g} s of the identification records")
     vi = analyze_experiment(e)
+    if not vi.at_rest:
+        return e, vi, compare(model, e).fit
     return e, vi, simulation_fit(model, e, u0=vi.u0, y0=vi.y0)
 
 
@@ -530,9 +553,13 @@ def _model_warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate)
 
 def _record_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo) -> list[str]:
     out = []
-    if i.start < 10:
+    rested = i.at_rest and not i.at_first_sample   # otherwise the operating point is estimated
+    if rested and i.start < 10:
         out.append(f"{e.source}: only {i.start} rest sample(s) before the test; the operating point is "
                    "uncertain (record at least a few time constants of rest)")
+    if i.at_first_sample:
+        out.append(f"{e.source}: the step acts from the first sample, so no rest was recorded; its level before "
+                   "the step is taken as 0 for the input and as the first sample for the outputs")
     y = e.y
     noise = diff_noise_std(y, axis=0)
     for k, name in enumerate(e.outputs):
@@ -543,7 +570,7 @@ def _record_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo) -> list
                        "clipping; keep the test inside the sensor's and the plant's range")
     if i.kind == "step":
         out += _step_warnings(model, e, i, noise)
-    if i.start >= 20:
+    if rested and i.start >= 20:
         rest = y[: i.start]
         t = np.arange(i.start) - (i.start - 1) / 2
         slope = (t @ (rest - rest.mean(axis=0))) / (t @ t)

@@ -41,11 +41,12 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import fft as sfft
 
-from ._modal import R_MAX, R_MIN, Layout, clamp, dc_gain, layout_from, markov, to_model
+from ._modal import R_MAX, R_MIN, Layout, clamp, dc_gain, layout_from, markov, modes, to_model
 from ._numerics import diff_noise_std, inverse_normal, levenberg_marquardt
 from ._simulator import Simulator, project
 from ._validation import check_choice
 from .data import Experiment, Records, TestInfo
+from .exceptions import ParameterError
 from .markov import markov_noise_std, noise_domain, remove_dead_times
 from .models import StateSpaceModel
 
@@ -63,6 +64,10 @@ FTOL_UNITS_SCREENING = 0.5
 XTOL = 1e-5
 #: Evaluations of the first pass (weights from the records' noise), which only finds the basin.
 FIRST_PASS_BUDGET = 10
+#: Records whose noise levels (per output) differ by less than this factor share one weight: a
+#: variance per record costs efficiency where the levels are one; beyond it, each record is weighed
+#: by its own level (maximum likelihood with a variance per record and output).
+HOMOGENEOUS = 2.0
 #: A feedthrough D entry is estimated where the first Markov parameter exceeds this many noise levels.
 FEEDTHROUGH_SIGMAS = 3.0
 
@@ -93,6 +98,11 @@ class Refinement:
         Root-mean-square residual per output at the optimum (what likelihoods compare).
     converged : bool
         The solver stopped on its tolerances, not on its evaluation budget.
+    record_noise_std : ndarray, shape (n_experiments, p)
+        The weights of the likelihood: the residual std of each record and output (one per
+        output, repeated, where the records' noise levels are alike).
+    record_rms : ndarray, shape (n_experiments, p)
+        Root-mean-square residual of each record and output at the optimum.
     parameters : ndarray
         The parameter vector at the optimum: per mode (slowest first) its pole parameter
         ``r`` (``z = exp(-exp(r))``; a pair also its angle), output and input vectors, then
@@ -110,8 +120,11 @@ class Refinement:
     n_residuals: int
     residual_rms: NDArray[np.float64]
     converged: bool
+    record_noise_std: NDArray[np.float64]
+    record_rms: NDArray[np.float64]
     parameters: NDArray[np.float64]
     _layout: Layout = field(repr=False)
+    _record_rows: tuple[int, ...] = field(repr=False)
     _null: NDArray[np.float64] = field(repr=False)       # directions the data do not determine
     _cov_sqrt: NDArray[np.float64] = field(repr=False)   # covariance = _cov_sqrt @ _cov_sqrt.T
 
@@ -121,13 +134,29 @@ class Refinement:
         counted once, at the first of them, so the sum is the total)."""
         return self._layout.free_per_output()
 
+    @property
+    def weights(self) -> NDArray[np.float64]:
+        """The likelihood's weights as a fit takes them: (p,) where the records share them, else (n_experiments, p)."""
+        w = self.record_noise_std
+        return w[0] if np.all(w == w[0]) else w
+
     def bic_per_output(self) -> NDArray[np.float64]:
-        """Each output's share of the Bayesian information criterion (see :func:`bic_per_output`)."""
-        return bic_per_output(self.residual_rms, self.parameters_per_output(), self.n_residuals)
+        """Each output's share of the Bayesian information criterion (see :func:`bic_per_output`);
+        with a variance per record, ``sum_e N_e log(SSE_e / N_e) + k log(N_total)``."""
+        k = self.parameters_per_output()
+        if self.weights.ndim == 1:
+            return bic_per_output(self.residual_rms, k, self.n_residuals)
+        n_e = np.asarray(self._record_rows, dtype=float)[:, None]
+        return np.sum(n_e * np.log(np.maximum(self.record_rms ** 2, 1e-300)), axis=0) + k * np.log(self.n_residuals)
 
     def bic(self) -> float:
         """BIC = sum over outputs of N log(SSE / N), plus k log(N_total) for k identifiable parameters."""
         return float(np.sum(self.bic_per_output()))
+
+    @property
+    def initial_states(self) -> bool:
+        """The records' initial states were estimated with the model."""
+        return self._layout.initial_states
 
     @property
     def free_feedthrough(self) -> NDArray[np.bool_]:
@@ -267,12 +296,15 @@ class Growth:
         parameter solved, the other poles unchanged: an upper bound of what
         refining it reaches.
     n_parameters : ndarray of int, shape (p,)
-        Identifiable parameters per output of the grown model (for its BIC).
+        Identifiable parameters per output of the grown model.
+    bic : ndarray, shape (p,)
+        Each output's BIC share with the new pole placed (an upper bound of the refined one).
     """
 
     model: StateSpaceModel
     residual_rms: NDArray[np.float64]
     n_parameters: NDArray[np.int64]
+    bic: NDArray[np.float64]
 
 
 @dataclass(frozen=True, eq=False)
@@ -290,13 +322,17 @@ class FitProblem:
         The records' Markov parameters, dead times not removed. A D entry is free where
         the first Markov parameter at the model's own dead time stands above
         ``FEEDTHROUGH_SIGMAS`` noise levels; without ``markov``, where the model's D is nonzero.
-    weights : ndarray, shape (p,), optional
-        Fixed residual weights (noise std per output): costs of different fits then compare
-        directly. By default a first pass, weighted by each output's noise as its
-        sample-to-sample changes show it, estimates them from its residuals.
+    weights : ndarray, shape (p,) or (n_experiments, p), optional
+        Fixed residual weights (noise std per output, or per record and output): costs of
+        different fits then compare directly. By default a first pass, weighted by each
+        output's noise as its sample-to-sample changes show it (per record where the records'
+        levels differ by more than ``HOMOGENEOUS``), estimates them from its residuals.
     feedthrough : ndarray of bool, shape (p, q), optional
         Fixed free D entries, whatever the model's dead times: fits that compare dead times
         by cost must have the same parameters.
+    initial_states : bool
+        Estimate every record's initial state (raw records only): for records that start
+        anywhere, not at rest.
 
     Examples
     --------
@@ -316,9 +352,12 @@ class FitProblem:
     markov: NDArray[np.float64] | None = None
     weights: NDArray[np.float64] | None = None
     feedthrough: NDArray[np.bool_] | None = None
+    initial_states: bool = False
 
     def __post_init__(self) -> None:
         check_choice(self.domain, "domain", ("raw", "differenced"))
+        if self.initial_states and self.domain != "raw":
+            raise ParameterError("initial states are estimated on the raw records; use domain='raw'")
 
     def weighted(self, weights: NDArray[np.float64] | None) -> FitProblem:
         """The same problem with fixed residual weights (None: estimated by each fit)."""
@@ -360,6 +399,16 @@ class FitProblem:
         """For every channel, ``ref.model`` with one more real pole there (see :func:`extend_channels`)."""
         p, q = ref.model.n_outputs, ref.model.n_inputs
         return _grow(self, ref, n_candidates, [(a, j) for a in range(p) for j in range(q)])
+
+    def unresolved(self, model: StateSpaceModel, factor: float) -> list[float]:
+        """Time constants (s) of ``model`` slower than ``factor`` x the longest record, where the records
+        are general (none for step and impulse tests): so slow a mode cannot be told from an offset or a
+        drift of the record, and its gain is not determined."""
+        if not all(i.kind == "general" for i in self.records.tests):
+            return []
+        limit = factor * self.records.longest * model.dt
+        return [float(m.time_constant_s) for m in model.modes()
+                if m.kind == "real" and m.time_constant_s is not None and m.time_constant_s > limit]
 
     def response_swing(self, model: StateSpaceModel) -> NDArray[np.float64]:
         """How far each channel (p, q) of ``model`` moves its output within the records: the step
@@ -414,22 +463,28 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
     are those of the joint problem.
     """
     n_exp, p = len(problem.records), model.n_outputs
-    lay, th_modal, fixed_modal = layout_from(model, problem.free_feedthrough(model), n_exp)
-    theta0 = np.concatenate([th_modal, np.array([i.y0 for i in problem.records.tests]).ravel()])
+    lay, th_modal, fixed_modal = layout_from(model, problem.free_feedthrough(model), n_exp, problem.initial_states)
+    theta0 = np.concatenate([th_modal, np.array([i.y0 for i in problem.records.tests]).ravel(),
+                             _rest_states(th_modal, lay, problem.records) if lay.initial_states else []])
     if problem.domain != "raw":
         theta0 = theta0[: theta0.size - n_exp * p]  # offsets cancel in differences
     sim = problem.simulator(lay, model)
+    if lay.initial_states:
+        theta0 = _start_states(sim, theta0)
     free = np.ones(theta0.size, bool)
     free[: fixed_modal.size] = ~fixed_modal
     nonlin = np.flatnonzero(free & ~sim.lin)
     fixed_scale = problem.weights is not None
     if fixed_scale:
-        scale = problem.weights
+        scale = np.broadcast_to(np.asarray(problem.weights, dtype=float), (n_exp, p)).copy()
+        pooled = np.all(scale == scale[0], axis=0)
     else:
         # first-pass weights: each output's noise std from its sample-to-sample changes (robust,
         # the steps themselves are outliers to the median); equal where that shows no noise
         est = diff_noise_std(sim.Y, axis=1)
-        scale = np.where(est > 0, est, 1.0)
+        per_record = np.array([diff_noise_std(y, axis=1) for y in sim.split(sim.Y)])
+        pooled = _alike(per_record)
+        scale = np.where(pooled, np.where(est > 0, est, 1.0), np.where(per_record > 0, per_record, 1.0))
     ftol = min(1e-5, (FTOL_UNITS if covariance else FTOL_UNITS_SCREENING) / sim.Y.size)
     theta, n_eval = theta0, 0
     for first in ([False] if fixed_scale else [True, False]):
@@ -438,19 +493,79 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
         theta, R, nfev, converged = _solve(sim, theta, nonlin, scale,
                                            min(FIRST_PASS_BUDGET, budget) if first else budget, ftol)
         n_eval += nfev
-        rms = np.sqrt(np.mean(R ** 2, axis=1))
+        rms, rec_rms = _rms(sim, R)
         if first:
-            scale = np.where(rms > 0, rms, 1.0)
-    noise_std = scale if fixed_scale else np.where(rms > 0, rms, 1.0)
-    r0 = (sim.residuals(theta0) / scale[:, None]).ravel()
-    r_final = (R / scale[:, None]).ravel()            # the last pass's residuals at the optimum
-    cov, cov_sqrt, null = _covariance(sim, theta, free, noise_std, covariance)
+            scale = _weights(pooled, rms, rec_rms)
+    noise_std = scale[0] if fixed_scale and pooled.all() else np.where(rms > 0, rms, 1.0)
+    final_scale = scale if fixed_scale else _weights(pooled, rms, rec_rms)
+    r0 = _weigh(sim, sim.residuals(theta0), scale).ravel()
+    r_final = _weigh(sim, R, scale).ravel()            # the last pass's residuals at the optimum
+    cov, cov_sqrt, null = _covariance(sim, theta, free, final_scale, covariance)
     y0s = _operating_points(problem, lay, model, theta)
     prov = {**model.provenance,
             "refinement": f"output-error ({problem.domain} records, variable projection), {n_eval} evaluations"}
     refined = to_model(theta, lay, model, y0=y0s.mean(axis=0), provenance=prov)
     return Refinement(refined, float(r0 @ r0), float(r_final @ r_final), problem.domain, noise_std, cov, y0s,
-                      n_eval, int(r_final.size), rms, converged, theta, lay, null, cov_sqrt)
+                      n_eval, int(r_final.size), rms, converged, final_scale, rec_rms, theta, lay,
+                      tuple(sim.sizes), null, cov_sqrt)
+
+
+def _rest_states(th: NDArray[np.float64], lay: Layout, records: Records) -> NDArray[np.float64]:
+    """Each record at rest under its first input: ``x0 = b . du[0] / (1 - z)`` per mode (the state a
+    held input leaves; a pair's complex state as its real and imaginary part). Exact for a record
+    that starts at rest, whatever the operating point it is expressed about."""
+    out = []
+    for du in records.input_deviations():
+        for kind, z, c, b in modes(th, lay):
+            x = (b @ du[0]) / (1 - z)
+            out += [float(x)] if kind == "real" else [x.real, x.imag]
+    return np.array(out, dtype=float)
+
+
+def _start_states(sim: Simulator, theta: NDArray[np.float64], steps: int = 3) -> NDArray[np.float64]:
+    """``theta`` with initial states that fit the records at its poles: from the rest states, Gauss-Newton
+    steps in the initial states alone (the outputs are linear in them once the output vectors are
+    solved), so that the solver starts where the records' starts are explained."""
+    cols = sim.x0_base + np.arange(sim.lay.n_x0)
+    for _ in range(steps):
+        th, _, _, r = project(sim, theta)
+        w = 1.0 / np.maximum(diff_noise_std(sim.Y, axis=1), 1e-300)          # each output in its noise units
+        G = sim.nonlinear(th, cols) * w[None, :, None]                         # d model / d x0, (n_x0, p, rows)
+        step = np.linalg.lstsq(G.reshape(cols.size, -1).T, (r * w[:, None]).ravel(), rcond=None)[0]
+        theta = th.copy()
+        theta[cols] += step
+    return theta
+
+
+def _alike(per_record: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Per output, whether the records' noise levels (n_exp, p) are alike (within ``HOMOGENEOUS``)."""
+    lo, hi = per_record.min(axis=0), per_record.max(axis=0)
+    return (hi <= HOMOGENEOUS * lo) | (hi <= 0)
+
+
+def _rms(sim: Simulator, R: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Residual rms per output (p,) and per record and output (n_exp, p)."""
+    return np.sqrt(np.mean(R ** 2, axis=1)), np.array([np.sqrt(np.mean(r ** 2, axis=1)) for r in sim.split(R)])
+
+
+def _weights(pooled: NDArray[np.bool_], rms: NDArray[np.float64], rec_rms: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The std to weigh by (n_exp, p): the pooled rms for outputs whose records are alike, else each record's."""
+    w = np.where(pooled, rms, rec_rms)
+    return np.where(w > 0, w, 1.0)
+
+
+def _row_weights(sim: Simulator, scale: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """1 / std for every fitted row, (p, rows); None where every record has the same weights (each
+    output is then divided by its one std, and its linear solve needs no weights)."""
+    if np.all(scale == scale[0]):
+        return None
+    return np.concatenate([np.repeat(1.0 / s[:, None], n, axis=1) for s, n in zip(scale, sim.sizes)], axis=1)
+
+
+def _weigh(sim: Simulator, x: NDArray[np.float64], scale: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``x`` (..., p, rows) in units of its noise: divided by the std of each output (and record)."""
+    W = _row_weights(sim, scale)
+    return x / scale[0][:, None] if W is None else x * W
 
 
 def _solve(sim: Simulator, theta: NDArray[np.float64], nonlin: NDArray[np.int64], scale: NDArray[np.float64],
@@ -460,24 +575,27 @@ def _solve(sim: Simulator, theta: NDArray[np.float64], nonlin: NDArray[np.int64]
     # the linear solve at the latest nonlinear parameters, shared by fun and jac (a plain dict:
     # no class or cycle that would keep the simulator's arrays alive after the fit)
     cache: dict[str, Any] = {}
+    W = _row_weights(sim, scale)        # records weighed apart: the linear solves are weighted too
 
     def at(x):
         if cache.get("x") is None or not np.array_equal(cache["x"], x):
             th = (cache["th"] if "th" in cache else theta).copy()
             th[nonlin] = x
-            cache["th"], cache["phis"], cache["bases"], cache["r"] = project(sim, th)
+            cache["th"], cache["phis"], cache["bases"], cache["r"] = project(sim, th, W)
             cache["x"] = x.copy()
         return cache
 
     def fun(x):
-        return (at(x)["r"] / scale[:, None]).ravel()
+        return _weigh(sim, at(x)["r"], scale).ravel()
 
     def jac(x):
         proj = at(x)
         Ja = -sim.nonlinear(proj["th"], nonlin)              # (n_nonlin, p, rows)
+        if W is not None:
+            Ja *= W[None]
         for a, Vt in enumerate(proj["bases"]):
             Ja[:, a] -= (Ja[:, a] @ Vt.T) @ Vt   # Kaufman's approximation of the projected Jacobian
-        return (Ja / scale[:, None]).reshape(nonlin.size, -1).T
+        return (Ja if W is not None else Ja / scale[0][:, None]).reshape(nonlin.size, -1).T
 
     if not nonlin.size:
         proj = at(np.zeros(0))
@@ -496,7 +614,7 @@ def _covariance(sim: Simulator, theta: NDArray[np.float64], free: NDArray[np.boo
     over the free parameters (fixed entries get 0), its square root and the null directions.
     Not ``wanted``: NaN, and every direction unknown (infinite intervals)."""
     if wanted:
-        J = (sim.jacobian(theta) / scale[:, None, None]).reshape(-1, theta.size)
+        J = _weigh(sim, sim.jacobian(theta).transpose(2, 0, 1), scale).transpose(1, 2, 0).reshape(-1, theta.size)
         sqrt_free, null_free = inverse_normal(J[:, free])
     else:
         sqrt_free, null_free = np.zeros((int(free.sum()), 0)), np.eye(int(free.sum()))
@@ -514,7 +632,8 @@ def _operating_points(problem: FitProblem, lay: Layout, model: StateSpaceModel,
     offsets cancel) the mean level the dynamics leave unexplained."""
     n_exp, p = len(problem.records), model.n_outputs
     if problem.domain == "raw":
-        return theta[theta.size - n_exp * p:].reshape(n_exp, p)
+        start = lay.n_modal + int(lay.d_mask.sum())
+        return theta[start: start + n_exp * p].reshape(n_exp, p)
     levels = problem.simulator(lay, model, raw=True)
     r_lev = levels.residuals(np.concatenate([theta, np.zeros(n_exp * p)]))
     return np.array([r.mean(axis=1) for r in levels.split(r_lev)])
@@ -556,43 +675,54 @@ def _grow(problem: FitProblem, ref: Refinement, n_candidates: int, channels) -> 
     m, lay = ref.model, ref._layout
     p, q, dt = lay.p, lay.q, m.dt
     sim = problem.simulator(lay, m)
-    th, _, bases, r = project(sim, ref.parameters)
+    # records weighed apart: the projection and the residual reductions in the weighted metric
+    W = _row_weights(sim, ref.record_noise_std)
+    th, _, bases, r = project(sim, ref.parameters, W)
     longest = problem.records.longest * dt
     taus = np.geomspace(2 * dt, max(longest / 3, 4 * dt), n_candidates)
     seqs = np.zeros((n_candidates, sim.n_seq))
     seqs[:, 1:] = np.exp(-dt / taus)[:, None] ** np.arange(sim.n_seq - 1)     # z^(k-1), k >= 1
     X = sim.fitted(sim.seen(sim.stacked(seqs)))
+    if W is not None:
+        r = r * W
     sse = np.sum(r ** 2, axis=1)
     n_fit = r.shape[1]
+    ref_bic, ref_k = ref.bic_per_output(), lay.free_per_output()
 
     def offer(a: int, x: NDArray[np.float64]):
         """(reduction of output a's squared residual, coefficient) per candidate regressor row of x."""
+        x = x if W is None else x * W[a]
         xt = x - (x @ bases[a].T) @ bases[a]
         num, den = xt @ r[a], np.einsum("cn,cn->c", xt, xt)
         ok = den > 1e-300
         return np.where(ok, num ** 2 / np.where(ok, den, 1), 0.0), np.where(ok, num / np.where(ok, den, 1), 0.0)
 
-    def grown(c_best: int, c_vec, outs, ins, rms) -> Growth:
+    def grown(c_best: int, c_vec, outs, ins, new_sse) -> Growth:
         # the new mode's structure is read back from its zeros: a coefficient that came out exactly
         # zero must not drop its output (the refinement solves the coefficients afresh anyway)
         c_vec = np.where(outs & (c_vec == 0), 1e-12, c_vec)
         g = lay.with_real_mode(outs, ins)
         th_g = np.concatenate([th[: lay.n_modal], [math.log(dt / taus[c_best])], c_vec, ins.astype(float),
                                th[lay.n_modal:]])
-        return Growth(to_model(th_g, g, m), rms, g.free_per_output())
+        rms, k = np.sqrt(np.maximum(new_sse, 0) / n_fit), g.free_per_output()
+        if W is None:
+            bic = bic_per_output(rms, k, ref.n_residuals)
+        else:   # the incumbent's BIC, moved by the (weighted) residual change and the new parameters
+            bic = ref_bic + n_fit * np.log(np.maximum(new_sse, 1e-300) / np.maximum(sse, 1e-300)) \
+                + (k - ref_k) * np.log(ref.n_residuals)
+        return Growth(to_model(th_g, g, m), rms, k, bic)
 
     if channels is None:
         red, coef = zip(*(offer(a, X[min(a, X.shape[0] - 1)].sum(axis=1)) for a in range(p)))
         red, coef = np.array(red), np.array(coef)                        # (p, candidates)
-        c = int(np.argmax(np.sum(red / ref.noise_std[:, None] ** 2, axis=0)))
-        return {None: grown(c, coef[:, c], np.ones(p, bool), np.ones(q, bool),
-                            np.sqrt(np.maximum(sse - red[:, c], 0) / n_fit))}
+        c = int(np.argmax(np.sum(red / (ref.noise_std[:, None] ** 2 if W is None else 1.0), axis=0)))
+        return {None: grown(c, coef[:, c], np.ones(p, bool), np.ones(q, bool), sse - red[:, c])}
     out = {}
     for a, j in channels:
         red, coef = offer(a, X[min(a, X.shape[0] - 1), :, j])
         c = int(np.argmax(red))
-        rms = np.sqrt(sse / n_fit)
-        rms[a] = math.sqrt(max(sse[a] - red[c], 0) / n_fit)
+        new_sse = sse.copy()
+        new_sse[a] = sse[a] - red[c]
         outs, ins = np.arange(p) == a, np.arange(q) == j
-        out[(a, j)] = grown(c, coef[c] * outs, outs, ins, rms)
+        out[(a, j)] = grown(c, coef[c] * outs, outs, ins, new_sse)
     return out

@@ -421,3 +421,17 @@ def paper_report(repro: Any, ident: Identification, *, units: Mapping[str, str],
     page = identification_report(ident, title="erakit demo: the cooling benchmark", units=units,
                                  truth=plant.replace(u0=ident.model.u0, y0=ident.model.y0), extra_sections=extra)
     return page.replace("<nav>", intro + "<nav>", 1)
+
+
+def comparison_report(model: StateSpaceModel, experiment: Any, comparison: Any, *,
+                      title: str = "erakit: model against a record", units: Mapping[str, str] | None = None) -> str:
+    """An HTML page of :func:`erakit.validation.compare`: the fit per output and the plot."""
+    rows = [[n, f"{f:.2f}"] for n, f in zip(model.outputs, comparison.fit)]
+    fig = plot_experiment(experiment.time, experiment.u, experiment.y, comparison.simulated, experiment.inputs,
+                          experiment.outputs, title=f"{experiment.source}: model against data",
+                          fits=comparison.fit, units=units)
+    note = ("<p class=\"note\">Simulation of the model on the record's inputs from an initial state estimated by "
+            "least squares on the record (MATLAB compare's convention); fit = 100 (1 - ||y - yhat|| / "
+            "||y - mean y||).</p>")
+    return _page(title, [("fit", "Fit per output", _table(["output", "fit [%]"], rows) + note),
+                         ("plot", "Model against the data", _img(fig, f"model against {experiment.source}"))])

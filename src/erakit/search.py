@@ -32,7 +32,7 @@ from .era import EraResult
 from .exceptions import ErakitError
 from .models import StateSpaceModel
 from .reduction import channel_model
-from .refine import FitProblem, Refinement, bic_per_output
+from .refine import FitProblem, Refinement
 
 __all__ = ["SearchPolicy", "Selected", "absorbed_dead_times", "compete_channels", "grow_channels", "scan_orders",
            "walk_dead_times"]
@@ -84,6 +84,11 @@ class SearchPolicy:
         With ``structure="auto"``, per-channel models compete only up to this many channels
         (outputs x inputs): beyond, a transfer-function matrix is not a model anyone designs
         on, and it costs a pole per channel.
+    slowest_mode : float
+        On general records, a candidate with a real mode slower than this many times the longest
+        record is no candidate: such a mode fits a drift or an offset, not dynamics the record shows
+        (a mode a few record lengths slow still shows as a curvature, and a nonlinear plant's slow
+        drift may be worth one: the real records here validate better with them).
     poles_per_channel : int
         The channel search's default state budget: this many poles per channel, or the
         shared model's states plus one per channel where that is more (thermal and process
@@ -105,6 +110,7 @@ class SearchPolicy:
     fast_pole_samples: float = 2.0
     max_channels: int = 16
     poles_per_channel: int = 3
+    slowest_mode: float = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -174,8 +180,12 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
     tried: list[int] = []
     rises = 0
     for n in candidates:
+        try:
+            r_n = start if n == n0 else realize(n)
+        except ErakitError as exc:      # the Hankel matrix supports no more states: nor will higher orders
+            failures.append(f"order {n}: {exc}")
+            break
         tried.append(n)
-        r_n = start if n == n0 else realize(n)
         # after the realization, whose ERA reports its own stage (Hankel products)
         stage(f"maximum-likelihood refinement, order {n}", "evaluations")
         grown = problem.extend(best[3]).model.replace(provenance=r_n.model.provenance) \
@@ -185,6 +195,10 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
             continue
         if ref.cost > ref.initial_cost:
             failures.append(f"order {n}: the refinement ended above its start")
+            continue
+        slow = problem.unresolved(ref.model, policy.slowest_mode)
+        if slow:
+            failures.append(f"order {n}: a mode of {max(slow):.3g} s, slower than the record, fits a drift")
             continue
         bic = ref.bic()
         if best is not None and bic >= best[0]:
@@ -244,7 +258,7 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
     # every trial is weighed with the incumbent's residual std, at which the incumbent's own
     # cost is exactly its number of residuals, and has the incumbent's free D entries (a longer
     # dead time with a feedthrough is a shorter one in disguise): costs then compare directly
-    weighted = problem.weighted(ref.noise_std).with_feedthrough(ref.free_feedthrough)
+    weighted = problem.weighted(ref.weights).with_feedthrough(ref.free_feedthrough)
     best, best_cost = ref, float(ref.n_residuals)
     failures: list[str] = []
     tried: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
@@ -299,7 +313,7 @@ def grow_channels(problem: FitProblem, shared: Refinement, *, max_states: int,
     the weights do not move the optimum; they keep the solver's tolerances comparable).
     """
     p, q = shared.model.n_outputs, shared.model.n_inputs
-    weighted = problem.weighted(shared.noise_std)
+    weighted = problem.weighted(shared.weights)
     failures: list[str] = []
     orders = np.ones((p, q), dtype=np.int64)
     tried = [orders.tolist()]
@@ -312,7 +326,7 @@ def grow_channels(problem: FitProblem, shared: Refinement, *, max_states: int,
     while orders.sum() < max_states:
         offers: list[_Offer | None] = [None] * p
         for (a, j), g in weighted.extend_channels(best).items():
-            gain = crit[a] - bic_per_output(g.residual_rms, g.n_parameters, best.n_residuals)[a]
+            gain = crit[a] - g.bic[a]
             if gain > 0 and (offers[a] is None or gain > offers[a].gain):
                 offers[a] = _Offer(gain, j, g.model)
         if not any(offers):
@@ -325,6 +339,11 @@ def grow_channels(problem: FitProblem, shared: Refinement, *, max_states: int,
         trial = _try_fit(weighted, channel_model([o.model if o else best.model for o in offers], new_orders),
                          failures, f"orders {new_orders.tolist()}", budget=policy.fit_budget)
         if trial is None:
+            break
+        slow = problem.unresolved(trial.model, policy.slowest_mode)
+        if slow:
+            failures.append(f"orders {new_orders.tolist()}: a mode of {max(slow):.3g} s, slower than the record, "
+                            "fits a drift")
             break
         offered = np.array([o is not None for o in offers])
         better = offered & (trial.bic_per_output() < crit)
@@ -345,7 +364,8 @@ def grow_channels(problem: FitProblem, shared: Refinement, *, max_states: int,
     best, crit, orders = _drop_uncoupled(problem, weighted, best, crit, orders, failures, policy)
     # its own residual std as the weights from here on (the dead-time search and the final fit
     # weigh by them), not the shared model's
-    return Selected(replace(best, noise_std=best.residual_rms), float(crit.sum()), tuple(tried),
+    own = best.record_rms if best.weights.ndim == 2 else np.tile(best.residual_rms, (len(best.record_rms), 1))
+    return Selected(replace(best, noise_std=best.residual_rms, record_noise_std=own), float(crit.sum()), tuple(tried),
                     f"orders {orders.tolist()}", tuple(failures), channel_orders=orders)
 
 

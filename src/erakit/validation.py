@@ -1,8 +1,10 @@
 """Fit metrics: NRMSE fit of simulations against data and of step responses against a truth.
 
 ``fit = 100 (1 - ||y - yhat|| / ||y - mean(y)||)`` per signal, in percent (MATLAB
-``compare``'s definition). Simulated responses start from rest at the model's
-operating point (zero initial state), not from an estimated initial state.
+``compare``'s definition). :func:`simulation_fit` starts from rest at the record's
+operating point (zero initial state), as a step test does; :func:`compare` judges a
+record that starts anywhere, with the initial state estimated by least squares (MATLAB
+``compare``'s convention).
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from .data import Experiment
 from .exceptions import DataError
 from .models import StateSpaceModel
 
-__all__ = ["ResidualTests", "fit_percent", "residual_tests", "simulation_fit", "step_fit"]
+__all__ = ["Comparison", "ResidualTests", "compare", "fit_percent", "free_response", "residual_tests",
+           "simulation_fit", "step_fit"]
 
 
 def fit_percent(y: ArrayLike, yhat: ArrayLike) -> NDArray[np.float64]:
@@ -68,6 +71,80 @@ def simulation_fit(model: StateSpaceModel, experiment: Experiment, *, u0: ArrayL
     y0 = model.y0 if y0 is None else np.asarray(y0, dtype=float)
     y = model.simulate(experiment.u - u0, deviation=True) + y0
     return fit_percent(experiment.y, y)
+
+
+def free_response(model: StateSpaceModel, n: int) -> NDArray[np.float64]:
+    """The outputs' response to each initial state, shape (n, p, n_states): ``C A^k`` (dead times applied,
+    a delayed output showing ``C x0`` until it sees the state move)."""
+    N, m = n, model.n_states
+    O = np.empty((N, model.n_outputs, m))
+    Ak = np.eye(m)
+    for k in range(N):
+        O[k] = model.C @ Ak
+        Ak = model.A @ Ak
+    for a, d in enumerate(model.output_delay):
+        if d:
+            O[:, a] = np.concatenate([np.repeat(O[:1, a], min(d, N), axis=0), O[: N - d, a]])[:N]
+    return O
+
+
+@dataclass(frozen=True, eq=False)
+class Comparison:
+    """A model against a record, the way MATLAB's ``compare`` judges it.
+
+    Attributes
+    ----------
+    fit : ndarray, shape (p,)
+        Fit in percent per output of the simulation from the estimated initial state.
+    simulated : ndarray, shape (N, p)
+        The simulated outputs (absolute, the model's operating point added).
+    x0 : ndarray, shape (n,)
+        The initial state estimated by least squares (zero if not estimated).
+    """
+
+    fit: NDArray[np.float64]
+    simulated: NDArray[np.float64]
+    x0: NDArray[np.float64]
+
+
+def compare(model: StateSpaceModel, experiment: Experiment, *, initial_state: str = "estimate") -> Comparison:
+    """Simulate ``model`` on a record's inputs and score it per output.
+
+    The model maps ``u - u0`` to ``y - y0`` (its own operating point). With
+    ``initial_state="estimate"`` (default) the state at the record's first sample is the
+    least-squares fit of the free response to what the forced response leaves unexplained,
+    so a record that starts anywhere is judged on the model's dynamics, not on its start;
+    ``"zero"`` starts from rest.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from erakit import Experiment, StateSpaceModel
+    >>> from erakit.validation import compare
+    >>> m = StateSpaceModel([[0.9]], [[0.1]], [[1.0]], [[0.0]], dt=1.0)
+    >>> u = np.sin(np.arange(200) / 7)[:, None]
+    >>> y = m.simulate(u, x0=[3.0])                           # starts away from rest
+    >>> bool(compare(m, Experiment(np.arange(200.0), u, y)).fit[0] > 99.99)
+    True
+    """
+    if initial_state not in ("estimate", "zero"):
+        raise DataError(f"initial_state must be 'estimate' or 'zero'; got {initial_state!r}")
+    if len(experiment.inputs) != model.n_inputs or len(experiment.outputs) != model.n_outputs:
+        raise DataError(f"{experiment.source} has {len(experiment.inputs)} input(s) and {len(experiment.outputs)} "
+                        f"output(s); the model needs {model.n_inputs} ({', '.join(model.inputs)}) and "
+                        f"{model.n_outputs} ({', '.join(model.outputs)})")
+    forced = model.simulate(experiment.u - model.u0, deviation=True)
+    x0 = np.zeros(model.n_states)
+    if initial_state == "estimate" and model.n_states:
+        O = free_response(model, experiment.n_samples)
+        rest = experiment.y - model.y0 - forced
+        # each output weighed by its own spread, so that units do not decide which output the state fits
+        w = 1.0 / np.maximum(np.std(experiment.y, axis=0), 1e-300)
+        N, p, n = O.shape
+        x0 = np.linalg.lstsq((O * w[None, :, None]).reshape(N * p, n), (rest * w).reshape(N * p), rcond=None)[0]
+        forced = forced + O @ x0
+    sim = forced + model.y0
+    return Comparison(fit_percent(experiment.y, sim), sim, x0)
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,42 @@
+"""Fit metrics and the comparison of a model with a record that starts anywhere."""
+
+import numpy as np
+import pytest
+
+from erakit import DataError, Experiment, StateSpaceModel
+from erakit.validation import compare, free_response
+
+
+def _pair_model(**kw):
+    A = np.array([[0.95, 0, 0], [0, 0.8, -0.3], [0, 0.3, 0.8]])
+    return StateSpaceModel(A, [[0.1, 0.0], [0.2, 0.1], [0.0, 0.3]], [[1.0, 0.5, 0.2], [0.0, 1.0, -0.4]],
+                           np.zeros((2, 2)), dt=1.0, u0=[40.0, 55.0], y0=[8.0, 1500.0], **kw)
+
+
+@pytest.mark.parametrize("delays", [(0.0, 0.0), (3.0, 1.0)])
+def test_compare_estimates_the_initial_state_exactly(rng, delays):
+    m = _pair_model(output_delay_s=delays)
+    u = m.u0 + rng.standard_normal((300, 2))
+    x0 = 5 * rng.standard_normal(3)
+    y = m.simulate(u, x0=x0)
+    c = compare(m, Experiment(np.arange(300.0), u, y))
+    assert c.fit.min() > 99.999999 and np.abs(c.simulated - y).max() < 1e-8
+    np.testing.assert_allclose(c.x0, x0, rtol=1e-8)
+    rest = compare(m, Experiment(np.arange(300.0), u, y), initial_state="zero")
+    assert rest.fit.min() < c.fit.min() and not rest.x0.any()
+
+
+def test_free_response_is_c_a_to_the_k_with_dead_times():
+    m = _pair_model(output_delay_s=(2.0, 0.0))
+    O = free_response(m, 6)
+    np.testing.assert_allclose(O[4, 1], m.C[1] @ np.linalg.matrix_power(m.A, 4), atol=1e-15)
+    np.testing.assert_allclose(O[:3, 0], np.tile(m.C[0], (3, 1)), atol=1e-15)  # held until the state moves
+    np.testing.assert_allclose(O[5, 0], m.C[0] @ np.linalg.matrix_power(m.A, 3), atol=1e-15)
+
+
+def test_compare_bad_input():
+    m = _pair_model()
+    with pytest.raises(DataError, match="initial_state must be"):
+        compare(m, Experiment(np.arange(10.0), np.ones((10, 2)), np.ones((10, 2))), initial_state="guess")
+    with pytest.raises(DataError, match="needs 2"):
+        compare(m, Experiment(np.arange(10.0), np.ones((10, 3)), np.ones((10, 2))))
