@@ -282,3 +282,36 @@ def test_the_search_never_keeps_a_mode_slower_than_the_record_allows():
     ident = identify(simulate_random_binary_test(seed=0, n_samples=2010, level=0.05).part(0, 2010))
     longest = 2010 * 2.0
     assert max(ident.model.modes().time_constants_s) <= 10 * longest
+
+
+def test_progress_in_a_log_is_a_line_every_interval():
+    import io
+
+    from erakit._progress import Progress
+
+    buf = io.StringIO()
+    with Progress(buf, after=0.0, interval=0.0, lines=True):
+        identify(simulate_step_tests(noise="measurement", level=0.02, seed=0))
+    text = buf.getvalue()
+    assert "\r" not in text and text.count("\n") > 3 and "maximum-likelihood refinement" in text
+    assert all(line.startswith("erakit [") for line in text.splitlines())
+
+
+def test_a_drifting_record_with_detrend_linear():
+    from erakit import Experiment
+    from erakit.benchmark import simulate_random_binary_test
+
+    plant = cooling_plant(dt=2.0)
+    e = simulate_random_binary_test(seed=1)
+    drifting = Experiment(e.time, e.u, e.y + np.outer(e.time / e.time[-1], [0.5, 20.0]), inputs=e.inputs,
+                          outputs=e.outputs)
+    clean = step_fit(identify([e]).model, plant).min()
+    linear = identify([drifting], detrend="linear")
+    assert "a linear drift per record" in linear.model.provenance["operating_point"]
+    assert "operating point: an offset and a linear drift" in linear.summary()
+    # the drift is the record's, not the model's: the plant comes out as from the record without it
+    assert step_fit(linear.model, plant).min() >= clean - 2.0
+    constant = identify([drifting], detrend="constant")
+    assert "linear drift" not in constant.model.provenance["operating_point"]
+    with pytest.raises(ParameterError, match="detrend must be one of"):
+        identify([e], detrend="quadratic")

@@ -10,8 +10,8 @@ Well conditioned and stable by construction. The scale ambiguity between ``c`` a
 removed by fixing each mode's largest input-vector entry at its start value. A mode may
 connect only some channels: the entries of ``c`` and ``b`` that are exactly zero in the
 starting model (read block by block from ``A``'s coupling) stay zero and are not parameters.
-The parameter vector is ``[modes..., free D entries (row-major), offsets (experiment-major),
-initial states]``. The initial states, where records may start anywhere (``initial_states``), are
+The parameter vector is ``[modes..., free D entries (row-major), offsets (experiment-major; raw
+records only), drifts (experiment-major, with ``trend``), initial states]``. The initial states, where records may start anywhere (``initial_states``), are
 per record the modal state at its first sample: one real number per real mode, a complex one (two)
 per pair, so a mode's free response in a record is ``x0 z^k``.
 """
@@ -52,10 +52,12 @@ class Layout:
     outs: NDArray[np.bool_]     # (modes, p)
     ins: NDArray[np.bool_]      # (modes, q)
     initial_states: bool = False
+    trend: bool = False          # a linear drift per record and output beside its offset
 
     @property
-    def n_params(self) -> int:
-        return self.n_modal + int(self.d_mask.sum()) + self.n_exp * self.p + self.n_x0
+    def n_trend(self) -> int:
+        """Drift parameters: per record and output, the slope of a linear trend."""
+        return self.n_exp * self.p if self.trend else 0
 
     @property
     def n_x0(self) -> int:
@@ -70,7 +72,7 @@ class Layout:
         """Identifiable parameters that shape each output: its modes' poles, output and input
         vectors (less the one entry that fixes the scale), its D row and offsets. A mode shared
         by several outputs is counted once, at the first of them, so the sum is the total."""
-        k = self.d_mask.sum(axis=1) + self.n_exp
+        k = self.d_mask.sum(axis=1) + self.n_exp * (2 if self.trend else 1)
         for kind, o, i in zip(self.kinds, self.outs, self.ins):
             w = 1 if kind == "real" else 2
             k[int(np.argmax(o))] += w * (1 + int(o.sum()) + int(i.sum()) - 1 + (self.n_exp if self.initial_states else 0))
@@ -80,7 +82,7 @@ class Layout:
         """This layout with one more real mode after the others, connecting ``outs`` and ``ins``."""
         return Layout(self.kinds + ("real",), self.offsets + (self.n_modal,), self.n_modal + 1 + self.p + self.q,
                       self.d_mask, self.p, self.q, self.n_exp, np.vstack([self.outs, outs]),
-                      np.vstack([self.ins, ins]), self.initial_states)
+                      np.vstack([self.ins, ins]), self.initial_states, self.trend)
 
 
 def modal_blocks(model: StateSpaceModel):
@@ -105,8 +107,8 @@ def modal_blocks(model: StateSpaceModel):
             np.array(ins).reshape(-1, model.n_inputs), np.repeat(np.arange(len(groups)), [g.size for g in groups]))
 
 
-def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int,
-                initial_states: bool = False) -> tuple[Layout, NDArray[np.float64], NDArray[np.bool_]]:
+def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int, initial_states: bool = False,
+                trend: bool = False) -> tuple[Layout, NDArray[np.float64], NDArray[np.bool_]]:
     """The layout of ``model`` (modes slowest first), its modal parameters and D entries, and which
     of those are fixed (outside a mode's channels, or the entry that fixes a mode's scale)."""
     lam, Bm, Cm, out_mask, in_mask, group = modal_blocks(model)
@@ -147,7 +149,8 @@ def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int,
         ins.append(i_m)
     theta += list(model.D[free_d])
     lay = Layout(tuple(kinds), tuple(offsets), pos, free_d, p, q, n_exp,
-                 np.array(outs, dtype=bool).reshape(-1, p), np.array(ins, dtype=bool).reshape(-1, q), initial_states)
+                 np.array(outs, dtype=bool).reshape(-1, p), np.array(ins, dtype=bool).reshape(-1, q), initial_states,
+                 trend)
     theta = np.array(theta, dtype=float)
     # c b^T is invariant under c -> a c, b -> b / a: fix the largest entry of each b; entries
     # outside a mode's channels are not parameters at all

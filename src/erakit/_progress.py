@@ -20,12 +20,13 @@ _ACTIVE: contextvars.ContextVar["Progress | None"] = contextvars.ContextVar("era
 class Progress:
     """Report the current stage and its work count on ``stream``, redrawn at most every ``interval`` s.
 
-    Nothing is written before ``after`` seconds have passed (short work stays silent);
-    the line is cleared when the block ends.
+    Nothing is written before ``after`` seconds have passed (short work stays silent). On a
+    terminal one line is redrawn in place and cleared when the block ends; with ``lines``
+    (a log file, a pipe, a CI console) each report is a line of its own.
     """
 
-    def __init__(self, stream: IO[str], *, after: float = 1.0, interval: float = 0.25) -> None:
-        self.stream, self.after, self.interval = stream, after, interval
+    def __init__(self, stream: IO[str], *, after: float = 1.0, interval: float = 0.25, lines: bool = False) -> None:
+        self.stream, self.after, self.interval, self.lines = stream, after, interval, lines
         self.t0 = self.last = 0.0
         self.label, self.count, self.unit = "", 0, ""
         self.shown = False
@@ -38,17 +39,19 @@ class Progress:
 
     def __exit__(self, *exc) -> None:
         _ACTIVE.reset(self._token)
-        if self.shown:
+        if self.shown and not self.lines:
             self.stream.write("\r" + " " * 79 + "\r")
             self.stream.flush()
 
     def _draw(self, force: bool = False) -> None:
         now = time.perf_counter()
-        if now - self.t0 < self.after or (not force and now - self.last < self.interval):
+        # a stage change redraws a terminal's line at once; a log gets a line every interval at most
+        if now - self.t0 < self.after or ((self.lines or not force) and now - self.last < self.interval):
             return
         self.last, self.shown = now, True
         work = f": {self.count} {self.unit}" if self.count else ""
-        self.stream.write(f"\r{f'erakit [{now - self.t0:5.0f} s] {self.label}{work}':<79.79s}")
+        text = f"erakit [{now - self.t0:5.0f} s] {self.label}{work}"
+        self.stream.write(f"{text}\n" if self.lines else f"\r{text:<79.79s}")
         self.stream.flush()
 
 

@@ -88,10 +88,11 @@ class Simulator:
         n_d = int(lay.d_mask.sum())
         if lay.initial_states and not raw:
             raise ValueError("initial states are fitted with the raw records only")
-        self.n_params = lay.n_modal + n_d + (len(dus) * p if raw else 0) + lay.n_x0
+        n_off = len(dus) * p if raw else 0
+        self.n_params = lay.n_modal + n_d + n_off + lay.n_trend + lay.n_x0
         self.starts = start
         # initial states: record e's block of theta starts at x0_base + e * x0_width
-        self.x0_base, self.x0_width = lay.n_modal + n_d + len(dus) * p, lay.n_x0 // max(len(dus), 1)
+        self.x0_base, self.x0_width = lay.n_modal + n_d + n_off + lay.n_trend, lay.n_x0 // max(len(dus), 1)
         x0_off = lay.x0_offsets()
         # dead times: output a sees input j's response d = din[j] + dout[a] samples late, within
         # each record (zero before): one slice copy per (output, input, record)
@@ -117,6 +118,9 @@ class Simulator:
             cols = [du_seen[min(a, du_seen.shape[0] - 1), j] for a_, j in np.argwhere(lay.d_mask) if a_ == a]
             if raw:
                 cols += [np.repeat(np.eye(len(dus))[e], sizes) for e in range(len(dus))]
+            if lay.trend:   # a drift per record: its time from the record's middle, in record lengths
+                cols += [np.concatenate([(np.arange(n) - (n - 1) / 2) / n if e == f else np.zeros(n)
+                                         for f, n in enumerate(sizes)]) for e in range(len(dus))]
             self.const.append(self.fitted(np.array(cols).reshape(-1, self.n_rows)))
         real = [i for i, k in enumerate(lay.kinds) if k == "real"]
         pair = [i for i, k in enumerate(lay.kinds) if k == "pair"]
@@ -318,7 +322,7 @@ def project(sim: Simulator, th: NDArray[np.float64], weights: NDArray[np.float64
 
 
 def linear_columns(lay: Layout, n_exp_offsets: int) -> list[NDArray[np.int64]]:
-    """Per output, the parameters its response is linear in: output vectors, D row, offsets."""
+    """Per output, the parameters its response is linear in: output vectors, D row, offsets, drifts."""
     p, q = lay.p, lay.q
     d_idx = np.flatnonzero(lay.d_mask.ravel())      # free D entries, row-major like theta
     n_d = d_idx.size
@@ -330,5 +334,6 @@ def linear_columns(lay: Layout, n_exp_offsets: int) -> list[NDArray[np.int64]]:
                 c += [o + 1 + a] if kind == "real" else [o + 2 + a, o + 2 + p + a]
         c += [lay.n_modal + m for m, flat_ in enumerate(d_idx) if flat_ // q == a]
         c += [lay.n_modal + n_d + e * p + a for e in range(n_exp_offsets)]
+        c += [lay.n_modal + n_d + n_exp_offsets * p + e * p + a for e in range(lay.n_exp if lay.trend else 0)]
         cols.append(np.array(c, dtype=np.int64))
     return cols

@@ -10,7 +10,6 @@ all computation).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 import time
 from collections.abc import Sequence
@@ -19,7 +18,7 @@ from pathlib import Path
 from ._version import __version__
 from ._progress import Progress
 from .exceptions import ErakitError, ParameterError
-from .identify import METHODS, STRUCTURES, SVD_METHODS, IdentifyOptions
+from .identify import DETRENDS, METHODS, STRUCTURES, SVD_METHODS, IdentifyOptions
 
 __all__ = ["main"]
 
@@ -72,12 +71,15 @@ def _add_identify_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--structure", default="auto", choices=STRUCTURES,
                    help="modes shared by all channels, poles of their own per channel, or the better by BIC "
                         "(default auto)")
+    p.add_argument("--detrend", default="auto", choices=DETRENDS,
+                   help="estimate an offset per record (constant), also a drift (linear), or the drift where BIC "
+                        "prefers it on general records (default auto)")
 
 
 def _identify_options(args: argparse.Namespace) -> IdentifyOptions:
     return IdentifyOptions(method=args.method, order=_order(args.order), rows=args.rows, cols=args.cols,
                            svd=args.svd, max_order=args.max_order, refine=not args.no_refine,
-                           dead_times=not args.no_dead_times, structure=args.structure)
+                           dead_times=not args.no_dead_times, structure=args.structure, detrend=args.detrend)
 
 
 def _build() -> _Parser:
@@ -93,6 +95,8 @@ def _build() -> _Parser:
     _add_identify_options(p)
     p.add_argument("--validate", nargs="+", default=[], metavar="FILE",
                    help="held-out CSV records to score the model on (not used for fitting)")
+    p.add_argument("--progress", action="store_true",
+                   help="report the stage of a long identification on stderr even where it is no terminal")
     p.add_argument("--split", type=float, metavar="F",
                    help="identify on the first fraction F of each record and score the model on the rest")
     p.add_argument("-o", "--output", required=True, help="model file to write (JSON, erakit-model/1)")
@@ -178,8 +182,8 @@ def _identify(args: argparse.Namespace) -> int:
     if args.split is not None:
         parts = [e.split(args.split) for e in exps]
         exps, held = [a for a, _ in parts], held + [b for _, b in parts]
-    # long identifications (huge records) report their stage on a terminal
-    with Progress(sys.stderr) if sys.stderr.isatty() else contextlib.nullcontext():
+    # long identifications report their stage: redrawn on a terminal, a line every few seconds in a log
+    with _progress(args.progress):
         ident = identify(exps, options, validate=held)
     html = None
     if rep is not None:
@@ -188,6 +192,14 @@ def _identify(args: argparse.Namespace) -> int:
         html = identification_report(ident)
     ident.model.save(out)
     return _finish(out, rep, html, ident.summary())
+
+
+def _progress(asked: bool):
+    """The progress report of a long computation on stderr: one redrawn line on a terminal; elsewhere
+    (a log, a pipe) a line every 5 s once it has run 5 s, or from 1 s on with ``--progress``."""
+    if sys.stderr.isatty():
+        return Progress(sys.stderr)
+    return Progress(sys.stderr, after=1.0 if asked else 5.0, interval=5.0, lines=True)
 
 
 def _finish(out, rep, html: str | None, summary: str) -> int:

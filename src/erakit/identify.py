@@ -33,18 +33,21 @@ from .refine import FitProblem, Refinement
 from .search import SearchPolicy, compete_channels, scan_orders, walk_dead_times
 from .validation import ResidualTests, compare, residual_tests, simulation_fit
 
-__all__ = ["Identification", "IdentifyOptions", "METHODS", "Method", "STRUCTURES", "Structure", "SVD_METHODS",
-           "identify"]
+__all__ = ["DETRENDS", "Detrend", "Identification", "IdentifyOptions", "METHODS", "Method", "STRUCTURES", "Structure",
+           "SVD_METHODS", "identify"]
 
 Method = Literal["auto", "step", "impulse", "okid", "era-dc"]
 Structure = Literal["auto", "shared", "channels"]
 SvdMethod = Literal["auto", "dense", "randomized"]
+Detrend = Literal["auto", "constant", "linear"]
 #: Values of ``method`` accepted by :func:`identify`.
 METHODS: tuple[str, ...] = get_args(Method)
 #: Values of ``structure`` accepted by :func:`identify`.
 STRUCTURES: tuple[str, ...] = get_args(Structure)
 #: Values of ``svd`` accepted by :func:`identify`.
 SVD_METHODS: tuple[str, ...] = get_args(SvdMethod)
+#: Values of ``detrend`` accepted by :func:`identify`.
+DETRENDS: tuple[str, ...] = get_args(Detrend)
 #: OKID's regression residual below this fraction of the outputs' spread: the records are noise-free.
 OKID_EXACT = 1e-8
 
@@ -84,6 +87,11 @@ class IdentifyOptions:
         ``"auto"`` (default; with an automatic order and refinement, 2 to
         ``policy.max_channels`` channels): both, and the better BIC wins. Either way the
         dead times are settled on the shared-mode model first.
+    detrend : {"auto", "constant", "linear"}
+        What of a record's level is not the model's: ``"constant"``, an offset per record and
+        output (the operating point, always estimated with the model); ``"linear"``, also a drift
+        per record and output (a plant that drifts while tested); ``"auto"`` (default): on general
+        records, the drift where it lowers BIC, else constant; the summary says which.
     policy : SearchPolicy
         Budgets and margins of the model-selection searches (:mod:`erakit.search`).
 
@@ -103,12 +111,14 @@ class IdentifyOptions:
     refine: bool = True
     dead_times: bool = True
     structure: Structure = "auto"
+    detrend: Detrend = "auto"
     policy: SearchPolicy = field(default_factory=SearchPolicy)
 
     def __post_init__(self) -> None:
         check_choice(self.method, "method", METHODS)
         check_choice(self.structure, "structure", STRUCTURES)
         check_choice(self.svd, "svd", SVD_METHODS)
+        check_choice(self.detrend, "detrend", DETRENDS)
         if self.order != "auto":
             try:
                 object.__setattr__(self, "order", check_int(self.order, "order", minimum=1))
@@ -197,6 +207,8 @@ class Identification:
             lines.append(f"  {e.source}: {t.describe(e)}")
         lines.append(f"Hankel {self.era.rows} x {self.era.cols} blocks, SVD {self.era.svd_method}")
         lines.append(f"order {self.era.order.order}: {self.era.order.reason}")
+        if "operating_point" in self.model.provenance:
+            lines.append(f"operating point: {self.model.provenance['operating_point']}")
         lines.append(str(self.model.modes()))
         unc = self.model.uncertainty
         chans = unc.get("time_constant_channels") or []
@@ -265,7 +277,7 @@ def identify(experiments: Experiment | Sequence[Experiment],
     stage("reading the tests")
     records = _recognise(experiments, opts.method)
     general = opts.method == "okid" or (opts.method == "auto" and any(i.kind == "general" for i in records.tests))
-    est, okid_est, records = _markov(records, general)
+    est, okid_est, records = _markov(records, general, opts.detrend)
     prov: dict[str, Any] = {"erakit_version": __version__, "markov": est.method,
                             "input_files": [e.source for e in records.experiments], **(provenance or {})}
     all_steps = not general and all(i.kind == "step" for i in records.tests)
@@ -279,17 +291,11 @@ def identify(experiments: Experiment | Sequence[Experiment],
     if opts.refine and not real.noise_free:
         # a general record may start anywhere: where one does not start at rest, every record's initial
         # state is estimated with its offsets
-        at_rest = all(i.at_rest for i in records.tests)
         problem = FitProblem(records, "raw" if general else fit_domain(est.h, records.tests), est_raw.h,
-                             initial_states=general and not at_rest)
-        res, refinement, notes = _select(problem, real, opts, general=general,
-                                         search_delays=opts.dead_times and all_steps)
-        if general and at_rest and refinement is not None:
-            # at rest, the records' first samples give the operating point; the likelihood says whether
-            # estimating it with the initial states (a nonlinear plant's better linearization) is worth it
-            alt = _select(replace(problem, initial_states=True), real, opts, general=True, search_delays=False)
-            if alt[1] is not None and alt[1].bic() < refinement.bic():
-                res, refinement, notes = alt
+                             initial_states=general and not all(i.at_rest for i in records.tests),
+                             trend=opts.detrend == "linear")
+        res, refinement, notes = _refined(problem, real, opts, general=general,
+                                          search_delays=opts.dead_times and all_steps)
     model = refinement.model if refinement is not None else res.model
     stage("fits and residual tests")
     fits = np.array([_record_fit(model, e, i, refinement, k) for k, (e, i) in enumerate(records)])
@@ -320,12 +326,12 @@ def _recognise(experiments: Experiment | Sequence[Experiment], method: str) -> R
     return records
 
 
-def _markov(records: Records, general: bool) -> tuple[MarkovEstimate, OkidEstimate | None, Records]:
-    """The Markov parameters: by OKID from general records (whose operating points the regression
-    estimates), else from the step and impulse tests."""
+def _markov(records: Records, general: bool, detrend: str) -> tuple[MarkovEstimate, OkidEstimate | None, Records]:
+    """The Markov parameters: by OKID from general records (whose operating points, and with
+    ``detrend="linear"`` their drifts, the regression estimates), else from the step and impulse tests."""
     if general:
         stage("OKID (Markov parameters of the records)")
-        ok = okid(records.experiments, records.tests)
+        ok = okid(records.experiments, records.tests, trend=detrend == "linear")
         return ok.markov, ok, records.with_tests([t for _, t in ok.markov.tests])
     stage("Markov parameters")
     return markov_from_experiments(records.experiments, records.tests), None, records
@@ -474,6 +480,41 @@ def _record_fit(model: StateSpaceModel, e: Experiment, i: TestInfo, ref: Refinem
     if ref is not None and ref.initial_states:
         return compare(model.replace(u0=i.u0, y0=y0), e).fit
     return simulation_fit(model, e, u0=i.u0, y0=y0)
+
+
+def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, general: bool,
+             search_delays: bool) -> tuple[EraResult, Refinement | None, list[str]]:
+    """The searches on ``problem`` (:func:`_select`); on general records at rest also with their initial
+    states estimated (a nonlinear plant may be better linearized about where the fit puts it), the
+    lower BIC kept; with ``detrend="auto"`` the chosen fit once more with a drift per record, kept where
+    BIC prefers it. The model's provenance says what of the records' levels was estimated.
+
+    The drift is weighed on the chosen model rather than searched for from the start: on measured
+    records with coloured disturbances, searches with every extra freedom pick what the white-noise
+    likelihood overrates (the shared DaISy records validate far worse that way).
+    """
+    res, ref, notes = _select(problem, real, o, general=general, search_delays=search_delays)
+    chosen = problem
+    if general and not problem.initial_states and ref is not None:
+        alt = replace(problem, initial_states=True)
+        a_res, a_ref, a_notes = _select(alt, real, o, general=True, search_delays=False)
+        if a_ref is not None and a_ref.bic() < ref.bic():
+            res, ref, notes, chosen = a_res, a_ref, a_notes, alt
+    if ref is None:
+        return res, ref, notes
+    note = ""
+    if o.detrend == "auto" and general and not chosen.trend:
+        drifting = replace(chosen, trend=True)
+        drift = drifting.weighted(ref.weights).fit(ref.model, budget=o.policy.fit_budget, covariance=True)
+        if drift.bic() < ref.bic():
+            note = f": BIC {drift.bic():.1f} against {ref.bic():.1f} without the drift"
+            ref, chosen = replace(drift, model=drift.model.replace(uncertainty=drift.uncertainty())), drifting
+    what = "an offset and a linear drift per record and output" if chosen.trend else "an offset per record and output"
+    if chosen.initial_states:
+        what += ", and each record's initial state"
+    text = f"{what} estimated with the model (detrend {o.detrend}{note})"
+    return res, replace(ref, model=ref.model.replace(provenance={**ref.model.provenance, "operating_point": text})), \
+        notes
 
 
 def _validation(model: StateSpaceModel, e: Experiment) -> tuple[Experiment, TestInfo, NDArray[np.float64]]:

@@ -305,16 +305,21 @@ class OkidEstimate:
         The number of past samples ``l`` in the regression, chosen by BIC.
     residual_std : ndarray, shape (p,)
         One-step prediction error per output.
+    trend : bool
+        The regression carries a linear drift per record (chosen by BIC where not given): the
+        records drift beside what the inputs explain.
     """
 
     markov: MarkovEstimate
     observer_markov: NDArray[np.float64]
     observer_order: int
     residual_std: NDArray[np.float64]
+    trend: bool = False
 
 
-def _okid_regression(exps, u0s, ell):
-    """Rows [u_k, v_(k-1) .. v_(k-l), one-hot offset] and targets y_k, v = [u; y] (deviations)."""
+def _okid_regression(exps, u0s, ell, trend=False):
+    """Rows [u_k, v_(k-1) .. v_(k-l), one-hot offset(, one-hot drift)] and targets y_k, v = [u; y]
+    (deviations); a drift is the time from the record's middle, in record lengths."""
     q, p = exps[0].u.shape[1], exps[0].y.shape[1]
     blocks, targets = [], []
     n_exp = len(exps)
@@ -332,13 +337,17 @@ def _okid_regression(exps, u0s, ell):
         one = np.zeros((rows, n_exp))
         one[:, e_idx] = 1.0
         cols.append(one)
+        if trend:
+            ramp = np.zeros((rows, n_exp))
+            ramp[:, e_idx] = (np.arange(ell, N) - (N - 1) / 2) / N
+            cols.append(ramp)
         blocks.append(np.hstack(cols))
         targets.append(y[ell:])
     return np.vstack(blocks), np.vstack(targets), q, p
 
 
 def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observer_order: int | None = None,
-         n_markov: int | None = None) -> OkidEstimate:
+         n_markov: int | None = None, trend: bool | None = False) -> OkidEstimate:
     """Observer/Kalman filter identification (Juang, Phan, Horta & Longman 1993).
 
     The outputs are regressed on the current input and ``l`` past inputs and
@@ -349,6 +358,8 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
         Y_0 = D,  Y_k = Ybar1_k + sum_(i=1..k) M_i Y_(k-i)   (M_i: coefficients of y_(k-i))
 
     (``Ybar1_k = 0`` beyond ``l``). ``l`` is chosen by BIC among 2, 4, 8, ... unless given.
+    With ``trend`` each record also gets a linear drift; ``trend=None`` lets BIC decide at the
+    chosen ``l`` (a drift the inputs do not explain would otherwise bend the Markov parameters).
 
     Raises
     ------
@@ -404,13 +415,19 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
         if len(results) >= 2 and results[-1][0] > results[-2][0] and observer_order is None:
             break  # BIC rose
     bic, ell, coef, rstd = min(results, key=lambda r: r[0])
+    use_trend = bool(trend)
+    if trend is None or trend:
+        with_trend = _okid_fit(exps, u0s, ell, True)
+        if trend or with_trend[0] < bic:
+            use_trend = True
+            bic, coef, rstd = with_trend
     coef = coef.T  # (p, n_par)
     D = coef[:, :q].copy()
     # a direct feedthrough only where the regression tells it from zero (3 standard errors): a sampled
     # plant behind a zero-order hold has none, and a free D fits noise at every input change
     # (standard error of a coefficient: the residual std over the part of its column the other
     # columns do not explain, which stays defined where the output lags are collinear)
-    Phi, _, _, _ = _okid_regression(exps, u0s, ell)
+    Phi, _, _, _ = _okid_regression(exps, u0s, ell, use_trend)
     scale = np.linalg.norm(Phi, axis=0)
     scale[scale == 0] = 1.0
     A = Phi / scale
@@ -426,7 +443,7 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
     for i in range(1, ell + 1):
         blk = coef[:, q + (i - 1) * (q + p): q + i * (q + p)]
         Ybar1[i], M[i] = blk[:, :q], blk[:, q:]
-    offsets = coef[:, q + ell * (q + p):].T  # (n_exp, p)
+    offsets = coef[:, q + ell * (q + p): q + ell * (q + p) + len(exps)].T  # (n_exp, p)
     N_max = max(e.n_samples for e in exps)
     L = int(n_markov) if n_markov is not None else N_max
     h = np.zeros((L, p, q))
@@ -450,7 +467,19 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
     y0 = y0s.mean(axis=0)
     tests = tuple((e.source, replace(i, y0=y0e)) for e, i, y0e in zip(exps, infos, y0s))
     est = MarkovEstimate(h, exps[0].dt, exps[0].inputs, exps[0].outputs, u0, y0, np.zeros((p, q)), "okid", tests)
-    return OkidEstimate(est, ho, ell, rstd)
+    return OkidEstimate(est, ho, ell, rstd, use_trend)
+
+
+def _okid_fit(exps, u0s, ell, trend):
+    """(BIC, coefficients (n_par, p), residual std) of the OKID regression of order ``ell``."""
+    Phi, Y, q, p = _okid_regression(exps, u0s, ell, trend)
+    scale = np.linalg.norm(Phi, axis=0)
+    scale[scale == 0] = 1.0
+    coef = np.linalg.lstsq(Phi / scale, Y, rcond=1e-12)[0] / scale[:, None]
+    R = Y - Phi @ coef
+    Sig = R.T @ R / R.shape[0]
+    return (R.shape[0] * np.linalg.slogdet(Sig)[1] + p * Phi.shape[1] * math.log(R.shape[0]), coef,
+            np.sqrt(np.diag(Sig)))
 
 
 def tail_residual(h: NDArray[np.float64], *, tail: float = 0.25) -> NDArray[np.float64]:

@@ -333,6 +333,9 @@ class FitProblem:
     initial_states : bool
         Estimate every record's initial state (raw records only): for records that start
         anywhere, not at rest.
+    trend : bool
+        Estimate a linear drift of every record's outputs beside its offset (a plant that drifts
+        while it is tested: the drift is not the model's).
 
     Examples
     --------
@@ -353,6 +356,7 @@ class FitProblem:
     weights: NDArray[np.float64] | None = None
     feedthrough: NDArray[np.bool_] | None = None
     initial_states: bool = False
+    trend: bool = False
 
     def __post_init__(self) -> None:
         check_choice(self.domain, "domain", ("raw", "differenced"))
@@ -463,11 +467,13 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
     are those of the joint problem.
     """
     n_exp, p = len(problem.records), model.n_outputs
-    lay, th_modal, fixed_modal = layout_from(model, problem.free_feedthrough(model), n_exp, problem.initial_states)
-    theta0 = np.concatenate([th_modal, np.array([i.y0 for i in problem.records.tests]).ravel(),
+    lay, th_modal, fixed_modal = layout_from(model, problem.free_feedthrough(model), n_exp, problem.initial_states,
+                                             problem.trend)
+    # offsets cancel in differences; drifts start flat; initial states at rest under the first inputs
+    theta0 = np.concatenate([th_modal,
+                             np.array([i.y0 for i in problem.records.tests]).ravel() if problem.domain == "raw" else [],
+                             np.zeros(lay.n_trend),
                              _rest_states(th_modal, lay, problem.records) if lay.initial_states else []])
-    if problem.domain != "raw":
-        theta0 = theta0[: theta0.size - n_exp * p]  # offsets cancel in differences
     sim = problem.simulator(lay, model)
     if lay.initial_states:
         theta0 = _start_states(sim, theta0)
@@ -635,7 +641,8 @@ def _operating_points(problem: FitProblem, lay: Layout, model: StateSpaceModel,
         start = lay.n_modal + int(lay.d_mask.sum())
         return theta[start: start + n_exp * p].reshape(n_exp, p)
     levels = problem.simulator(lay, model, raw=True)
-    r_lev = levels.residuals(np.concatenate([theta, np.zeros(n_exp * p)]))
+    n_fixed = lay.n_modal + int(lay.d_mask.sum())         # the raw layout has the offsets before the drifts
+    r_lev = levels.residuals(np.concatenate([theta[:n_fixed], np.zeros(n_exp * p), theta[n_fixed:]]))
     return np.array([r.mean(axis=1) for r in levels.split(r_lev)])
 
 
