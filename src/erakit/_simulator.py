@@ -3,18 +3,24 @@
 :class:`Simulator` gives the outputs on all records and their derivatives from each
 mode's scalar responses to each input, so one evaluation costs O(N) per mode and input;
 :func:`project` solves every output's linear parameters at given poles (variable projection).
+The rest are the fit's pieces on the simulator's rows: the weights of records and outputs
+(:func:`row_weights`, :func:`weigh`), the initial states to start from (:func:`rest_states`,
+:func:`start_states`) and the asymptotic covariance (:func:`parameter_covariance`).
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy import fft as sfft
 
-from ._modal import Layout, clamp
-from ._numerics import least_squares_rows
+from ._modal import Layout, clamp, modes
+from ._numerics import diff_noise_std, inverse_normal, least_squares_rows, levenberg_marquardt
 
-__all__ = ["Response", "Simulator", "linear_columns", "project"]
+__all__ = ["Response", "Simulator", "alike", "linear_columns", "parameter_covariance", "pooled_weights", "project",
+           "record_rms", "rest_states", "row_weights", "solve", "start_states", "weigh"]
 
 
 class Response:
@@ -337,3 +343,119 @@ def linear_columns(lay: Layout, n_exp_offsets: int) -> list[NDArray[np.int64]]:
         c += [lay.n_modal + n_d + n_exp_offsets * p + e * p + a for e in range(lay.n_exp if lay.trend else 0)]
         cols.append(np.array(c, dtype=np.int64))
     return cols
+
+
+def rest_states(th: NDArray[np.float64], lay: Layout, dus: list[NDArray[np.float64]]) -> NDArray[np.float64]:
+    """Each record at rest under its first input: ``x0 = b . du[0] / (1 - z)`` per mode (the state a
+    held input leaves; a pair's complex state as its real and imaginary part). Exact for a record
+    that starts at rest, whatever the operating point it is expressed about."""
+    out = []
+    for du in dus:
+        for kind, z, c, b in modes(th, lay):
+            x = (b @ du[0]) / (1 - z)
+            out += [float(x)] if kind == "real" else [x.real, x.imag]
+    return np.array(out, dtype=float)
+
+
+def start_states(sim: Simulator, theta: NDArray[np.float64], steps: int = 3) -> NDArray[np.float64]:
+    """``theta`` with initial states that fit the records at its poles: from the rest states, Gauss-Newton
+    steps in the initial states alone (the outputs are linear in them once the output vectors are
+    solved), so that the solver starts where the records' starts are explained."""
+    cols = sim.x0_base + np.arange(sim.lay.n_x0)
+    for _ in range(steps):
+        th, _, _, r = project(sim, theta)
+        w = 1.0 / np.maximum(diff_noise_std(sim.Y, axis=1), 1e-300)          # each output in its noise units
+        G = sim.nonlinear(th, cols) * w[None, :, None]                         # d model / d x0, (n_x0, p, rows)
+        step = np.linalg.lstsq(G.reshape(cols.size, -1).T, (r * w[:, None]).ravel(), rcond=None)[0]
+        theta = th.copy()
+        theta[cols] += step
+    return theta
+
+
+def alike(per_record: NDArray[np.float64], factor: float) -> NDArray[np.bool_]:
+    """Per output, whether the records' noise levels (n_exp, p) are alike (within ``factor``)."""
+    lo, hi = per_record.min(axis=0), per_record.max(axis=0)
+    return (hi <= factor * lo) | (hi <= 0)
+
+
+def record_rms(sim: Simulator, R: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Residual rms per output (p,) and per record and output (n_exp, p)."""
+    return np.sqrt(np.mean(R ** 2, axis=1)), np.array([np.sqrt(np.mean(r ** 2, axis=1)) for r in sim.split(R)])
+
+
+def pooled_weights(pooled: NDArray[np.bool_], rms: NDArray[np.float64], rec_rms: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The std to weigh by (n_exp, p): the pooled rms for outputs whose records are alike, else each record's."""
+    w = np.where(pooled, rms, rec_rms)
+    return np.where(w > 0, w, 1.0)
+
+
+def row_weights(sim: Simulator, scale: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    """1 / std for every fitted row, (p, rows); None where every record has the same weights (each
+    output is then divided by its one std, and its linear solve needs no weights)."""
+    if np.all(scale == scale[0]):
+        return None
+    return np.concatenate([np.repeat(1.0 / s[:, None], n, axis=1) for s, n in zip(scale, sim.sizes)], axis=1)
+
+
+def weigh(sim: Simulator, x: NDArray[np.float64], scale: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``x`` (..., p, rows) in units of its noise: divided by the std of each output (and record)."""
+    W = row_weights(sim, scale)
+    return x / scale[0][:, None] if W is None else x * W
+
+
+def parameter_covariance(sim: Simulator, theta: NDArray[np.float64], free: NDArray[np.bool_], scale: NDArray[np.float64],
+                wanted: bool) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Covariance of theta for residuals normalised by their std at the optimum, ``(J^T J)^-1``
+    over the free parameters (fixed entries get 0), its square root and the null directions.
+    Not ``wanted``: NaN, and every direction unknown (infinite intervals)."""
+    if wanted:
+        J = weigh(sim, sim.jacobian(theta).transpose(2, 0, 1), scale).transpose(1, 2, 0).reshape(-1, theta.size)
+        sqrt_free, null_free = inverse_normal(J[:, free])
+    else:
+        sqrt_free, null_free = np.zeros((int(free.sum()), 0)), np.eye(int(free.sum()))
+    cov_sqrt = np.zeros((theta.size, sqrt_free.shape[1]))
+    cov_sqrt[free] = sqrt_free
+    cov = cov_sqrt @ cov_sqrt.T if wanted else np.full((theta.size, theta.size), np.nan)
+    null = np.zeros((theta.size, null_free.shape[1]))
+    null[free] = null_free
+    return cov, cov_sqrt, null
+
+
+def solve(sim: Simulator, theta: NDArray[np.float64], nonlin: NDArray[np.int64], scale: NDArray[np.float64],
+          budget: int, ftol: float, xtol: float) -> tuple[NDArray[np.float64], NDArray[np.float64], int, bool]:
+    """One weighted pass of the solver from ``theta``: the optimum, its residuals (p, rows), the
+    evaluations spent and whether it converged within ``budget``."""
+    # the linear solve at the latest nonlinear parameters, shared by fun and jac (a plain dict:
+    # no class or cycle that would keep the simulator's arrays alive after the fit)
+    cache: dict[str, Any] = {}
+    W = row_weights(sim, scale)        # records weighed apart: the linear solves are weighted too
+
+    def at(x):
+        if cache.get("x") is None or not np.array_equal(cache["x"], x):
+            th = (cache["th"] if "th" in cache else theta).copy()
+            th[nonlin] = x
+            cache["th"], cache["phis"], cache["bases"], cache["r"] = project(sim, th, W)
+            cache["x"] = x.copy()
+        return cache
+
+    def fun(x):
+        return weigh(sim, at(x)["r"], scale).ravel()
+
+    def jac(x):
+        proj = at(x)
+        Ja = -sim.nonlinear(proj["th"], nonlin)              # (n_nonlin, p, rows)
+        if W is not None:
+            Ja *= W[None]
+        for a, Vt in enumerate(proj["bases"]):
+            Ja[:, a] -= (Ja[:, a] @ Vt.T) @ Vt   # Kaufman's approximation of the projected Jacobian
+        return (Ja if W is not None else Ja / scale[0][:, None]).reshape(nonlin.size, -1).T
+
+    if not nonlin.size:
+        proj = at(np.zeros(0))
+        return proj["th"], proj["r"], 0, True
+    # a trial step along a direction the data barely see (a mode that lost its output) can
+    # overflow; a non-finite cost is no decrease and the damping rejects the step
+    with np.errstate(over="ignore", invalid="ignore"):
+        x_opt, nfev = levenberg_marquardt(fun, jac, theta[nonlin], max_nfev=budget, ftol=ftol, xtol=xtol)
+    proj = at(x_opt)
+    return proj["th"], proj["r"], nfev, nfev < budget

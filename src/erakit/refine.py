@@ -41,9 +41,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import fft as sfft
 
-from ._modal import R_MAX, R_MIN, Layout, clamp, dc_gain, layout_from, markov, modes, to_model
-from ._numerics import diff_noise_std, inverse_normal, levenberg_marquardt
-from ._simulator import Simulator, project
+from ._modal import R_MAX, R_MIN, Layout, clamp, dc_gain, layout_from, markov, to_model
+from ._numerics import diff_noise_std
+from ._simulator import (Simulator, alike, parameter_covariance, pooled_weights, project, record_rms, rest_states,
+                         row_weights, solve, start_states, weigh)
 from ._validation import check_choice
 from .data import Experiment, Records, TestInfo
 from .exceptions import ParameterError
@@ -473,10 +474,10 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
     theta0 = np.concatenate([th_modal,
                              np.array([i.y0 for i in problem.records.tests]).ravel() if problem.domain == "raw" else [],
                              np.zeros(lay.n_trend),
-                             _rest_states(th_modal, lay, problem.records) if lay.initial_states else []])
+                             rest_states(th_modal, lay, problem.records.input_deviations()) if lay.initial_states else []])
     sim = problem.simulator(lay, model)
     if lay.initial_states:
-        theta0 = _start_states(sim, theta0)
+        theta0 = start_states(sim, theta0)
     free = np.ones(theta0.size, bool)
     free[: fixed_modal.size] = ~fixed_modal
     nonlin = np.flatnonzero(free & ~sim.lin)
@@ -489,24 +490,24 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
         # the steps themselves are outliers to the median); equal where that shows no noise
         est = diff_noise_std(sim.Y, axis=1)
         per_record = np.array([diff_noise_std(y, axis=1) for y in sim.split(sim.Y)])
-        pooled = _alike(per_record)
+        pooled = alike(per_record, HOMOGENEOUS)
         scale = np.where(pooled, np.where(est > 0, est, 1.0), np.where(per_record > 0, per_record, 1.0))
     ftol = min(1e-5, (FTOL_UNITS if covariance else FTOL_UNITS_SCREENING) / sim.Y.size)
     theta, n_eval = theta0, 0
     for first in ([False] if fixed_scale else [True, False]):
         # the first pass (weights from the records' noise) only needs to find the basin; the
         # second, weighted by its residuals (ML for unknown variances), converges
-        theta, R, nfev, converged = _solve(sim, theta, nonlin, scale,
-                                           min(FIRST_PASS_BUDGET, budget) if first else budget, ftol)
+        theta, R, nfev, converged = solve(sim, theta, nonlin, scale,
+                                           min(FIRST_PASS_BUDGET, budget) if first else budget, ftol, XTOL)
         n_eval += nfev
-        rms, rec_rms = _rms(sim, R)
+        rms, rec_rms = record_rms(sim, R)
         if first:
-            scale = _weights(pooled, rms, rec_rms)
+            scale = pooled_weights(pooled, rms, rec_rms)
     noise_std = scale[0] if fixed_scale and pooled.all() else np.where(rms > 0, rms, 1.0)
-    final_scale = scale if fixed_scale else _weights(pooled, rms, rec_rms)
-    r0 = _weigh(sim, sim.residuals(theta0), scale).ravel()
-    r_final = _weigh(sim, R, scale).ravel()            # the last pass's residuals at the optimum
-    cov, cov_sqrt, null = _covariance(sim, theta, free, final_scale, covariance)
+    final_scale = scale if fixed_scale else pooled_weights(pooled, rms, rec_rms)
+    r0 = weigh(sim, sim.residuals(theta0), scale).ravel()
+    r_final = weigh(sim, R, scale).ravel()            # the last pass's residuals at the optimum
+    cov, cov_sqrt, null = parameter_covariance(sim, theta, free, final_scale, covariance)
     y0s = _operating_points(problem, lay, model, theta)
     prov = {**model.provenance,
             "refinement": f"output-error ({problem.domain} records, variable projection), {n_eval} evaluations"}
@@ -514,122 +515,6 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
     return Refinement(refined, float(r0 @ r0), float(r_final @ r_final), problem.domain, noise_std, cov, y0s,
                       n_eval, int(r_final.size), rms, converged, final_scale, rec_rms, theta, lay,
                       tuple(sim.sizes), null, cov_sqrt)
-
-
-def _rest_states(th: NDArray[np.float64], lay: Layout, records: Records) -> NDArray[np.float64]:
-    """Each record at rest under its first input: ``x0 = b . du[0] / (1 - z)`` per mode (the state a
-    held input leaves; a pair's complex state as its real and imaginary part). Exact for a record
-    that starts at rest, whatever the operating point it is expressed about."""
-    out = []
-    for du in records.input_deviations():
-        for kind, z, c, b in modes(th, lay):
-            x = (b @ du[0]) / (1 - z)
-            out += [float(x)] if kind == "real" else [x.real, x.imag]
-    return np.array(out, dtype=float)
-
-
-def _start_states(sim: Simulator, theta: NDArray[np.float64], steps: int = 3) -> NDArray[np.float64]:
-    """``theta`` with initial states that fit the records at its poles: from the rest states, Gauss-Newton
-    steps in the initial states alone (the outputs are linear in them once the output vectors are
-    solved), so that the solver starts where the records' starts are explained."""
-    cols = sim.x0_base + np.arange(sim.lay.n_x0)
-    for _ in range(steps):
-        th, _, _, r = project(sim, theta)
-        w = 1.0 / np.maximum(diff_noise_std(sim.Y, axis=1), 1e-300)          # each output in its noise units
-        G = sim.nonlinear(th, cols) * w[None, :, None]                         # d model / d x0, (n_x0, p, rows)
-        step = np.linalg.lstsq(G.reshape(cols.size, -1).T, (r * w[:, None]).ravel(), rcond=None)[0]
-        theta = th.copy()
-        theta[cols] += step
-    return theta
-
-
-def _alike(per_record: NDArray[np.float64]) -> NDArray[np.bool_]:
-    """Per output, whether the records' noise levels (n_exp, p) are alike (within ``HOMOGENEOUS``)."""
-    lo, hi = per_record.min(axis=0), per_record.max(axis=0)
-    return (hi <= HOMOGENEOUS * lo) | (hi <= 0)
-
-
-def _rms(sim: Simulator, R: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Residual rms per output (p,) and per record and output (n_exp, p)."""
-    return np.sqrt(np.mean(R ** 2, axis=1)), np.array([np.sqrt(np.mean(r ** 2, axis=1)) for r in sim.split(R)])
-
-
-def _weights(pooled: NDArray[np.bool_], rms: NDArray[np.float64], rec_rms: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The std to weigh by (n_exp, p): the pooled rms for outputs whose records are alike, else each record's."""
-    w = np.where(pooled, rms, rec_rms)
-    return np.where(w > 0, w, 1.0)
-
-
-def _row_weights(sim: Simulator, scale: NDArray[np.float64]) -> NDArray[np.float64] | None:
-    """1 / std for every fitted row, (p, rows); None where every record has the same weights (each
-    output is then divided by its one std, and its linear solve needs no weights)."""
-    if np.all(scale == scale[0]):
-        return None
-    return np.concatenate([np.repeat(1.0 / s[:, None], n, axis=1) for s, n in zip(scale, sim.sizes)], axis=1)
-
-
-def _weigh(sim: Simulator, x: NDArray[np.float64], scale: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``x`` (..., p, rows) in units of its noise: divided by the std of each output (and record)."""
-    W = _row_weights(sim, scale)
-    return x / scale[0][:, None] if W is None else x * W
-
-
-def _solve(sim: Simulator, theta: NDArray[np.float64], nonlin: NDArray[np.int64], scale: NDArray[np.float64],
-           budget: int, ftol: float) -> tuple[NDArray[np.float64], NDArray[np.float64], int, bool]:
-    """One weighted pass of the solver from ``theta``: the optimum, its residuals (p, rows), the
-    evaluations spent and whether it converged within ``budget``."""
-    # the linear solve at the latest nonlinear parameters, shared by fun and jac (a plain dict:
-    # no class or cycle that would keep the simulator's arrays alive after the fit)
-    cache: dict[str, Any] = {}
-    W = _row_weights(sim, scale)        # records weighed apart: the linear solves are weighted too
-
-    def at(x):
-        if cache.get("x") is None or not np.array_equal(cache["x"], x):
-            th = (cache["th"] if "th" in cache else theta).copy()
-            th[nonlin] = x
-            cache["th"], cache["phis"], cache["bases"], cache["r"] = project(sim, th, W)
-            cache["x"] = x.copy()
-        return cache
-
-    def fun(x):
-        return _weigh(sim, at(x)["r"], scale).ravel()
-
-    def jac(x):
-        proj = at(x)
-        Ja = -sim.nonlinear(proj["th"], nonlin)              # (n_nonlin, p, rows)
-        if W is not None:
-            Ja *= W[None]
-        for a, Vt in enumerate(proj["bases"]):
-            Ja[:, a] -= (Ja[:, a] @ Vt.T) @ Vt   # Kaufman's approximation of the projected Jacobian
-        return (Ja if W is not None else Ja / scale[0][:, None]).reshape(nonlin.size, -1).T
-
-    if not nonlin.size:
-        proj = at(np.zeros(0))
-        return proj["th"], proj["r"], 0, True
-    # a trial step along a direction the data barely see (a mode that lost its output) can
-    # overflow; a non-finite cost is no decrease and the damping rejects the step
-    with np.errstate(over="ignore", invalid="ignore"):
-        x_opt, nfev = levenberg_marquardt(fun, jac, theta[nonlin], max_nfev=budget, ftol=ftol, xtol=XTOL)
-    proj = at(x_opt)
-    return proj["th"], proj["r"], nfev, nfev < budget
-
-
-def _covariance(sim: Simulator, theta: NDArray[np.float64], free: NDArray[np.bool_], scale: NDArray[np.float64],
-                wanted: bool) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Covariance of theta for residuals normalised by their std at the optimum, ``(J^T J)^-1``
-    over the free parameters (fixed entries get 0), its square root and the null directions.
-    Not ``wanted``: NaN, and every direction unknown (infinite intervals)."""
-    if wanted:
-        J = _weigh(sim, sim.jacobian(theta).transpose(2, 0, 1), scale).transpose(1, 2, 0).reshape(-1, theta.size)
-        sqrt_free, null_free = inverse_normal(J[:, free])
-    else:
-        sqrt_free, null_free = np.zeros((int(free.sum()), 0)), np.eye(int(free.sum()))
-    cov_sqrt = np.zeros((theta.size, sqrt_free.shape[1]))
-    cov_sqrt[free] = sqrt_free
-    cov = cov_sqrt @ cov_sqrt.T if wanted else np.full((theta.size, theta.size), np.nan)
-    null = np.zeros((theta.size, null_free.shape[1]))
-    null[free] = null_free
-    return cov, cov_sqrt, null
 
 
 def _operating_points(problem: FitProblem, lay: Layout, model: StateSpaceModel,
@@ -683,7 +568,7 @@ def _grow(problem: FitProblem, ref: Refinement, n_candidates: int, channels) -> 
     p, q, dt = lay.p, lay.q, m.dt
     sim = problem.simulator(lay, m)
     # records weighed apart: the projection and the residual reductions in the weighted metric
-    W = _row_weights(sim, ref.record_noise_std)
+    W = row_weights(sim, ref.record_noise_std)
     th, _, bases, r = project(sim, ref.parameters, W)
     longest = problem.records.longest * dt
     taus = np.geomspace(2 * dt, max(longest / 3, 4 * dt), n_candidates)
