@@ -31,7 +31,7 @@ from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, fit_doma
 from .models import StateSpaceModel
 from .refine import FitProblem, Refinement
 from .search import SearchPolicy, compete_channels, scan_orders, walk_dead_times
-from .validation import ResidualTests, compare, residual_tests, simulation_fit
+from .validation import ResidualTests, compare, fit_percent, residual_tests
 
 __all__ = ["DETRENDS", "Detrend", "Identification", "IdentifyOptions", "METHODS", "Method", "STRUCTURES", "Structure",
            "SVD_METHODS", "identify"]
@@ -200,6 +200,15 @@ class Identification:
     observer_gain: NDArray[np.float64] | None = None
     options: IdentifyOptions = field(default_factory=IdentifyOptions)
 
+    def simulated(self, k: int) -> NDArray[np.float64]:
+        """The model's outputs (N, p) on record ``k`` it was built from, as ``fits`` scores them."""
+        return _record_simulation(self.model, self.experiments[k], self.tests[k], self.refinement, k)
+
+    def held_out_simulated(self, k: int) -> NDArray[np.float64]:
+        """The model's outputs (N, p) on held-out record ``k``, as ``validation`` scores them."""
+        e, vi, _ = self.validation[k]
+        return _held_out_simulation(self.model, e, vi)
+
     def summary(self) -> str:
         """A plain-text summary: tests, order and why, modes, fits."""
         lines = [f"erakit {__version__}: {self.method} identification, {len(self.experiments)} experiment(s)"]
@@ -298,7 +307,8 @@ def identify(experiments: Experiment | Sequence[Experiment],
                                           search_delays=opts.dead_times and all_steps)
     model = refinement.model if refinement is not None else res.model
     stage("fits and residual tests")
-    fits = np.array([_record_fit(model, e, i, refinement, k) for k, (e, i) in enumerate(records)])
+    fits = np.array([fit_percent(e.y, _record_simulation(model, e, i, refinement, k))
+                     for k, (e, i) in enumerate(records)])
     resid = residual_tests(model, records.experiments, [(i.u0, i.y0) for i in records.tests],
                            domain=refinement.domain if refinement is not None else "raw")
     held = tuple(_validation(model, e) for e in validate)
@@ -472,14 +482,14 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
     return res, replace(final, model=final.model.replace(uncertainty=final.uncertainty())), []
 
 
-def _record_fit(model: StateSpaceModel, e: Experiment, i: TestInfo, ref: Refinement | None,
-                k: int) -> NDArray[np.float64]:
-    """The fit per output on record ``k`` it was built from: from rest at its fitted operating point,
+def _record_simulation(model: StateSpaceModel, e: Experiment, i: TestInfo, ref: Refinement | None,
+                       k: int) -> NDArray[np.float64]:
+    """The model's outputs on record ``k`` it was built from: from rest at its fitted operating point,
     or, where its initial state was estimated, from that state (least squares, as :func:`compare`)."""
     y0 = ref.y0[k] if ref is not None else i.y0
     if ref is not None and ref.initial_states:
-        return compare(model.replace(u0=i.u0, y0=y0), e).fit
-    return simulation_fit(model, e, u0=i.u0, y0=y0)
+        return compare(model.replace(u0=i.u0, y0=y0), e).simulated
+    return model.simulate(e.u - i.u0, deviation=True) + y0
 
 
 def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, general: bool,
@@ -524,9 +534,15 @@ def _validation(model: StateSpaceModel, e: Experiment) -> tuple[Experiment, Test
         raise DataError(f"validation record {e.source} must have the signals {list(model.inputs)} -> "
                         f"{list(model.outputs)} and dt={model.dt:g} s of the identification records")
     vi = analyze_experiment(e)
+    return e, vi, fit_percent(e.y, _held_out_simulation(model, e, vi))
+
+
+def _held_out_simulation(model: StateSpaceModel, e: Experiment, vi: TestInfo) -> NDArray[np.float64]:
+    """The model's outputs on a held-out record: from rest at its own operating point where it starts
+    at rest, else from its initial state estimated by least squares."""
     if not vi.at_rest:
-        return e, vi, compare(model, e).fit
-    return e, vi, simulation_fit(model, e, u0=vi.u0, y0=vi.y0)
+        return compare(model, e).simulated
+    return model.simulate(e.u - vi.u0, deviation=True) + vi.y0
 
 
 def _extent(h: NDArray[np.float64], energy: float = 0.999) -> int:

@@ -179,17 +179,18 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
                      "carries them instead of spending states on them.</p>"))
     # model vs data
     mv = []
-    for e, t, fits in zip(ident.experiments, ident.tests, ident.fits):
-        y_hat = model.simulate(e.u - t.u0, deviation=True) + t.y0
+    for k, (e, t, fits) in enumerate(zip(ident.experiments, ident.tests, ident.fits)):
+        y_hat = ident.simulated(k)
         fig = plot_experiment(e.time, e.u, e.y, y_hat, e.inputs, e.outputs, title=f"{e.source}: model against data",
                               fits=fits, units=units)
         mv.append(_img(fig, f"model against {e.source}"))
-    mv.append("<p class=\"note\">Simulation from rest at each record's operating point (no initial-state "
-              "estimation); fit = 100 (1 - ||y - yhat|| / ||y - mean y||).</p>")
+    mv.append("<p class=\"note\">Simulation from rest at each record's fitted operating point, or, where the "
+              "records' initial states were estimated (records that start anywhere), from the record's initial "
+              "state estimated by least squares; fit = 100 (1 - ||y - yhat|| / ||y - mean y||).</p>")
     sections.append(("model-vs-data", "Model against the data", "".join(mv)))
     val = []
-    for e, vi, fits in ident.validation:
-        y_hat = model.simulate(e.u - vi.u0, deviation=True) + vi.y0
+    for k, (e, vi, fits) in enumerate(ident.validation):
+        y_hat = ident.held_out_simulated(k)
         val.append(_img(plot_experiment(e.time, e.u, e.y, y_hat, e.inputs, e.outputs, units=units, fits=fits,
                                         title=f"held-out {e.source}: model against data"), f"validation {e.source}"))
     if not val:
