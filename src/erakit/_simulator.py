@@ -397,9 +397,9 @@ def row_weights(sim: Simulator, scale: NDArray[np.float64]) -> NDArray[np.float6
     return np.concatenate([np.repeat(1.0 / s[:, None], n, axis=1) for s, n in zip(scale, sim.sizes)], axis=1)
 
 
-def weigh(sim: Simulator, x: NDArray[np.float64], scale: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``x`` (..., p, rows) in units of its noise: divided by the std of each output (and record)."""
-    W = row_weights(sim, scale)
+def weigh(x: NDArray[np.float64], scale: NDArray[np.float64], W: NDArray[np.float64] | None) -> NDArray[np.float64]:
+    """``x`` (..., p, rows) in units of its noise: divided by the std of each output, or times the row
+    weights ``W`` (:func:`row_weights` of ``scale``, computed once by the caller) where records differ."""
     return x / scale[0][:, None] if W is None else x * W
 
 
@@ -409,7 +409,8 @@ def parameter_covariance(sim: Simulator, theta: NDArray[np.float64], free: NDArr
     over the free parameters (fixed entries get 0), its square root and the null directions.
     Not ``wanted``: NaN, and every direction unknown (infinite intervals)."""
     if wanted:
-        J = weigh(sim, sim.jacobian(theta).transpose(2, 0, 1), scale).transpose(1, 2, 0).reshape(-1, theta.size)
+        J = weigh(sim.jacobian(theta).transpose(2, 0, 1), scale, row_weights(sim, scale))
+        J = J.transpose(1, 2, 0).reshape(-1, theta.size)
         sqrt_free, null_free = inverse_normal(J[:, free])
     else:
         sqrt_free, null_free = np.zeros((int(free.sum()), 0)), np.eye(int(free.sum()))
@@ -439,7 +440,7 @@ def solve(sim: Simulator, theta: NDArray[np.float64], nonlin: NDArray[np.int64],
         return cache
 
     def fun(x):
-        return weigh(sim, at(x)["r"], scale).ravel()
+        return weigh(at(x)["r"], scale, W).ravel()
 
     def jac(x):
         proj = at(x)

@@ -25,7 +25,7 @@ from ._numerics import diff_noise_std, robust_std
 from ._validation import as_matrix, check_names, write_atomic
 from .exceptions import DataError, ExcitationError, ParameterError
 
-__all__ = ["Experiment", "Records", "TestInfo", "analyze_experiment", "load_csv", "TEST_KINDS"]
+__all__ = ["Experiment", "Records", "TestInfo", "analyze_experiment", "load_csv", "rest_drift", "TEST_KINDS"]
 
 #: The kinds of test :func:`analyze_experiment` recognises.
 TEST_KINDS = ("step", "impulse", "general")
@@ -381,16 +381,23 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
 REST_MIN = 10
 
 
-def _at_rest(y: NDArray[np.float64], start: int) -> bool:
-    """Whether the outputs are steady over the first ``start`` samples (no drift beyond 6 noise levels
-    of a fitted slope): the plant rests, and the record's first samples give its operating point."""
-    if start < REST_MIN:
-        return False
-    noise = diff_noise_std(y, axis=0)
+def rest_drift(y: NDArray[np.float64], start: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """How far each output drifts over the first ``start`` samples (a fitted slope times ``start``), and
+    the most its noise explains: 6 standard errors of that drift, with the noise from the record's
+    sample-to-sample changes."""
     rest = y[:start]
     t = np.arange(start) - (start - 1) / 2
     drift = np.abs((t @ (rest - rest.mean(axis=0))) / (t @ t)) * start
-    return bool(np.all(drift <= np.maximum(6 * noise / np.sqrt(start / 12), 1e-12 * np.abs(rest).max(initial=0))))
+    return drift, 6 * diff_noise_std(y, axis=0) / np.sqrt(start / 12)
+
+
+def _at_rest(y: NDArray[np.float64], start: int) -> bool:
+    """Whether the outputs are steady over the first ``start`` samples (no drift beyond their noise):
+    the plant rests, and the record's first samples give its operating point."""
+    if start < REST_MIN:
+        return False
+    drift, limit = rest_drift(y, start)
+    return bool(np.all(drift <= np.maximum(limit, 1e-12 * np.abs(y[:start]).max(initial=0))))
 
 
 #: Beside a stepped input, another counts as an excitation where its spread exceeds its

@@ -22,7 +22,7 @@ from ._numerics import diff_noise_std
 from ._progress import stage
 from ._validation import check_choice, check_int
 from ._version import __version__
-from .data import Experiment, Records, TestInfo, analyze_experiment
+from .data import Experiment, Records, TestInfo, analyze_experiment, rest_drift
 from .era import EraResult, era, era_dc, era_step_deficit
 from .exceptions import DataError, ExcitationError, ParameterError
 from .hankel import SvdCache
@@ -628,12 +628,9 @@ def _record_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo) -> list
     if i.kind == "step":
         out += _step_warnings(model, e, i, noise)
     if rested and i.start >= 20:
-        rest = y[: i.start]
-        t = np.arange(i.start) - (i.start - 1) / 2
-        slope = (t @ (rest - rest.mean(axis=0))) / (t @ t)
-        drift = np.abs(slope) * i.start
+        drift, limit = rest_drift(y, i.start)
         for k, name in enumerate(e.outputs):
-            if drift[k] > max(6 * noise[k] / np.sqrt(i.start / 12), 1e-12):
+            if drift[k] > max(limit[k], 1e-12):
                 out.append(f"{e.source}: {name} drifts by {drift[k]:.3g} during the rest period: the plant was "
                            "not at rest; wait longer before the step or detrend the record")
     return out

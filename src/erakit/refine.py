@@ -505,8 +505,9 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
             scale = pooled_weights(pooled, rms, rec_rms)
     noise_std = scale[0] if fixed_scale and pooled.all() else np.where(rms > 0, rms, 1.0)
     final_scale = scale if fixed_scale else pooled_weights(pooled, rms, rec_rms)
-    r0 = weigh(sim, sim.residuals(theta0), scale).ravel()
-    r_final = weigh(sim, R, scale).ravel()            # the last pass's residuals at the optimum
+    W = row_weights(sim, scale)
+    r0 = weigh(sim.residuals(theta0), scale, W).ravel()
+    r_final = weigh(R, scale, W).ravel()            # the last pass's residuals at the optimum
     cov, cov_sqrt, null = parameter_covariance(sim, theta, free, final_scale, covariance)
     y0s = _operating_points(problem, lay, model, theta)
     prov = {**model.provenance,
