@@ -15,7 +15,8 @@ mechanism each and are used only by the layer below them)::
                                       the modal parameterization of the refinement
     order, _simulator                 the order from the singular values; the refinement's simulator
     era, refine, validation           ERA; the maximum-likelihood fit problem; fits and residual tests
-    search, control                   order / dead-time / structure searches; PI, LQI and MPC designs
+    search, control, diagnostics      order / dead-time / structure searches; PI, LQI and MPC designs;
+                                      warnings on the data and the model (feedback included)
     identify                          the pipeline (IdentifyOptions: one options object for all entry points)
     closed_loop, benchmark            closed-loop tests and margins; the cooling plant and test simulators
     fleet, plots, report, cli         Dask fleets, figures, the HTML report, the command line

@@ -18,11 +18,11 @@ from typing import Any, Literal, get_args
 import numpy as np
 from numpy.typing import NDArray
 
-from ._numerics import diff_noise_std
 from ._progress import stage
 from ._validation import check_choice, check_int
 from ._version import __version__
-from .data import Experiment, Records, TestInfo, analyze_experiment, rest_drift
+from .data import Experiment, Records, TestInfo, analyze_experiment
+from .diagnostics import identification_warnings
 from .era import EraResult, era, era_dc, era_step_deficit
 from .exceptions import DataError, ExcitationError, ParameterError
 from .hankel import SvdCache
@@ -312,7 +312,7 @@ def identify(experiments: Experiment | Sequence[Experiment],
     resid = residual_tests(model, records.experiments, [(i.u0, i.y0) for i in records.tests],
                            domain=refinement.domain if refinement is not None else "raw")
     held = tuple(_validation(model, e) for e in validate)
-    warnings = tuple(_warnings(model, res, est_raw, records, resid, fits) + notes)
+    warnings = tuple(identification_warnings(model, res, est_raw, records, resid, fits) + notes)
     gain = _observer_gain(model, okid_est) if okid_est is not None and model.n_states else None
     return Identification(model, res, est, records.experiments, records.tests, fits, est.method, warnings,
                           refinement, resid, held, gain, opts)
@@ -561,96 +561,3 @@ def _observer_gain(model: StateSpaceModel, ok: OkidEstimate) -> NDArray[np.float
     O = np.vstack(rows)
     Ho = ok.observer_markov[1: ell + 1].reshape(-1, model.n_outputs)
     return np.linalg.lstsq(O, Ho, rcond=None)[0]
-
-
-# ------------------------------------------------------------------ warnings
-def _warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate, records: Records,
-              resid: ResidualTests, fits: NDArray[np.float64]) -> list[str]:
-    """Plain sentences on what in the data or the model deserves attention, each with what to do.
-
-    ``fits`` are the model's fits (%) on the records, per record and output.
-    """
-    out = _model_warnings(model, res, est)
-    for e, i in records:
-        out += _record_warnings(model, e, i)
-    exact = bool(np.all(fits > 99.9999))
-    for k, name in enumerate(model.outputs):
-        if not resid.white[k] and not exact:  # rounding-level residuals of exact data are not noise
-            out.append(f"the residuals of {name} are not white (Ljung-Box p = {resid.whiteness_p[k]:.2g}): "
-                       "unmodelled dynamics or coloured noise; try a higher order or check the sensor")
-    return out
-
-
-def _model_warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate) -> list[str]:
-    out = []
-    if not model.is_stable():
-        out.append("the identified model is unstable; check the data for drift or choose a lower order")
-    if not model.is_minimum_phase():
-        out.append("the model has invariant zeros outside the unit circle (non-minimum phase): this limits the "
-                   "control bandwidth; if the plant is not known to be so, suspect the order or the dead times")
-    dt = model.dt
-    modes = model.modes()
-    taus = [m.time_constant_s for m in modes if m.kind == "real" and m.stable]
-    record_s = est.n_samples * dt
-    if taus and max(taus) * 5 > record_s:
-        out.append(f"the record after the test ({record_s:.4g} s) is shorter than 5 x the slowest time constant "
-                   f"({max(taus):.4g} s): the steady state is not reached; record longer")
-    fast = modes.near_nyquist(dt)
-    if fast:
-        out.append(f"{len(fast)} mode(s) are within a factor 2.5 of the Nyquist limit or aliased (sampling "
-                   f"{1 / dt:.4g} Hz): sample faster (at least 10 samples per fastest time constant or period) "
-                   "and low-pass filter before sampling")
-    s, n = res.singular_values, res.order.order
-    if res.order.rule == "noise-floor" and res.order.noise_floor > 0 and n <= s.size and \
-            s[n - 1] < 2 * res.order.noise_floor:
-        out.append(f"the last kept singular value s_{n} = {s[n - 1]:.3g} is within 2x the noise floor "
-                   f"{res.order.noise_floor:.3g}: that mode is weakly supported; a larger step or longer test helps")
-    return out
-
-
-def _record_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo) -> list[str]:
-    out = []
-    rested = i.at_rest and not i.at_first_sample   # otherwise the operating point is estimated
-    if rested and i.start < 10:
-        out.append(f"{e.source}: only {i.start} rest sample(s) before the test; the operating point is "
-                   "uncertain (record at least a few time constants of rest)")
-    if i.at_first_sample:
-        out.append(f"{e.source}: the step acts from the first sample, so no rest was recorded; its level before "
-                   "the step is taken as 0 for the input and as the first sample for the outputs")
-    y = e.y
-    noise = diff_noise_std(y, axis=0)
-    for k, name in enumerate(e.outputs):
-        col = y[:, k]
-        at_edge = max(np.sum(col == col.max()), np.sum(col == col.min()))
-        if at_edge >= max(5, 0.05 * col.size) and np.ptp(col) > 0:
-            out.append(f"{e.source}: {name} sits at its extreme value for {at_edge} samples: saturation or "
-                       "clipping; keep the test inside the sensor's and the plant's range")
-    if i.kind == "step":
-        out += _step_warnings(model, e, i, noise)
-    if rested and i.start >= 20:
-        drift, limit = rest_drift(y, i.start)
-        for k, name in enumerate(e.outputs):
-            if drift[k] > max(limit[k], 1e-12):
-                out.append(f"{e.source}: {name} drifts by {drift[k]:.3g} during the rest period: the plant was "
-                           "not at rest; wait longer before the step or detrend the record")
-    return out
-
-
-def _step_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo, noise: NDArray[np.float64]) -> list[str]:
-    """A step too small for the noise, or a record that ends before steady state."""
-    out = []
-    j = i.moving_inputs[0]
-    resp = e.y[i.start:] - i.y0
-    tail = max(5, resp.shape[0] // 10)
-    steady = resp[-tail:].mean(axis=0)
-    for k, name in enumerate(e.outputs):
-        if noise[k] > 0 and abs(steady[k]) < 10 * noise[k] and abs(model.dc_gain()[k, j]) > 0:
-            out.append(f"{e.source}: the step on {e.inputs[j]} moves {name} by {steady[k]:.3g}, only "
-                       f"{abs(steady[k]) / noise[k]:.1f} x its noise; use a larger step if the plant allows")
-        seg = resp[-tail:, k]
-        t = np.arange(tail) - (tail - 1) / 2
-        drift = abs(t @ seg / (t @ t)) * tail
-        if drift > max(0.02 * abs(steady[k]), 4 * noise[k] / np.sqrt(tail / 12)):
-            out.append(f"{e.source}: {name} still moves by {drift:.3g} over the last {tail} samples: the "
-                       "record ends before steady state; record longer")
-    return out

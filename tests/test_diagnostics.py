@@ -1,0 +1,34 @@
+"""Diagnostics: the feedback test on records taken with and without a loop closed."""
+
+import numpy as np
+
+from erakit import Experiment, identify
+from erakit.data import Records
+from erakit.diagnostics import feedback_inputs
+
+
+def _loop(closed, rng, n=3000):
+    """A first-order plant with a load disturbance; the input a small dither, plus (closed) a PI
+    controller on the last measured output (a sampled controller computes from the previous sample)."""
+    y, u = np.zeros(n), np.zeros(n)
+    dither = 0.3 * np.repeat(rng.choice([-1.0, 1.0], n // 10), 10)
+    load = np.cumsum(0.02 * rng.standard_normal(n))                  # a wandering load
+    x, integral = 0.0, 0.0
+    for k in range(n):
+        y[k] = x + load[k] + 0.05 * rng.standard_normal()
+        if closed and k:
+            integral += y[k - 1]
+            u[k] = dither[k] - 1.0 * y[k - 1] - 0.1 * integral
+        else:
+            u[k] = dither[k]
+        x = 0.9 * x + 0.2 * u[k]
+    return Experiment(np.arange(n, dtype=float), u, y, inputs=["valve"], outputs=["superheat"])
+
+
+def test_an_input_a_controller_computes_is_flagged_and_an_open_loop_one_is_not(rng):
+    closed, open_ = _loop(True, rng), _loop(False, rng)
+    flagged = feedback_inputs(Records.analyze([closed]))
+    assert [j for j, _ in flagged] == [0] and flagged[0][1] > 0.2
+    assert feedback_inputs(Records.analyze([open_])) == []
+    assert any("looks taken with a loop closed" in w for w in identify(closed).warnings)
+    assert not any("loop closed" in w for w in identify(open_).warnings)
