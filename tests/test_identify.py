@@ -249,7 +249,7 @@ def test_options_are_one_object_checked_once():
 @pytest.mark.parametrize("noise", ["white", "coloured"])
 def test_a_record_that_starts_mid_sequence_is_identified_as_well_as_one_from_rest(noise):
     # the bar: the step fit against the truth within 2 points of the record that starts at rest
-    from erakit import Experiment
+    from erakit import Experiment, analyze_experiment
     from erakit.benchmark import simulate_random_binary_test
 
     plant = cooling_plant(dt=2.0)
@@ -264,16 +264,12 @@ def test_a_record_that_starts_mid_sequence_is_identified_as_well_as_one_from_res
     switch = 500 + int(np.argmax(np.any(np.diff(full.u[500:], axis=0) != 0, axis=1))) + 1
     rest, mid = noisy.part(0, 3000), noisy.part(switch + 2, switch + 2 + 3000)
     # (coloured noise over the rest period can look like drift: the record from rest may take that path too)
-    assert analyze_experiment_kind(mid) == (False,)
+    assert not analyze_experiment(mid).at_rest
     fit_rest = step_fit(identify(rest).model, plant).min()
     mid_ident = identify(mid)
     assert mid_ident.refinement.initial_states
     assert step_fit(mid_ident.model, plant).min() >= fit_rest - 2.0
 
-
-def analyze_experiment_kind(e):
-    from erakit import analyze_experiment
-    return (analyze_experiment(e).at_rest,)
 
 
 def test_the_search_never_keeps_a_mode_slower_than_the_record_allows():

@@ -234,7 +234,7 @@ class TestInfo:
     at_rest : bool
         The record starts at rest (always for step and impulse tests; for a general record,
         where its inputs hold and its outputs are steady first). A general record that does not
-        starts anywhere: its operating point (here the means, a starting value) and its initial
+        may start anywhere: its operating point (here the means, a starting value) and its initial
         state are estimated.
     """
 
