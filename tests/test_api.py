@@ -24,7 +24,7 @@ PUBLIC = [
 LAYERS = {
     "exceptions": 0, "_progress": 0, "_version": 0, "_validation": 1, "_numerics": 1, "data": 2, "models": 2,
     "markov": 3, "hankel": 3, "indicators": 3, "planning": 3, "reduction": 3, "_modal": 3, "order": 4,
-    "_simulator": 4, "era": 5, "refine": 5, "validation": 5, "search": 6, "control": 6, "diagnostics": 6,
+    "_simulator": 4, "_predictor": 4, "era": 5, "refine": 5, "validation": 5, "search": 6, "control": 6, "diagnostics": 6,
     "identify": 7,
     "closed_loop": 8, "benchmark": 8, "fleet": 9, "plots": 9, "report": 10, "cli": 11,
 }

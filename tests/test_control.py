@@ -191,3 +191,32 @@ def test_designs_refuse_a_mode_the_sampling_cannot_resolve():
     for design in (design_pi, design_lqi):
         with pytest.raises(ModelError, match="cannot resolve .*0.45 Hz"):
             design(ghost)
+
+
+def _with_noise_model(model):
+    """``model`` with the innovations form of load noise on its inputs and white sensor noise."""
+    import scipy.linalg as la
+    Q = model.B @ model.B.T * 0.05
+    R = np.diag([0.01, 4.0])
+    P = la.solve_discrete_are(model.A.T, model.C.T, Q, R)
+    S = model.C @ P @ model.C.T + R
+    return model.replace(noise_gain=model.A @ P @ model.C.T @ np.linalg.inv(S), innovations_covariance=S)
+
+
+def test_designs_take_the_model_noise_gain_for_their_observer():
+    plant = cooling_plant(dt=1.0)
+    mk = _with_noise_model(plant)
+    lqi = design_lqi(mk, y_scale=[0.3, 30])
+    assert lqi.details["observer"].startswith("the model's innovations gain")
+    # the controller's estimator is the model's own one-step predictor: A - K C
+    n = plant.n_states
+    np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(lqi.F[:n, :n])),
+                               np.sort_complex(np.linalg.eigvals(plant.A - mk.noise_gain @ plant.C)), atol=1e-8)
+    # noise_std given: the assumed noise model, as without K
+    assert design_lqi(mk, y_scale=[0.3, 30], noise_std=[0.1, 2.0]).details["observer"].startswith("Kalman")
+    # the MPC's estimator with the noise model's cross-covariance is still what its linearization says
+    mpc = design_mpc(mk, limits=Limits.none(2, 2), y_scale=[0.3, 30])
+    assert mpc.observer.startswith("the model's innovations gain") and np.abs(mpc.predictor_extra).max() > 0
+    sc = _free_scenario(plant, ((20.0, 1, 30.0),))
+    res = simulate_loop(mpc, plant, sc, margins=False)
+    np.testing.assert_allclose(_run_lti(linearize_mpc(mpc), plant, res.reference, res.t.size), res.y, atol=1e-3)

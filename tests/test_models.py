@@ -188,3 +188,26 @@ def test_coupled_groups_are_the_connected_components(rng):
         n_comp, label = connected_components((A != 0) | (A.T != 0), directed=False)
         expected = sorted(tuple(np.flatnonzero(label == c)) for c in range(n_comp))
         assert sorted(tuple(g) for g in coupled_groups(A)) == expected
+
+
+def test_innovations_gain_round_trips_and_is_dropped_with_the_basis(tmp_path, rng):
+    m = random_stable(rng, 3, 2, 2)
+    K = rng.normal(size=(3, 2))
+    S = np.array([[2.0, 0.3], [0.3, 1.0]])
+    mk = m.replace(noise_gain=K, innovations_covariance=S)
+    back = load_model(mk.save(tmp_path / "k.json"))
+    np.testing.assert_allclose(back.noise_gain, K)
+    np.testing.assert_allclose(back.innovations_covariance, S)
+    # the old format without the keys still loads, with no gain
+    assert load_model(m.save(tmp_path / "plain.json")).noise_gain is None
+    # a change of D keeps the gain; a new A (another basis, or c2d's meaning) drops it
+    assert mk.replace(D=np.zeros((2, 2))).noise_gain is not None
+    assert mk.replace(A=0.5 * m.A).noise_gain is None
+    with pytest.raises(ModelError, match="noise_gain"):
+        m.replace(noise_gain=np.ones((2, 2)))
+    with pytest.raises(ModelError, match="positive semi-definite"):
+        m.replace(noise_gain=K, innovations_covariance=[[1.0, 0.0], [0.0, -1.0]])
+    obj = mk.to_dict()
+    del obj["innovations_covariance"]
+    with pytest.raises(ModelFileError, match="come together"):
+        model_from_dict(obj)

@@ -296,3 +296,78 @@ def test_records_with_their_own_noise_levels_are_weighed_apart():
     # the quiet record decides: the pole is as good as from it alone
     alone = FitProblem(Records.analyze([e1]), "raw").fit(rough)
     assert abs(apart.model.poles()[0] - alone.model.poles()[0]) < 3e-4
+
+
+# ------------------------------------------------------------ the innovations form (prediction error)
+def _closed_loop_truth():
+    import scipy.linalg as la
+
+    from erakit.benchmark import cooling_plant, simulate_closed_loop_test
+    plant = cooling_plant(dt=2.0)
+    e = simulate_closed_loop_test(seed=0)
+    # the record's noise as the simulator makes it: load noise with the inputs, white measurement noise
+    Q = plant.B @ np.diag([0.3 ** 2, 0.75 ** 2]) @ plant.B.T
+    R = np.diag([(0.01 * 2.0) ** 2, (0.01 * 300.0) ** 2])
+    P = la.solve_discrete_are(plant.A.T, plant.C.T, Q, R)
+    K = plant.A @ P @ plant.C.T @ np.linalg.inv(plant.C @ P @ plant.C.T + R)
+    return plant, e, K, np.sqrt(np.diag(plant.C @ P @ plant.C.T + R))
+
+
+@pytest.mark.parametrize("path", ["modal", "direct"])
+def test_predictor_jacobian_matches_central_differences(path, monkeypatch):
+    import erakit._predictor as predictor
+    from erakit._modal import layout_from
+    from erakit._predictor import Predictor
+    if path == "direct":   # the sample loop that ill-conditioned eigenvectors (repeated poles) fall back to
+        monkeypatch.setattr(predictor, "MAX_CONDITION", 0.0)
+    from erakit.benchmark import cooling_plant
+    lay, th, fixed = layout_from(cooling_plant(dt=2.0), np.zeros((2, 2), bool), 2, initial_states=True, trend=True)
+    rng = np.random.default_rng(0)
+    pr = Predictor(lay, [rng.standard_normal((200, 2)) for _ in range(2)],
+                   [rng.standard_normal((200, 2)) for _ in range(2)], [1, 0], [0, 2], True)
+    theta = np.concatenate([th, 0.01 * rng.standard_normal(pr.n_params - th.size)])
+    cols = np.flatnonzero(np.r_[~fixed, np.ones(pr.n_params - th.size, bool)])
+    J = pr.jacobian(theta, cols)
+    for s, k in enumerate(cols):
+        h = 1e-6 * max(1.0, abs(theta[k]))
+        tp, tm = theta.copy(), theta.copy()
+        tp[k] += h
+        tm[k] -= h
+        fd = (pr.residuals(tp) - pr.residuals(tm)) / (2 * h)
+        assert np.abs(J[:, :, s] - fd).max() <= 1e-5 * max(np.abs(fd).max(), 1e-3), k
+
+
+def test_prediction_error_fit_is_consistent_in_closed_loop_where_output_error_is_not():
+    from erakit.data import Records
+    from erakit.refine import FitProblem
+    plant, e, K, innov_std = _closed_loop_truth()
+    problem = FitProblem(Records.analyze([e]), "raw", feedthrough=np.zeros((2, 2), bool), initial_states=True)
+    oe = problem.fit(plant, covariance=True)
+    pem = problem.fit_innovations(plant, gain=K, covariance=True)
+    # the loop fed the noise back into the inputs: the output-error optimum moves off the truth by more
+    # than its own intervals say (they miss at least two of the four DC gains), the prediction-error
+    # optimum's 95 % intervals hold all four, and its step responses are closer
+    g_oe, h_oe = oe.dc_gain_interval()
+    g, gh = pem.dc_gain_interval()
+    assert np.sum(np.abs(g_oe - plant.dc_gain()) > h_oe) >= 2
+    assert np.all(np.abs(g - plant.dc_gain()) <= gh)
+    assert step_fit(pem.model, plant).min() > step_fit(oe.model, plant).min() + 5
+    # its one-step prediction errors are the innovations (std from the true Kalman filter, within 3 %)
+    np.testing.assert_allclose(pem.residual_rms, innov_std, rtol=0.03)
+    assert pem.criterion == "prediction-error" and pem.model.noise_gain.shape == (6, 2)
+    # BIC counts the gain: n entries per output beside the output-error fit's parameters
+    assert np.array_equal(pem.parameters_per_output() - oe.parameters_per_output(), [6, 6])
+
+
+def test_white_noise_keeps_the_output_error_fit():
+    from erakit.benchmark import simulate_random_binary_test
+    from erakit.data import Records
+    from erakit.refine import FitProblem
+    from erakit.search import fit_noise_model
+    e = simulate_random_binary_test(level=0.05, seed=1, n_samples=1500)
+    ident = identify(e, noise_model="none")
+    problem = FitProblem(Records(ident.experiments, ident.tests), "raw", initial_states=True)
+    sel = fit_noise_model(problem, ident.refinement)
+    assert not sel.changed and "white measurement noise" in sel.reason
+    forced = fit_noise_model(problem, ident.refinement, forced=True)
+    assert forced.changed and forced.refinement.bic() > ident.refinement.bic()

@@ -29,8 +29,8 @@ from numpy.typing import NDArray
 
 from .models import StateSpaceModel, coupled_groups
 
-__all__ = ["Layout", "R_MAX", "R_MIN", "balanced_residue", "clamp", "dc_gain", "feedthrough", "layout_from",
-           "markov", "modal_blocks", "modes", "to_model"]
+__all__ = ["Layout", "R_MAX", "R_MIN", "balanced_residue", "clamp", "dc_gain", "feedthrough", "fixed_entries", "layout_from",
+           "markov", "matrices", "modal_blocks", "modes", "to_model"]
 
 
 @dataclass(frozen=True)
@@ -152,10 +152,17 @@ def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int, i
                  np.array(outs, dtype=bool).reshape(-1, p), np.array(ins, dtype=bool).reshape(-1, q), initial_states,
                  trend)
     theta = np.array(theta, dtype=float)
+    return lay, theta, fixed_entries(theta, lay)
+
+
+def fixed_entries(theta: NDArray[np.float64], lay: Layout) -> NDArray[np.bool_]:
+    """Which of the modal parameters and D entries ``theta[:n_modal + n_d]`` are not parameters: entries
+    outside a mode's channels, and the one entry per mode that fixes the scale of ``c b^T``."""
     # c b^T is invariant under c -> a c, b -> b / a: fix the largest entry of each b; entries
     # outside a mode's channels are not parameters at all
-    fixed = np.zeros(theta.size, bool)
-    for kind, o, om, im in zip(kinds, offsets, lay.outs, lay.ins):
+    p, q = lay.p, lay.q
+    fixed = np.zeros(lay.n_modal + int(lay.d_mask.sum()), bool)
+    for kind, o, om, im in zip(lay.kinds, lay.offsets, lay.outs, lay.ins):
         w = 1 if kind == "real" else 2
         jc, jb = o + w, o + w + w * p
         fixed[jc: jb] = ~np.tile(om, w)
@@ -166,7 +173,7 @@ def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int, i
             mag = np.hypot(theta[jb: jb + q], theta[jb + q: jb + 2 * q])
             j = int(np.argmax(mag))
             fixed[jb + j] = fixed[jb + q + j] = True
-    return lay, theta, fixed
+    return fixed
 
 
 R_MIN, R_MAX = -30.0, 6.0   # the pole parameter's usable range (see clamp)
@@ -233,18 +240,25 @@ def dc_gain(th: NDArray[np.float64], lay: Layout) -> NDArray[np.float64]:
     return G.real
 
 
-def to_model(th: NDArray[np.float64], lay: Layout, template: StateSpaceModel, **changes: Any) -> StateSpaceModel:
-    """``template`` with the parameters' A (real block-diagonal, one block per mode), B, C and D."""
-    blocks_A, Bs, Cs = [], [], []
+def matrices(th: NDArray[np.float64], lay: Layout) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """The real block-diagonal ``A, B, C, D`` of the parameters (one block per mode, layout order)."""
+    n = sum(1 if k == "real" else 2 for k in lay.kinds)
+    A, B, C = np.zeros((n, n)), np.zeros((n, lay.q)), np.zeros((lay.p, n))
+    i = 0
     for kind, z, c, b in modes(th, lay):
         if kind == "real":
-            blocks_A.append(np.array([[z]]))
-            Bs.append(b[None, :])
-            Cs.append(c[:, None])
+            A[i, i], B[i], C[:, i] = z, b, c
+            i += 1
         else:
             # real form of the pair: states (Re x, Im x) with x' = z x + b u, y = 2 Re(c x)
-            blocks_A.append(np.array([[z.real, -z.imag], [z.imag, z.real]]))
-            Bs.append(np.vstack([b.real, b.imag]))
-            Cs.append(np.column_stack([2 * c.real, -2 * c.imag]))
-    A = la.block_diag(*blocks_A)
-    return template.replace(A=A, B=np.vstack(Bs), C=np.hstack(Cs), D=feedthrough(th, lay), **changes)
+            A[i: i + 2, i: i + 2] = [[z.real, -z.imag], [z.imag, z.real]]
+            B[i], B[i + 1] = b.real, b.imag
+            C[:, i], C[:, i + 1] = 2 * c.real, -2 * c.imag
+            i += 2
+    return A, B, C, feedthrough(th, lay)
+
+
+def to_model(th: NDArray[np.float64], lay: Layout, template: StateSpaceModel, **changes: Any) -> StateSpaceModel:
+    """``template`` with the parameters' A (real block-diagonal, one block per mode), B, C and D."""
+    A, B, C, D = matrices(th, lay)
+    return template.replace(A=A, B=B, C=C, D=D, **changes)

@@ -73,7 +73,7 @@ def least_squares_rows(Phi: NDArray[np.float64], y: NDArray[np.float64]) -> tupl
 
 def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]],
                         jac: Callable[[NDArray[np.float64]], NDArray[np.float64]], x0: NDArray[np.float64], *,
-                        max_nfev: int, ftol: float, xtol: float) -> tuple[NDArray[np.float64], int]:
+                        max_nfev: int, ftol: float, xtol: float, patience: int = 1) -> tuple[NDArray[np.float64], int]:
     """Minimise ``||fun(x)||^2`` by Levenberg-Marquardt (Nielsen's damping, Marquardt's scaling).
 
     Few parameters against many residuals: each iteration forms the small normal matrix of the
@@ -89,6 +89,7 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
     J = jac(x)
     d = np.maximum(np.linalg.norm(J, axis=0), 1e-300)
     lam, nu = None, 2.0
+    n_small = 0
     while nfev < max_nfev:
         Js = J / d                       # scaled variables: unit-norm columns
         A = Js.T @ Js
@@ -112,9 +113,9 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
         predicted = float(step @ (A @ step) + 2 * lam * (step @ step))
         rho = (f - f_new) / predicted if predicted > 0 and np.isfinite(f_new) else -1.0
         if rho > 0:
-            small = f - f_new <= ftol * f
+            n_small = n_small + 1 if f - f_new <= ftol * f else 0
             x, r, f = x_new, r_new, f_new
-            if small or tiny:
+            if n_small >= patience or tiny:
                 break
             J = jac(x)
             d = np.maximum(d, np.linalg.norm(J, axis=0))

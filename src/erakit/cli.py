@@ -18,7 +18,7 @@ from pathlib import Path
 from ._version import __version__
 from ._progress import Progress
 from .exceptions import ErakitError, ParameterError
-from .identify import DETRENDS, METHODS, STRUCTURES, SVD_METHODS, IdentifyOptions
+from .identify import DETRENDS, METHODS, NOISE_MODELS, STRUCTURES, SVD_METHODS, IdentifyOptions
 
 __all__ = ["main"]
 
@@ -74,12 +74,17 @@ def _add_identify_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detrend", default="auto", choices=DETRENDS,
                    help="estimate an offset per record (constant), also a drift (linear), or the drift where BIC "
                         "prefers it on general records (default auto)")
+    p.add_argument("--noise-model", default="auto", choices=NOISE_MODELS,
+                   help="general records: white measurement noise (none), the innovations form fitted by "
+                        "prediction error (innovations: coloured disturbances, loops closed), or the better by "
+                        "BIC (default auto)")
 
 
 def _identify_options(args: argparse.Namespace) -> IdentifyOptions:
     return IdentifyOptions(method=args.method, order=_order(args.order), rows=args.rows, cols=args.cols,
                            svd=args.svd, max_order=args.max_order, refine=not args.no_refine,
-                           dead_times=not args.no_dead_times, structure=args.structure, detrend=args.detrend)
+                           dead_times=not args.no_dead_times, structure=args.structure, detrend=args.detrend,
+                           noise_model=args.noise_model)
 
 
 def _build() -> _Parser:

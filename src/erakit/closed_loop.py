@@ -324,8 +324,10 @@ def linearize_mpc(mpc: MpcController) -> LinearController:
     IMC = np.eye(ne) - mpc.M @ mpc.Ce
     Ck = np.hstack([W @ IMC, Ku])
     Dk = np.hstack([Kr, W @ mpc.M])
-    F = np.block([[mpc.Ae @ IMC, np.zeros((ne, q))], [np.zeros((q, ne + q))]])
-    G = np.vstack([np.hstack([np.zeros((ne, p)), mpc.Ae @ mpc.M]), np.zeros((q, 2 * p))])
+    # the estimator's predictor: x(k+1|k) = Ae x(k|k) + Be u + Kx e (Kx from a noise model's cross-covariance)
+    Kp = mpc.Ae @ mpc.M + mpc.predictor_extra
+    F = np.block([[mpc.Ae - Kp @ mpc.Ce, np.zeros((ne, q))], [np.zeros((q, ne + q))]])
+    G = np.vstack([np.hstack([np.zeros((ne, p)), Kp]), np.zeros((q, 2 * p))])
     H = np.vstack([mpc.Be, np.eye(q)])
     return LinearController("mpc-unconstrained", mpc.dt, F, G, H, Ck, Dk, mpc.inputs, mpc.outputs, mpc.u0, mpc.y0,
                             dict(mpc.details))

@@ -243,10 +243,27 @@ def _noise_std(model: StateSpaceModel, noise_std: ArrayLike | None) -> NDArray:
     return v
 
 
-def _kalman(A, C, Qw, Rv) -> NDArray:
-    """Current-estimate Kalman gain M: x_hat(k|k) = x_hat(k|k-1) + M (y - C x_hat(k|k-1))."""
-    P = la.solve_discrete_are(A.T, C.T, Qw, Rv)
-    return P @ C.T @ np.linalg.inv(C @ P @ C.T + Rv)
+def _kalman(A, C, Qw, Rv, S=None) -> tuple[NDArray, NDArray]:
+    """Kalman gains ``(M, Kp)``: the current estimate ``x(k|k) = x(k|k-1) + M e`` and the predictor
+    ``x(k+1|k) = A x(k|k-1) + B u + Kp e``, ``e = y - C x(k|k-1)``, for process noise ``Qw``,
+    measurement noise ``Rv`` and their cross-covariance ``S`` (``Kp = A M`` without one)."""
+    P = la.solve_discrete_are(A.T, C.T, Qw, Rv, s=S)
+    Re_inv = np.linalg.inv(C @ P @ C.T + Rv)
+    M = P @ C.T @ Re_inv
+    return M, A @ M + (0 if S is None else S @ Re_inv)
+
+
+def _innovations_noise(model: StateSpaceModel, dm: _DesignModel) -> tuple[NDArray, NDArray, NDArray] | None:
+    """The identified noise model on the design states: ``(Q, R, S)`` of ``x+ = A x + B u + K e``,
+    ``y = C x + e`` (``Q = K S K^T``, ``R = Sigma``, ``S = K Sigma``), the delay states unreached by
+    the noise; None where the model carries no ``K`` or delays its outputs (the noise would then
+    reach the measurement late, which this form does not say)."""
+    K, Sig = model.noise_gain, model.innovations_covariance
+    if K is None or model.output_delay.any():
+        return None
+    Kx = np.zeros((dm.A.shape[0], K.shape[1]))
+    Kx[:K.shape[0]] = K           # the plant's states come first, the input-delay registers after
+    return Kx @ Sig @ Kx.T, Sig, Kx @ Sig
 
 
 def _output_scales(model: StateSpaceModel, y_scale: ArrayLike | None) -> NDArray:
@@ -436,7 +453,9 @@ def design_lqi(model: StateSpaceModel, *, limits: Limits | None = None, y_scale:
     The Kalman filter assumes random-walk input disturbances of ``disturbance`` x the
     input range per sample and the measurement noise ``noise_std`` (default: the
     identification's residual level in ``model.uncertainty``): the ratio sets how much
-    of the sensor noise reaches the actuators.
+    of the sensor noise reaches the actuators. A model that carries the innovations form's
+    gain (``model.noise_gain``, from a prediction-error identification) gets that noise model's
+    observer instead (its own one-step predictor), unless ``noise_std`` is given.
     """
     dm = _design_model(model)
     n, q = dm.B.shape
@@ -462,8 +481,14 @@ def design_lqi(model: StateSpaceModel, *, limits: Limits | None = None, y_scale:
     Kx, Ku, Kz = K[:, :n], K[:, n:n + q], K[:, n + q:]
     sig = _noise_std(model, noise_std)
     span = np.where(np.isfinite(limits.u_max - limits.u_min), limits.u_max - limits.u_min, 100.0)
-    Qw = dm.B @ np.diag((disturbance * span) ** 2) @ dm.B.T + 1e-9 * np.eye(n)
-    M = _kalman(dm.A, dm.C, Qw, np.diag(sig ** 2))
+    noise = _innovations_noise(model, dm) if noise_std is None else None
+    if noise is None:
+        Qw = dm.B @ np.diag((disturbance * span) ** 2) @ dm.B.T + 1e-9 * np.eye(n)
+        M, Kp = _kalman(dm.A, dm.C, Qw, np.diag(sig ** 2))
+    else:
+        # the identified noise model: the observer is the model's own predictor (gain K)
+        Qn, Rn, Sn = noise
+        M, Kp = _kalman(dm.A, dm.C, Qn + 1e-9 * np.eye(n), Rn, Sn)
     Xr, Ur = _steady_state_map(dm)
     if reference_time is None:
         reference_time = Ti
@@ -473,9 +498,9 @@ def design_lqi(model: StateSpaceModel, *, limits: Limits | None = None, y_scale:
     IMC = np.eye(n) - M @ dm.C
     Ck = np.hstack([-Kx @ IMC, np.eye(q) - Ku, -Kz, Kx @ Xr + Ku @ Ur])
     Dk = np.hstack([np.zeros((q, p)), -Kx @ M])
-    F = la.block_diag(dm.A @ IMC, np.zeros((q, q)), np.eye(p), a * np.eye(p))
+    F = la.block_diag(dm.A - Kp @ dm.C, np.zeros((q, q)), np.eye(p), a * np.eye(p))
     F[n + q:n + q + p, n + q + p:] = dt * np.eye(p)
-    G = np.vstack([np.hstack([np.zeros((n, p)), dm.A @ M]), np.zeros((q, 2 * p)),
+    G = np.vstack([np.hstack([np.zeros((n, p)), Kp]), np.zeros((q, 2 * p)),
                    np.hstack([np.zeros((p, p)), -dt * np.eye(p)]),
                    np.hstack([(1 - a) * np.eye(p), np.zeros((p, p))])])
     H = np.vstack([dm.B, np.eye(q), np.zeros((2 * p, q))])
@@ -484,6 +509,8 @@ def design_lqi(model: StateSpaceModel, *, limits: Limits | None = None, y_scale:
                             {"y_scale": ys.tolist(), "move_scale": rs.tolist(), "integral_time_s": Ti,
                              "reference_time_s": float(reference_time),
                              "noise_std": sig.tolist(), "design_states": int(n + q + p),
+                             "observer": "the model's innovations gain K" if noise is not None else
+                                         "Kalman filter for input disturbances and noise_std",
                              "state_feedback_spectral_radius": float(np.max(np.abs(cl)))})
 
 
@@ -504,7 +531,7 @@ class MpcController:
     design = "mpc"
 
     def __init__(self, model: StateSpaceModel, dm: _DesignModel, limits: Limits, ys: NDArray, rs: NDArray,
-                 sig: NDArray, horizon: int, disturbance: float) -> None:
+                 sig: NDArray, horizon: int, disturbance: float, noise_from_model: bool = True) -> None:
         import osqp
         import scipy.sparse as sp
 
@@ -519,9 +546,21 @@ class MpcController:
         self.Be = np.vstack([dm.B, np.zeros((p, q))])
         self.Ce = np.hstack([dm.C, np.eye(p)])
         span = np.where(np.isfinite(limits.u_max - limits.u_min), limits.u_max - limits.u_min, 100.0)
-        Qw = la.block_diag(dm.B @ np.diag((disturbance * span) ** 2) @ dm.B.T + 1e-9 * np.eye(n),
-                           np.diag((0.05 * sig) ** 2 + (1e-3 * ys) ** 2))
-        self.M = _kalman(self.Ae, self.Ce, Qw, np.diag(sig ** 2))
+        Qd = np.diag((0.05 * sig) ** 2 + (1e-3 * ys) ** 2)
+        noise = _innovations_noise(model, dm) if noise_from_model else None
+        if noise is None:
+            Qw = la.block_diag(dm.B @ np.diag((disturbance * span) ** 2) @ dm.B.T + 1e-9 * np.eye(n), Qd)
+            self.M, Kp = _kalman(self.Ae, self.Ce, Qw, np.diag(sig ** 2))
+        else:
+            # the identified noise model on the plant's states, a random-walk output disturbance beside it
+            Qn, Rn, Sn = noise
+            self.M, Kp = _kalman(self.Ae, self.Ce, la.block_diag(Qn + 1e-9 * np.eye(n), Qd), Rn,
+                                 np.vstack([Sn, np.zeros((p, p))]))
+        self.observer = "the model's innovations gain K" if noise is not None else \
+            "Kalman filter for input disturbances and noise_std"
+        # the predictor's gain beyond A M (the noise model's cross-covariance), applied at commit
+        self.predictor_extra = Kp - self.Ae @ self.M
+        self._e = np.zeros(p)
         self.target = np.linalg.pinv(np.block([[np.eye(n) - dm.A, -dm.B], [dm.Cp, np.zeros((p, q))]]))
         N = horizon
         self.soft = np.isfinite(limits.y_min)
@@ -584,11 +623,13 @@ class MpcController:
     def reset(self) -> None:
         self.xe = np.zeros(self.n + self.p)
         self.u_prev = np.zeros(self.q)
+        self._e = np.zeros(self.p)
 
     def command(self, r: NDArray, y: NDArray) -> NDArray:
         """Filter the measurement, solve the QP, return the first move (deviations)."""
         n, q, N = self.n, self.q, self.horizon
-        self.xe = self.xe + self.M @ (y - self.Ce @ self.xe)
+        self._e = y - self.Ce @ self.xe
+        self.xe = self.xe + self.M @ self._e
         x, d = self.xe[:n], self.xe[n:]
         yref = r - d
         us = (self.target @ np.concatenate([np.zeros(n), yref]))[n:]
@@ -608,7 +649,7 @@ class MpcController:
         return np.asarray(res.x[self.nx:self.nx + q])
 
     def commit(self, u_applied: NDArray) -> None:
-        self.xe = self.Ae @ self.xe + self.Be @ u_applied
+        self.xe = self.Ae @ self.xe + self.Be @ u_applied + self.predictor_extra @ self._e
         self.u_prev = np.asarray(u_applied, float).copy()
 
 
@@ -638,7 +679,8 @@ def design_mpc(model: StateSpaceModel, *, limits: Limits, y_scale: ArrayLike | N
         slow = float(np.max(tau)) / model.dt if tau.size else 30
         delay = float(np.max(model.input_delay, initial=0) + np.max(model.output_delay, initial=0))
         horizon = int(np.clip(slow + delay, 30, 200))
-    mpc = MpcController(model, dm, limits, ys, rs, _noise_std(model, noise_std), int(horizon), disturbance)
+    mpc = MpcController(model, dm, limits, ys, rs, _noise_std(model, noise_std), int(horizon), disturbance,
+                        noise_from_model=noise_std is None)
     mpc.details = {"horizon": int(horizon), "y_scale": ys.tolist(), "move_scale": rs.tolist(),
                    "solver": "OSQP (sparse, warm-started)"}
     return mpc

@@ -33,10 +33,16 @@ def identification_warnings(model: StateSpaceModel, res: EraResult, est: MarkovE
     for e, i in records:
         out += _record_warnings(model, e, i)
     for j, share in feedback_inputs(records):
-        out.append(f"{model.inputs[j]} follows the past outputs ({100 * share:.0f} % of its variance beyond what "
-                   "its own past explains): the record looks taken with a loop closed, where an output-error "
-                   "model is biased by the noise the loop feeds back; open the loop for the test, or add a dither "
-                   "the controller does not see")
+        head = (f"{model.inputs[j]} follows the past outputs ({100 * share:.0f} % of its variance beyond what "
+                "its own past explains): the record looks taken with a loop closed")
+        if model.noise_gain is not None:
+            out.append(f"{head}; the model was fitted with a noise model by prediction error, which stays "
+                       "consistent there, but what the loop leaves unexcited stays uncertain (see the intervals); "
+                       "a dither the controller does not see, or set-point steps, make it informative")
+        else:
+            out.append(f"{head}, where an output-error model is biased by the noise the loop feeds back; identify "
+                       "with noise_model='innovations' (--noise-model innovations), open the loop for the test, "
+                       "or add a dither the controller does not see")
     exact = bool(np.all(fits > 99.9999))
     for k, name in enumerate(model.outputs):
         if not resid.white[k] and not exact:  # rounding-level residuals of exact data are not noise

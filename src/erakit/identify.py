@@ -22,7 +22,7 @@ from ._progress import stage
 from ._validation import check_choice, check_int
 from ._version import __version__
 from .data import Experiment, Records, TestInfo, analyze_experiment
-from .diagnostics import identification_warnings
+from .diagnostics import feedback_inputs, identification_warnings
 from .era import EraResult, era, era_dc, era_step_deficit
 from .exceptions import DataError, ExcitationError, ParameterError
 from .hankel import SvdCache
@@ -30,16 +30,17 @@ from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, fit_doma
                      markov_noise_std, noise_domain, okid, remove_dead_times, step_deficit)
 from .models import StateSpaceModel
 from .refine import FitProblem, Refinement
-from .search import SearchPolicy, compete_channels, scan_orders, walk_dead_times
+from .search import SearchPolicy, compete_channels, fit_noise_model, scan_orders, walk_dead_times
 from .validation import ResidualTests, compare, fit_percent, residual_tests
 
-__all__ = ["DETRENDS", "Detrend", "Identification", "IdentifyOptions", "METHODS", "Method", "STRUCTURES", "Structure",
-           "SVD_METHODS", "identify"]
+__all__ = ["DETRENDS", "Detrend", "Identification", "IdentifyOptions", "METHODS", "Method", "NOISE_MODELS",
+           "NoiseModel", "STRUCTURES", "Structure", "SVD_METHODS", "identify"]
 
 Method = Literal["auto", "step", "impulse", "okid", "era-dc"]
 Structure = Literal["auto", "shared", "channels"]
 SvdMethod = Literal["auto", "dense", "randomized"]
 Detrend = Literal["auto", "constant", "linear"]
+NoiseModel = Literal["auto", "none", "innovations"]
 #: Values of ``method`` accepted by :func:`identify`.
 METHODS: tuple[str, ...] = get_args(Method)
 #: Values of ``structure`` accepted by :func:`identify`.
@@ -48,6 +49,8 @@ STRUCTURES: tuple[str, ...] = get_args(Structure)
 SVD_METHODS: tuple[str, ...] = get_args(SvdMethod)
 #: Values of ``detrend`` accepted by :func:`identify`.
 DETRENDS: tuple[str, ...] = get_args(Detrend)
+#: Values of ``noise_model`` accepted by :func:`identify`.
+NOISE_MODELS: tuple[str, ...] = get_args(NoiseModel)
 #: OKID's regression residual below this fraction of the outputs' spread: the records are noise-free.
 OKID_EXACT = 1e-8
 
@@ -92,6 +95,14 @@ class IdentifyOptions:
         output (the operating point, always estimated with the model); ``"linear"``, also a drift
         per record and output (a plant that drifts while tested); ``"auto"`` (default): on general
         records, the drift where it lowers BIC, else constant; the summary says which.
+    noise_model : {"auto", "none", "innovations"}
+        What the noise is taken to be on general records. ``"none"``: white measurement noise (an
+        output-error fit, maximum likelihood for that). ``"innovations"``: the innovations form
+        ``x+ = A x + B u + K e, y = C x + D u + e``, a noise model fitted with the plant by prediction
+        error (consistent with coloured disturbances and with a loop closed); the model carries ``K``.
+        ``"auto"`` (default): the innovations form where it lowers BIC, its channel orders grown
+        again by prediction error where the records look taken in closed loop. Step and impulse
+        tests keep the output-error fit.
     policy : SearchPolicy
         Budgets and margins of the model-selection searches (:mod:`erakit.search`).
 
@@ -112,6 +123,7 @@ class IdentifyOptions:
     dead_times: bool = True
     structure: Structure = "auto"
     detrend: Detrend = "auto"
+    noise_model: NoiseModel = "auto"
     policy: SearchPolicy = field(default_factory=SearchPolicy)
 
     def __post_init__(self) -> None:
@@ -119,6 +131,7 @@ class IdentifyOptions:
         check_choice(self.structure, "structure", STRUCTURES)
         check_choice(self.svd, "svd", SVD_METHODS)
         check_choice(self.detrend, "detrend", DETRENDS)
+        check_choice(self.noise_model, "noise_model", NOISE_MODELS)
         if self.order != "auto":
             try:
                 object.__setattr__(self, "order", check_int(self.order, "order", minimum=1))
@@ -218,6 +231,10 @@ class Identification:
         lines.append(f"order {self.era.order.order}: {self.era.order.reason}")
         if "operating_point" in self.model.provenance:
             lines.append(f"operating point: {self.model.provenance['operating_point']}")
+        if self.model.noise_gain is not None:
+            std = np.sqrt(np.diag(self.model.innovations_covariance))
+            lines.append("noise model: innovations form x+ = A x + B u + K e, y = C x + D u + e (prediction error); "
+                         "innovations std " + ", ".join(f"{n} {v:.4g}" for n, v in zip(self.model.outputs, std)))
         lines.append(str(self.model.modes()))
         unc = self.model.uncertainty
         chans = unc.get("time_constant_channels") or []
@@ -286,6 +303,8 @@ def identify(experiments: Experiment | Sequence[Experiment],
     stage("reading the tests")
     records = _recognise(experiments, opts.method)
     general = opts.method == "okid" or (opts.method == "auto" and any(i.kind == "general" for i in records.tests))
+    # inputs that follow the past outputs: a loop was closed (the noise model's search is then wider)
+    closed = bool(feedback_inputs(records)) if general else False
     est, okid_est, records = _markov(records, general, opts.detrend)
     prov: dict[str, Any] = {"erakit_version": __version__, "markov": est.method,
                             "input_files": [e.source for e in records.experiments], **(provenance or {})}
@@ -304,7 +323,7 @@ def identify(experiments: Experiment | Sequence[Experiment],
                              initial_states=general and not all(i.at_rest for i in records.tests),
                              trend=opts.detrend == "linear")
         res, refinement, notes = _refined(problem, real, opts, general=general,
-                                          search_delays=opts.dead_times and all_steps)
+                                          search_delays=opts.dead_times and all_steps, closed=closed)
     model = refinement.model if refinement is not None else res.model
     stage("fits and residual tests")
     fits = np.array([fit_percent(e.y, _record_simulation(model, e, i, refinement, k))
@@ -493,7 +512,7 @@ def _record_simulation(model: StateSpaceModel, e: Experiment, i: TestInfo, ref: 
 
 
 def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, general: bool,
-             search_delays: bool) -> tuple[EraResult, Refinement | None, list[str]]:
+             search_delays: bool, closed: bool = False) -> tuple[EraResult, Refinement | None, list[str]]:
     """The searches on ``problem`` (:func:`_select`); on general records at rest also with their initial
     states estimated (a nonlinear plant may be better linearized about where the fit puts it), the
     lower BIC kept; with ``detrend="auto"`` the chosen fit once more with a drift per record, kept where
@@ -519,8 +538,16 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
         if drift.bic() < ref.bic():
             note = f": BIC {drift.bic():.1f} against {ref.bic():.1f} without the drift"
             ref, chosen = replace(drift, model=drift.model.replace(uncertainty=drift.uncertainty())), drifting
+    if general and o.noise_model != "none" and chosen.domain == "raw":
+        noise = fit_noise_model(chosen, ref, regrow=closed, forced=o.noise_model == "innovations", policy=o.policy)
+        if noise.changed:
+            final = chosen.fit_innovations(noise.refinement, budget=o.policy.fit_budget, covariance=True)
+            reason = f"{res.order.reason}; {noise.reason}"
+            res = replace(res, order=replace(res.order, order=final.model.n_states, rule="bic", reason=reason))
+            ref = replace(final, model=final.model.replace(uncertainty=final.uncertainty(), provenance={
+                **final.model.provenance, "order_rule": "bic", "order_reason": reason}))
     what = "an offset and a linear drift per record and output" if chosen.trend else "an offset per record and output"
-    if chosen.initial_states:
+    if chosen.initial_states or ref.noise_gain is not None:
         what += ", and each record's initial state"
     text = f"{what} estimated with the model (detrend {o.detrend}{note})"
     return res, replace(ref, model=ref.model.replace(provenance={**ref.model.provenance, "operating_point": text})), \

@@ -156,6 +156,12 @@ class StateSpaceModel:
     uncertainty : mapping, optional
         95 % confidence intervals from the identification (DC gains, time
         constants, frequencies, damping), stored in the model file as ``"uncertainty"``.
+    noise_gain : array_like, shape (n, p), optional
+        The innovations form's gain ``K`` (``x+ = A x + B u + K e``, ``y = C x + D u + e``): how
+        the disturbances the records showed move the states. Dropped by :meth:`replace` when
+        ``A``, ``B`` or ``C`` change (its state basis or meaning is then gone) unless given again.
+    innovations_covariance : array_like, shape (p, p), optional
+        Covariance of the innovations ``e`` (output units squared), beside ``noise_gain``.
 
     Examples
     --------
@@ -175,7 +181,9 @@ class StateSpaceModel:
                  hankel_singular_values: ArrayLike | None = None,
                  mode_indicators: Sequence[Mapping[str, float]] | None = None,
                  provenance: Mapping[str, Any] | None = None,
-                 uncertainty: Mapping[str, Any] | None = None) -> None:
+                 uncertainty: Mapping[str, Any] | None = None,
+                 noise_gain: ArrayLike | None = None,
+                 innovations_covariance: ArrayLike | None = None) -> None:
         D = as_matrix(D, "D", error=ModelError)
         p, q = D.shape
         A = np.asarray(A, dtype=float)
@@ -204,6 +212,21 @@ class StateSpaceModel:
         self.mode_indicators = tuple(dict(d) for d in (mode_indicators or ()))
         self.provenance = dict(provenance or {})
         self.uncertainty = dict(uncertainty or {})
+        self.noise_gain: NDArray[np.float64] | None = None
+        self.innovations_covariance: NDArray[np.float64] | None = None
+        if noise_gain is not None:
+            self.noise_gain = _array_readonly(mat(noise_gain, "noise_gain", (n, p)))
+            if not np.all(np.isfinite(self.noise_gain)):
+                raise ModelError("noise_gain must be finite")
+            cov = np.eye(p) if innovations_covariance is None else mat(innovations_covariance,
+                                                                      "innovations_covariance", (p, p))
+            if not np.all(np.isfinite(cov)) or not np.allclose(cov, cov.T, rtol=1e-8, atol=0) \
+                    or np.any(np.linalg.eigvalsh((cov + cov.T) / 2) < 0):
+                raise ModelError("innovations_covariance must be a finite symmetric positive semi-definite "
+                                 f"{p} x {p} matrix")
+            self.innovations_covariance = _array_readonly((cov + cov.T) / 2)
+        elif innovations_covariance is not None:
+            raise ModelError("innovations_covariance is given without noise_gain; give both or neither")
 
     # ------------------------------------------------------------------ basics
     @staticmethod
@@ -274,7 +297,11 @@ class StateSpaceModel:
             A=self.A, B=self.B, C=self.C, D=self.D, dt=self.dt, inputs=self.inputs,
             outputs=self.outputs, u0=self.u0, y0=self.y0, input_delay_s=self.input_delay_s,
             output_delay_s=self.output_delay_s, hankel_singular_values=self.hankel_singular_values,
-            mode_indicators=self.mode_indicators, provenance=self.provenance, uncertainty=self.uncertainty)
+            mode_indicators=self.mode_indicators, provenance=self.provenance, uncertainty=self.uncertainty,
+            noise_gain=self.noise_gain, innovations_covariance=self.innovations_covariance)
+        if "noise_gain" not in changes and any(k in changes for k in ("A", "B", "C", "dt")):
+            # another state basis or another meaning of the states: the old gain no longer applies
+            kw.update(noise_gain=None, innovations_covariance=None)
         kw.update(changes)
         return StateSpaceModel(**kw)
 
@@ -590,6 +617,8 @@ class StateSpaceModel:
             "modes": [m.to_dict() for m in self.modes()],
             "provenance": jsonable(self.provenance),
             "uncertainty": jsonable(self.uncertainty),
+            **({} if self.noise_gain is None else {"K": self.noise_gain.tolist(),
+                                                    "innovations_covariance": self.innovations_covariance.tolist()}),
         }
 
     def save(self, path: str | os.PathLike[str]) -> Path:
@@ -824,10 +853,16 @@ def model_from_dict(obj: Any, *, source: str = "model") -> StateSpaceModel:
     if not isinstance(obj.get("uncertainty", {}), dict):
         raise ModelFileError(f"{source}: field 'uncertainty' must be an object")
     indicators = [m.get("indicators", {}) if isinstance(m, dict) else {} for m in obj["modes"]]
+    # the innovations form's gain and covariance are optional (older files have neither)
+    K = matrix("K", n, p) if "K" in obj else None
+    cov = matrix("innovations_covariance", p, p) if "innovations_covariance" in obj else None
+    if (K is None) != (cov is None):
+        raise ModelFileError(f"{source}: fields 'K' and 'innovations_covariance' come together; one is missing")
     try:
         return StateSpaceModel(A, B, C, D, dt=float(dt), inputs=obj["inputs"], outputs=obj["outputs"],
                                u0=u0, y0=y0, input_delay_s=din * dt, output_delay_s=dout * dt,
                                hankel_singular_values=hsv, mode_indicators=indicators,
-                               provenance=obj["provenance"], uncertainty=obj.get("uncertainty"))
+                               provenance=obj["provenance"], uncertainty=obj.get("uncertainty"),
+                               noise_gain=K, innovations_covariance=cov)
     except (ModelError, ParameterError, ValueError, TypeError) as exc:
         raise ModelFileError(f"{source}: {exc}") from None

@@ -41,13 +41,14 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import fft as sfft
 
-from ._modal import R_MAX, R_MIN, Layout, clamp, dc_gain, layout_from, markov, to_model
-from ._numerics import diff_noise_std
+from ._modal import R_MAX, R_MIN, Layout, clamp, dc_gain, fixed_entries, layout_from, markov, to_model
+from ._numerics import diff_noise_std, inverse_normal, levenberg_marquardt
+from ._predictor import Predictor
 from ._simulator import (Simulator, alike, parameter_covariance, pooled_weights, project, record_rms, rest_states,
                          row_weights, solve, start_states, weigh)
 from ._validation import check_choice
 from .data import Experiment, Records, TestInfo
-from .exceptions import ParameterError
+from .exceptions import ParameterError, RealizationError
 from .markov import markov_noise_std, noise_domain, remove_dead_times
 from .models import StateSpaceModel
 
@@ -107,7 +108,13 @@ class Refinement:
     parameters : ndarray
         The parameter vector at the optimum: per mode (slowest first) its pole parameter
         ``r`` (``z = exp(-exp(r))``; a pair also its angle), output and input vectors, then
-        the free D entries and the offsets (see :mod:`erakit._modal`).
+        the free D entries and the offsets (see :mod:`erakit._modal`); for a prediction-error
+        fit, ``K`` after the D entries (see :mod:`erakit._predictor`).
+    noise_gain : ndarray, shape (n, p), or None
+        A prediction-error fit's innovations gain ``K`` (None for an output-error fit, whose
+        residuals are simulation errors).
+    innovations_covariance : ndarray, shape (p, p), or None
+        The covariance of a prediction-error fit's one-step prediction errors.
     """
 
     model: StateSpaceModel
@@ -128,12 +135,22 @@ class Refinement:
     _record_rows: tuple[int, ...] = field(repr=False)
     _null: NDArray[np.float64] = field(repr=False)       # directions the data do not determine
     _cov_sqrt: NDArray[np.float64] = field(repr=False)   # covariance = _cov_sqrt @ _cov_sqrt.T
+    noise_gain: NDArray[np.float64] | None = None
+    innovations_covariance: NDArray[np.float64] | None = None
+
+    @property
+    def criterion(self) -> str:
+        """``"output-error"`` (simulation errors fitted) or ``"prediction-error"`` (the innovations form's
+        one-step prediction errors: a noise model fitted with the plant)."""
+        return "output-error" if self.noise_gain is None else "prediction-error"
 
     # ------------------------------------------------------------ model selection
     def parameters_per_output(self) -> NDArray[np.int64]:
         """Identifiable parameters that shape each output (a mode shared by several outputs is
-        counted once, at the first of them, so the sum is the total)."""
-        return self._layout.free_per_output()
+        counted once, at the first of them, so the sum is the total); a prediction-error fit also
+        counts the n entries of its gain's column for each output."""
+        k = self._layout.free_per_output()
+        return k if self.noise_gain is None else k + self.noise_gain.shape[0]
 
     @property
     def weights(self) -> NDArray[np.float64]:
@@ -255,7 +272,7 @@ class Refinement:
         tau, th = self.time_constant_interval()
         f, fh, z, zh = self.frequency_interval()
         return {
-            "method": "asymptotic: Gauss-Newton covariance of the output-error fit, delta method; "
+            "method": f"asymptotic: Gauss-Newton covariance of the {self.criterion} fit, delta method; "
                       "95 % = +-1.96 standard deviations",
             "fitted_records": self.domain,
             "dc_gain": g.tolist(), "dc_gain_ci95": gh.tolist(),
@@ -396,6 +413,24 @@ class FitProblem:
         """
         return _fit(self, model, budget, covariance)
 
+    def fit_innovations(self, start: Refinement | StateSpaceModel, *, gain: NDArray[np.float64] | None = None, budget: int = 100,
+                        covariance: bool = False) -> Refinement:
+        """The innovations form ``x+ = A x + B u + K e, y = C x + D u + e`` fitted by prediction-error
+        minimization, from the output-error fit ``start`` (its poles, vectors, offsets and initial
+        states; or a model, with the records' operating points and rest states) and the gain
+        ``gain`` (n, p, in ``start.model``'s state basis; default zero, where the criterion is an
+        output-error one).
+
+        The one-step prediction errors are white where the model and its noise model are right,
+        so their weighted least squares is the maximum-likelihood fit on records with coloured
+        disturbances and on records taken with a loop closed, where an output-error fit is biased
+        (the inputs then carry the noise the loop fed back). Raw records only; every record's
+        initial state is estimated. The result's BIC counts ``K`` and compares with ``start``'s.
+        """
+        if self.domain != "raw":
+            raise ParameterError("the prediction-error fit uses the raw records; use domain='raw'")
+        return _fit_innovations(self, start, gain, budget, covariance)
+
     def extend(self, ref: Refinement, *, n_candidates: int = 6) -> Growth:
         """``ref.model`` one real mode larger (see :func:`extend`)."""
         return _grow(self, ref, n_candidates, None)[None]
@@ -516,6 +551,121 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
     return Refinement(refined, float(r0 @ r0), float(r_final @ r_final), problem.domain, noise_std, cov, y0s,
                       n_eval, int(r_final.size), rms, converged, final_scale, rec_rms, theta, lay,
                       tuple(sim.sizes), null, cov_sqrt)
+
+
+def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, gain: NDArray[np.float64] | None, budget: int,
+                     covariance: bool) -> Refinement:
+    """:meth:`FitProblem.fit_innovations`: Levenberg-Marquardt on every parameter (the errors are not
+    linear in C once K is free), weighted by each output's prediction-error std (two passes, as the
+    output-error fit's), from ``start``'s parameters and ``gain``."""
+    recs = problem.records
+    dus, ys = recs.input_deviations(), recs.outputs()
+    n_exp = len(recs)
+    if isinstance(start, StateSpaceModel):
+        # a model: its modal form; the gain follows the change of state basis
+        lay0, th, _ = layout_from(start, problem.free_feedthrough(start), n_exp)
+        if gain is not None:
+            gain = _basis_change(start, to_model(th, lay0, start)) @ np.asarray(gain, dtype=float)
+        y0 = np.array([i.y0 for i in recs.tests]).ravel()
+        start = Refinement(to_model(th, lay0, start), np.nan, np.nan, "raw", np.ones(start.n_outputs), np.zeros(0),
+                           y0.reshape(n_exp, -1), 0, 0, diff_noise_std(np.vstack(ys).T, axis=1), False,
+                           np.ones((n_exp, start.n_outputs)), np.ones((n_exp, start.n_outputs)),
+                           np.concatenate([th, y0]), lay0, (), np.zeros((0, 0)), np.zeros((0, 0)))
+    model = start.model
+    p = model.n_outputs
+    lay0 = start._layout
+    lay = replace(lay0, initial_states=True, trend=problem.trend or lay0.trend)
+    n_lin = lay.n_modal + int(lay.d_mask.sum())
+    th_modal = start.parameters[:n_lin]
+    n = model.n_states
+    pred = Predictor(lay, dus, ys, model.input_delay, model.output_delay, lay.trend)
+    if start.noise_gain is not None and lay.trend == lay0.trend and gain is None:
+        theta0 = start.parameters.copy()           # a prediction-error fit, warm
+    else:
+        # the start's offsets, drifts and initial states where it fitted them
+        i_trend = n_lin + n_exp * p
+        drift = start.parameters[i_trend: i_trend + n_exp * p] if lay0.trend else np.zeros(n_exp * p if lay.trend else 0)
+        x0 = start.parameters[i_trend + lay0.n_trend:] if lay0.initial_states else rest_states(th_modal, lay, dus)
+        K0 = np.zeros((n, p)) if gain is None else np.asarray(gain, dtype=float).reshape(n, p)
+        theta0 = np.concatenate([th_modal, K0.ravel(), start.y0.ravel(), drift, x0])
+    if gain is None and start.noise_gain is None:
+        # a first gain from the simulation errors (linear least squares), kept where it predicts better
+        K0 = pred.gain_start(theta0)
+        trial = theta0.copy()
+        trial[pred.i_k: pred.i_off] = K0.ravel()
+        w = 1.0 / np.where(start.residual_rms > 0, start.residual_rms, 1.0)[:, None]
+        if np.sum((pred.residuals(trial) * w) ** 2) < np.sum((pred.residuals(theta0) * w) ** 2):
+            theta0 = trial
+    if pred.predict(theta0) is None:
+        raise RealizationError("the prediction-error fit cannot start here: the start's predictor A - K C is "
+                               "unstable or has no well-conditioned eigenvectors")
+    free = np.ones(theta0.size, bool)
+    free[:n_lin] = ~fixed_entries(th_modal, lay)
+    cols = np.flatnonzero(free)
+    scale = np.where(start.residual_rms > 0, start.residual_rms, 1.0)
+    ftol = min(1e-5, (FTOL_UNITS if covariance else FTOL_UNITS_SCREENING) / (p * sum(pred.sizes)))
+
+    def solve_pass(theta, scale, budget):
+        def fun(x):
+            th = theta.copy()
+            th[cols] = x
+            return (pred.residuals(th) / scale[:, None]).ravel()
+
+        def jac(x):
+            th = theta.copy()
+            th[cols] = x
+            J = pred.jacobian(th, cols) / scale[:, None, None]
+            return J.reshape(-1, cols.size)
+        # all parameters move here, offsets and initial states (of the data's size) among them: a step
+        # is not small against their norm, only the cost change tells convergence
+        with np.errstate(over="ignore", invalid="ignore"):
+            x, nfev = levenberg_marquardt(fun, jac, theta[cols], max_nfev=budget, ftol=ftol, xtol=1e-12, patience=3)
+        th = theta.copy()
+        th[cols] = x
+        return th, nfev
+
+    theta, n_eval = theta0, 0
+    for first in (True, False):
+        theta, nfev = solve_pass(theta, scale, max(2, budget // 3) if not first else budget)
+        n_eval += nfev
+        R = pred.residuals(theta)
+        rms = np.sqrt(np.mean(R ** 2, axis=1))
+        if first:
+            scale = np.where(rms > 0, rms, 1.0)
+    converged = nfev < max(2, budget // 3)
+    rec_rms = np.array([np.sqrt(np.mean(r ** 2, axis=1)) for r in pred.split(R)])
+    r0 = (pred.residuals(theta0) / scale[:, None]).ravel()
+    r_final = (R / scale[:, None]).ravel()
+    if covariance:
+        J = (pred.jacobian(theta, cols) / scale[:, None, None]).reshape(-1, cols.size)
+        sqrt_free, null_free = inverse_normal(J)
+    else:
+        sqrt_free, null_free = np.zeros((cols.size, 0)), np.eye(cols.size)
+    cov_sqrt = np.zeros((theta.size, sqrt_free.shape[1]))
+    cov_sqrt[cols] = sqrt_free
+    null = np.zeros((theta.size, null_free.shape[1]))
+    null[cols] = null_free
+    cov = cov_sqrt @ cov_sqrt.T if covariance else np.full((theta.size, theta.size), np.nan)
+    K = theta[pred.i_k: pred.i_off].reshape(n, p)
+    sigma = R @ R.T / R.shape[1]
+    y0s = theta[pred.i_off: pred.i_drift].reshape(n_exp, p)
+    prov = {**model.provenance, "refinement": f"prediction-error (innovations form, raw records), {n_eval} evaluations"}
+    refined = to_model(theta, lay, model, y0=y0s.mean(axis=0), provenance=prov, noise_gain=K,
+                       innovations_covariance=sigma)
+    return Refinement(refined, float(r0 @ r0), float(r_final @ r_final), "raw", rms, cov, y0s, n_eval,
+                      int(r_final.size), rms, converged, np.broadcast_to(scale, (n_exp, p)).copy(), rec_rms, theta,
+                      lay, tuple(pred.sizes), null, cov_sqrt, K, sigma)
+
+
+def _basis_change(old: StateSpaceModel, new: StateSpaceModel) -> NDArray[np.float64]:
+    """T with ``new = (T A T^-1, T B, C T^-1)`` of ``old`` (from the observability matrices)."""
+    def obs(m):
+        rows, M = [], m.C
+        for _ in range(m.n_states):
+            rows.append(M)
+            M = M @ m.A
+        return np.vstack(rows) if rows else np.zeros((0, 0))
+    return np.linalg.lstsq(obs(new), obs(old), rcond=None)[0]
 
 
 def _operating_points(problem: FitProblem, lay: Layout, model: StateSpaceModel,

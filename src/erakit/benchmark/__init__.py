@@ -13,6 +13,7 @@ from .plant import (
     COOLING_TIME_CONSTANTS_S,
     cooling_entries,
     cooling_plant,
+    simulate_closed_loop_test,
     simulate_impulse_tests,
     simulate_random_binary_test,
     simulate_staggered_test,
@@ -22,7 +23,7 @@ from .structure import STRUCTURE_DAMPING, STRUCTURE_FREQUENCIES_HZ, simulate_ham
 
 __all__ = sorted([
     "COOLING_INPUTS", "COOLING_OPERATING_POINT", "COOLING_OUTPUTS", "COOLING_TIME_CONSTANTS_S",
-    "STRUCTURE_DAMPING", "STRUCTURE_FREQUENCIES_HZ", "cooling_entries", "cooling_plant",
+    "STRUCTURE_DAMPING", "STRUCTURE_FREQUENCIES_HZ", "cooling_entries", "cooling_plant", "simulate_closed_loop_test",
     "simulate_hammer_tests", "simulate_impulse_tests", "simulate_random_binary_test", "simulate_staggered_test",
     "simulate_step_tests", "structure_model",
 ])

@@ -36,7 +36,7 @@ from ..models import StateSpaceModel
 
 __all__ = [
     "COOLING_INPUTS", "COOLING_OUTPUTS", "COOLING_OPERATING_POINT", "COOLING_TIME_CONSTANTS_S",
-    "cooling_entries", "cooling_plant", "simulate_impulse_tests", "simulate_random_binary_test",
+    "cooling_entries", "cooling_plant", "simulate_closed_loop_test", "simulate_impulse_tests", "simulate_random_binary_test",
     "simulate_staggered_test", "simulate_step_tests", "stack_channels",
 ]
 
@@ -304,6 +304,77 @@ def simulate_random_binary_test(*, level: float = 0.05, seed: int | None = 0, n_
             high = not high
             k += hold
     return _measured(model, u, amps, level, seed, "random_binary")
+
+
+def simulate_closed_loop_test(*, level: float = 0.01, load_noise: Sequence[float] = (0.3, 0.75),
+                              seed: int | None = 0, n_samples: int = 4000, dt: float = 2.0,
+                              dither: Sequence[float] = (1.0, 2.5), setpoint_steps: Sequence[float] = (2.0, 300.0),
+                              hold_s: tuple[float, float] = (300.0, 800.0), pi_gains: Sequence[float] = (-0.1, 0.02),
+                              pi_integral_s: Sequence[float] = (45.0, 85.0), output_delay_s: ArrayLike = (0.0, 0.0),
+                              operating_point: tuple[Sequence[float], Sequence[float]] | None = None,
+                              plant: StateSpaceModel | None = None) -> Experiment:
+    """A record taken with the loops closed: output i held at its set point by input i.
+
+    On the cooling plant: superheat by the valve, power by the speed. PI controllers act on the
+    measured outputs (``u = u0 + Kc (e + dt/Ti sum e)``, ``e = r - y``, the input of a sample
+    computed from that sample's measurement); each set point steps at random by up to
+    ``setpoint_steps`` about the operating point, holding each value for a random time in
+    ``hold_s``; a random binary dither of ``dither`` (input units) is added to the controller
+    outputs. Disturbances: white load noise of std ``load_noise`` (input units) entering the plant
+    with the inputs, so that it reaches the outputs coloured by the plant's dynamics, and white
+    measurement noise of std ``level`` x the largest set-point step of each output.
+
+    The inputs are correlated with past disturbances through the loop: output-error and subspace
+    fits are biased on such a record; a prediction-error fit with a noise model is not.
+    """
+    model = _discrete_plant(plant, check_positive(dt, "dt"), output_delay_s, operating_point)
+    p, q = model.n_outputs, model.n_inputs
+    loops = min(p, q)
+    if np.any(model.D):
+        raise ParameterError("the closed-loop simulation needs a strictly proper plant (D = 0): with a "
+                             "feedthrough the loop is algebraic")
+    n_samples = check_int(n_samples, "n_samples", minimum=3)
+    level = check_positive(level, "level", allow_zero=True)
+    kc, ti = (np.asarray(v, dtype=float) for v in (pi_gains, pi_integral_s))
+    amps_d, steps, load = (np.asarray(v, dtype=float) for v in (dither, setpoint_steps, load_noise))
+    if kc.shape != (loops,) or ti.shape != (loops,) or steps.shape != (loops,):
+        raise ParameterError(f"pi_gains, pi_integral_s and setpoint_steps must hold one value per loop ({loops})")
+    if amps_d.shape != (q,) or load.shape != (q,):
+        raise ParameterError(f"dither and load_noise must hold one value per input ({q})")
+    rng = np.random.default_rng(None if seed is None else seed + 104729)
+    hold = (max(1, int(hold_s[0] / dt)), max(1, int(hold_s[1] / dt)))
+    r = np.tile(model.y0[:loops], (n_samples, 1))
+    dith = np.zeros((n_samples, q))
+    for a in range(loops):
+        k = 0
+        while k < n_samples:
+            h = int(rng.integers(hold[0], hold[1] + 1))
+            r[k:k + h, a] += steps[a] * rng.uniform(-1, 1)
+            k += h
+    for j in range(q):
+        k, sign = 0, 1.0
+        while k < n_samples:
+            h = int(rng.integers(2, 12))
+            dith[k:k + h, j] = sign * amps_d[j]
+            sign, k = -sign, k + h
+    w = load[None, :] * rng.standard_normal((n_samples, q))
+    meas = level * np.abs(np.concatenate([steps, np.ones(p - loops)]))[None, :] * rng.standard_normal((n_samples, p))
+    A, B, C = model.A, model.B, model.C
+    dout = model.output_delay
+    x = np.zeros(model.n_states)
+    z = np.zeros((n_samples, p))                      # the plant's outputs before the sensor delays
+    u, y = np.zeros((n_samples, q)), np.zeros((n_samples, p))
+    s = np.zeros(loops)
+    for k in range(n_samples):
+        z[k] = C @ x
+        y[k] = z[np.maximum(k - dout, 0), np.arange(p)] + model.y0 + meas[k]
+        e = r[k] - y[k, :loops]
+        s += e
+        u[k] = model.u0 + dith[k]
+        u[k, :loops] += kc * (e + dt / ti * s)
+        x = A @ x + B @ (u[k] - model.u0 + w[k])
+    t = np.arange(n_samples) * dt
+    return Experiment(t, u, y, inputs=model.inputs, outputs=model.outputs, source="closed_loop")
 
 
 def _amplitudes(values: Sequence[float], q: int, name: str) -> NDArray[np.float64]:
