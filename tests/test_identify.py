@@ -321,6 +321,7 @@ def test_a_record_taken_in_closed_loop_gets_a_noise_model(tmp_path):
     assert ident.refinement.criterion == "prediction-error"
     assert m.noise_gain.shape == (m.n_states, 2) and m.innovations_covariance.shape == (2, 2)
     assert "noise model (innovations form, prediction error)" in ident.summary()
+    assert "fitted with the plant by prediction error" in ident.summary()
     assert any("loop closed" in w and "prediction error" in w for w in ident.warnings)
     assert step_fit(m, cooling_plant(dt=2.0)).min() > 60
     # the model file carries K; white noise is the other choice, and it is worse here
@@ -329,3 +330,25 @@ def test_a_record_taken_in_closed_loop_gets_a_noise_model(tmp_path):
     assert white.model.noise_gain is None and white.refinement.bic() > ident.refinement.bic()
     with pytest.raises(ParameterError, match="noise_model must be one of"):
         identify(e, noise_model="arma")
+
+
+def test_open_loop_records_keep_the_output_error_plant_and_gain_its_noise_model():
+    from scipy.signal import lfilter
+
+    from erakit.benchmark import simulate_random_binary_test
+    e = simulate_random_binary_test(level=0.0, seed=3, n_samples=1500)
+    rng = np.random.default_rng(3)
+    # coloured sensor noise (a first-order low pass), about 3 % of each output's swing
+    noise = lfilter([1.0], [1.0, -0.9], rng.standard_normal(e.y.shape), axis=0) * 0.03 * np.ptp(e.y, axis=0) / 2.3
+    e = Experiment(e.time, e.u, e.y + noise, inputs=e.inputs, outputs=e.outputs)
+    auto, white = identify(e), identify(e, noise_model="none")
+    # the plant is the output-error one (consistent in open loop, and it simulates best) ...
+    assert auto.refinement.criterion == "output-error"
+    np.testing.assert_array_equal(auto.model.A, white.model.A)
+    np.testing.assert_array_equal(auto.model.C, white.model.C)
+    # ... with its own noise model beside it, which whitens the errors: the innovations are smaller
+    # than the simulation errors (a 0.9 low pass leaves about 1/sqrt(1 - 0.81) = 2.3 x less)
+    assert auto.model.noise_gain is not None and white.model.noise_gain is None
+    innov = np.sqrt(np.diag(auto.model.innovations_covariance))
+    assert np.all(innov < 0.7 * auto.refinement.residual_rms)
+    assert "gain K fitted by prediction error for the output-error plant" in auto.summary()

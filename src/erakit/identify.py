@@ -233,7 +233,10 @@ class Identification:
             lines.append(f"operating point: {self.model.provenance['operating_point']}")
         if self.model.noise_gain is not None:
             std = np.sqrt(np.diag(self.model.innovations_covariance))
-            lines.append("noise model: innovations form x+ = A x + B u + K e, y = C x + D u + e (prediction error); "
+            how = ("fitted with the plant by prediction error" if self.refinement is not None
+                   and self.refinement.criterion == "prediction-error" else
+                   "its gain K fitted by prediction error for the output-error plant")
+            lines.append(f"noise model: innovations form x+ = A x + B u + K e, y = C x + D u + e, {how}; "
                          "innovations std " + ", ".join(f"{n} {v:.4g}" for n, v in zip(self.model.outputs, std)))
         lines.append(str(self.model.modes()))
         unc = self.model.uncertainty
@@ -539,8 +542,14 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
             note = f": BIC {drift.bic():.1f} against {ref.bic():.1f} without the drift"
             ref, chosen = replace(drift, model=drift.model.replace(uncertainty=drift.uncertainty())), drifting
     if general and o.noise_model != "none" and chosen.domain == "raw":
-        noise = fit_noise_model(chosen, ref, regrow=closed, forced=o.noise_model == "innovations", policy=o.policy)
-        if noise.changed:
+        forced = o.noise_model == "innovations"
+        noise = fit_noise_model(chosen, ref, regrow=closed, forced=forced, policy=o.policy)
+        if noise.changed and not (closed or forced):
+            # open loop: the output-error plant and its intervals, with its own noise model beside them
+            ref = replace(ref, model=ref.model.replace(
+                noise_gain=noise.refinement.noise_gain, innovations_covariance=noise.refinement.innovations_covariance,
+                provenance={**ref.model.provenance, "noise_model": noise.reason}))
+        elif noise.changed:
             final = chosen.fit_innovations(noise.refinement, budget=o.policy.fit_budget, covariance=True)
             reason = f"{res.order.reason}; {noise.reason}"
             res = replace(res, order=replace(res.order, order=final.model.n_states, rule="bic", reason=reason))

@@ -413,8 +413,8 @@ class FitProblem:
         """
         return _fit(self, model, budget, covariance)
 
-    def fit_innovations(self, start: Refinement | StateSpaceModel, *, gain: NDArray[np.float64] | None = None, budget: int = 100,
-                        covariance: bool = False) -> Refinement:
+    def fit_innovations(self, start: Refinement | StateSpaceModel, *, gain: NDArray[np.float64] | None = None,
+                        budget: int = 100, covariance: bool = False, plant: bool = True) -> Refinement:
         """The innovations form ``x+ = A x + B u + K e, y = C x + D u + e`` fitted by prediction-error
         minimization, from the output-error fit ``start`` (its poles, vectors, offsets and initial
         states; or a model, with the records' operating points and rest states) and the gain
@@ -426,10 +426,12 @@ class FitProblem:
         disturbances and on records taken with a loop closed, where an output-error fit is biased
         (the inputs then carry the noise the loop fed back). Raw records only; every record's
         initial state is estimated. The result's BIC counts ``K`` and compares with ``start``'s.
+        ``plant=False`` holds ``start``'s A, B, C and D and fits the noise model alone (the gain, with
+        the offsets and initial states): the output-error plant's own Kalman predictor.
         """
         if self.domain != "raw":
             raise ParameterError("the prediction-error fit uses the raw records; use domain='raw'")
-        return _fit_innovations(self, start, gain, budget, covariance)
+        return _fit_innovations(self, start, gain, budget, covariance, plant)
 
     def extend(self, ref: Refinement, *, n_candidates: int = 6) -> Growth:
         """``ref.model`` one real mode larger (see :func:`extend`)."""
@@ -553,8 +555,8 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
                       tuple(sim.sizes), null, cov_sqrt)
 
 
-def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, gain: NDArray[np.float64] | None, budget: int,
-                     covariance: bool) -> Refinement:
+def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, gain: NDArray[np.float64] | None,
+                     budget: int, covariance: bool, plant: bool = True) -> Refinement:
     """:meth:`FitProblem.fit_innovations`: Levenberg-Marquardt on every parameter (the errors are not
     linear in C once K is free), weighted by each output's prediction-error std (two passes, as the
     output-error fit's), from ``start``'s parameters and ``gain``."""
@@ -600,7 +602,7 @@ def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, g
         raise RealizationError("the prediction-error fit cannot start here: the start's predictor A - K C is "
                                "unstable or has no well-conditioned eigenvectors")
     free = np.ones(theta0.size, bool)
-    free[:n_lin] = ~fixed_entries(th_modal, lay)
+    free[:n_lin] = ~fixed_entries(th_modal, lay) & plant
     cols = np.flatnonzero(free)
     scale = np.where(start.residual_rms > 0, start.residual_rms, 1.0)
     ftol = min(1e-5, (FTOL_UNITS if covariance else FTOL_UNITS_SCREENING) / (p * sum(pred.sizes)))

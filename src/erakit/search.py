@@ -453,7 +453,10 @@ def fit_noise_model(problem: FitProblem, chosen: Refinement, *, regrow: bool = F
                     policy: SearchPolicy = SearchPolicy()) -> Selected:
     """The innovations form against the output-error fit ``chosen``: ``changed`` where it wins by BIC.
 
-    The prediction-error fit (:meth:`~erakit.refine.FitProblem.fit_innovations`) starts from
+    On open-loop records (neither ``regrow`` nor ``forced``) only the noise model is fitted, the
+    plant held (:meth:`~erakit.refine.FitProblem.fit_innovations` with ``plant=False``): output error is
+    consistent there and simulates best, and the gain gives observers and predictions their noise
+    model (the caller keeps the plant's own fit and intervals). Otherwise the prediction-error fit (:meth:`~erakit.refine.FitProblem.fit_innovations`) starts from
     ``chosen`` (its gain from a regression of its simulation errors). With ``regrow`` (records taken with a loop closed, where the
     output-error search itself is biased: it picks its orders on errors the loop made coloured
     and correlated with the inputs), the channel orders are grown again by prediction error from
@@ -465,6 +468,20 @@ def fit_noise_model(problem: FitProblem, chosen: Refinement, *, regrow: bool = F
     failures: list[str] = []
     stage("noise model (prediction error)", "evaluations")
     p, q = chosen.model.n_outputs, chosen.model.n_inputs
+    if not (regrow or forced):
+        # open loop: the output-error plant is consistent and simulates best; the noise model is
+        # fitted for it alone (its Kalman predictor), so the plant keeps its fit and its intervals
+        noise = _try_innovations(problem, chosen, failures, "the noise model of the chosen plant", plant=False)
+        if noise is None or noise.bic() >= chosen.bic():
+            why = "no prediction-error fit succeeded" if noise is None else (
+                f"white measurement noise fits better by BIC ({chosen.bic():.1f} against {noise.bic():.1f} with "
+                "a noise model)")
+            return Selected(chosen, chosen.bic(), (("noise gain", chosen.model.n_states),), why, tuple(failures),
+                            changed=False)
+        return Selected(noise, noise.bic(), (("noise gain", chosen.model.n_states),),
+                        f"a noise model (the innovations gain K of the output-error plant, by prediction error) fits "
+                        f"better by BIC ({noise.bic():.1f} against {chosen.bic():.1f} for white measurement noise)",
+                        tuple(failures))
     best = _try_innovations(problem, chosen, failures, "the chosen model")
     tried: list[Any] = [("chosen", chosen.model.n_states)]
     orders = None
@@ -535,10 +552,11 @@ def _pole_offers(problem: FitProblem, ref: Refinement, policy: SearchPolicy):
 
 
 def _try_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, failures: list[str],
-                     what: str, gain: NDArray[np.float64] | None = None, budget: int = 100) -> Refinement | None:
+                     what: str, gain: NDArray[np.float64] | None = None, budget: int = 100,
+                     plant: bool = True) -> Refinement | None:
     """``problem.fit_innovations(start)`` (a competing fit), or None with the reason kept in ``failures``."""
     try:
-        return problem.fit_innovations(start, gain=gain, budget=budget)
+        return problem.fit_innovations(start, gain=gain, budget=budget, plant=plant)
     except ErakitError as exc:
         failures.append(f"{what}: {exc}")
         return None
