@@ -283,6 +283,14 @@ def test_compare_scores_a_record_that_starts_anywhere(tmp_path, capsys):
     assert rep.read_text().startswith("<!DOCTYPE html>") and "Fit per output" in rep.read_text()
     code, out, _ = run(["compare", str(model), mid, "--initial-state", "zero"], capsys)
     assert code == 0 and "from rest" in out
+    # k-step predictions: the random binary record's noise is white, so the model carries no noise gain and
+    # predicts by simulating (said); the CSV gets the prediction columns
+    code, out, err = run(["compare", str(model), mid, "--horizon", "5", "-o", str(fit_csv)], capsys)
+    assert code == 0, err
+    assert "5-step prediction fit (no noise model: the simulation)" in out
+    assert fit_csv.read_text().splitlines()[0].endswith("superheat_predicted_5,power_predicted_5")
+    code, _, err = run(["compare", str(model), mid, "--horizon", "0"], capsys)
+    assert code == 2 and "horizon" in err and err.count("\n") == 1
 
 
 @pytest.mark.parametrize("args, match", [

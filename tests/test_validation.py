@@ -40,3 +40,27 @@ def test_compare_bad_input():
         compare(m, Experiment(np.arange(10.0), np.ones((10, 2)), np.ones((10, 2))), initial_state="guess")
     with pytest.raises(DataError, match="needs 2"):
         compare(m, Experiment(np.arange(10.0), np.ones((10, 3)), np.ones((10, 2))))
+
+
+def test_k_step_predictions_of_the_innovations_form():
+    rng = np.random.default_rng(0)
+    A = np.array([[0.95, 0.0], [0.0, 0.7]])
+    B, C, D, K = np.array([[1.0], [0.5]]), np.array([[1.0, 1.0]]), np.zeros((1, 1)), np.array([[0.4], [0.2]])
+    m = StateSpaceModel(A, B, C, D, dt=1.0, y0=[2.0], noise_gain=K, innovations_covariance=[[0.01]])
+    N = 400
+    u, e = rng.standard_normal((N, 1)), 0.1 * rng.standard_normal((N, 1))
+    x, y = np.zeros(2), np.zeros((N, 1))
+    for t in range(N):
+        y[t] = C @ x + e[t] + 2.0
+        x = A @ x + B @ u[t] + K @ e[t]
+    exp = Experiment(np.arange(N, dtype=float), u, y)
+    one = compare(m, exp, initial_state="zero", horizon=1)
+    # the one-step errors of the true model are the innovations themselves
+    np.testing.assert_allclose(exp.y - one.predicted, e, atol=1e-12)
+    # further ahead the predictions lose what the noise model knows, down to the simulation
+    far = compare(m, exp, initial_state="zero", horizon=200)
+    assert one.prediction_fit[0] > compare(m, exp, initial_state="zero", horizon=5).prediction_fit[0] > far.fit[0] - 1
+    np.testing.assert_allclose(far.predicted[250:], far.simulated[250:], atol=1e-3)   # 0.95^200: 4e-5
+    # a model without a noise gain predicts by simulating
+    plain = compare(m.replace(A=A), exp, initial_state="zero", horizon=3)
+    np.testing.assert_array_equal(plain.predicted, plain.simulated)

@@ -113,7 +113,11 @@ def _build() -> _Parser:
     p.add_argument("--time", default="time", help="time column (default 'time')")
     p.add_argument("--initial-state", default="estimate", choices=["estimate", "zero"],
                    help="estimate the record's initial state by least squares (default) or start from rest")
-    p.add_argument("-o", "--output", help="CSV file to write (time, measured and simulated outputs)")
+    p.add_argument("--horizon", type=int,
+                   help="also score the HORIZON-step-ahead predictions (through the model's noise gain K; a model "
+                        "without one predicts by simulating)")
+    p.add_argument("-o", "--output", help="CSV file to write (time, measured and simulated outputs, and the "
+                                          "predictions with --horizon)")
     p.add_argument("--report", help="also write an HTML report with the plot")
 
     p = sub.add_parser("simulate", help="simulate a model on the inputs of a CSV file")
@@ -219,6 +223,8 @@ def _finish(out, rep, html: str | None, summary: str) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from .data import Experiment, load_csv
     from .models import load_model
     from .validation import compare
@@ -232,7 +238,7 @@ def _compare(args: argparse.Namespace) -> int:
     if abs(exp.dt - model.dt) > 1e-6 * model.dt:
         raise ParameterError(f"{args.file} is sampled at dt={exp.dt:g} s but the model has dt={model.dt:g} s; "
                              "resample the record to the model's sample time")
-    cmp = compare(model, exp, initial_state=args.initial_state)
+    cmp = compare(model, exp, initial_state=args.initial_state, horizon=args.horizon)
     html = None
     if rep is not None:
         from .report import comparison_report
@@ -241,11 +247,19 @@ def _compare(args: argparse.Namespace) -> int:
     how = "initial state estimated" if args.initial_state == "estimate" else "from rest"
     summary = (f"{exp.source}: simulation fit ({how}): "
                + ", ".join(f"{n} {f:.2f} %" for n, f in zip(model.outputs, cmp.fit)))
+    if cmp.horizon is not None:
+        src = "through the noise gain K" if model.noise_gain is not None else "no noise model: the simulation"
+        summary += (f"\n{exp.source}: {cmp.horizon}-step prediction fit ({src}): "
+                    + ", ".join(f"{n} {f:.2f} %" for n, f in zip(model.outputs, cmp.prediction_fit)))
     written = []
     if out is not None:
-        names = [f"{n}_measured" for n in model.outputs] + [f"{n}_simulated" for n in model.outputs]
-        Experiment(exp.time, exp.y, cmp.simulated, inputs=names[: model.n_outputs], outputs=names[model.n_outputs:],
-                   source=str(out)).to_csv(out, time_column=args.time)
+        names = [f"{n}_measured" for n in model.outputs]
+        cols = [f"{n}_simulated" for n in model.outputs]
+        values = cmp.simulated
+        if cmp.predicted is not None:
+            cols += [f"{n}_predicted_{cmp.horizon}" for n in model.outputs]
+            values = np.hstack([cmp.simulated, cmp.predicted])
+        Experiment(exp.time, exp.y, values, inputs=names, outputs=cols, source=str(out)).to_csv(out, time_column=args.time)
         written.append(str(out))
     if rep is not None:
         from ._validation import write_atomic

@@ -428,11 +428,19 @@ def comparison_report(model: StateSpaceModel, experiment: Any, comparison: Any, 
                       title: str = "erakit: model against a record", units: Mapping[str, str] | None = None) -> str:
     """An HTML page of :func:`erakit.validation.compare`: the fit per output and the plot."""
     rows = [[n, f"{f:.2f}"] for n, f in zip(model.outputs, comparison.fit)]
+    head = ["output", "fit [%]"]
+    if getattr(comparison, "predicted", None) is not None:
+        head.append(f"{comparison.horizon}-step prediction fit [%]")
+        rows = [r + [f"{f:.2f}"] for r, f in zip(rows, comparison.prediction_fit)]
     fig = plot_experiment(experiment.time, experiment.u, experiment.y, comparison.simulated, experiment.inputs,
                           experiment.outputs, title=f"{experiment.source}: model against data",
                           fits=comparison.fit, units=units)
     note = ("<p class=\"note\">Simulation of the model on the record's inputs from an initial state estimated by "
             "least squares on the record (MATLAB compare's convention); fit = 100 (1 - ||y - yhat|| / "
             "||y - mean y||).</p>")
-    return _page(title, [("fit", "Fit per output", _table(["output", "fit [%]"], rows) + note),
+    if len(head) > 2:
+        note += ("<p class=\"note\">Predictions: each sample from the outputs measured up to "
+                 f"{comparison.horizon} samples before it, through the model's noise gain K where it has one "
+                 "(else the simulation).</p>")
+    return _page(title, [("fit", "Fit per output", _table(head, rows) + note),
                          ("plot", "Model against the data", _img(fig, f"model against {experiment.source}"))])

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ._validation import check_int
 from .data import Experiment
 from .exceptions import DataError
 from .models import StateSpaceModel
@@ -100,21 +101,34 @@ class Comparison:
         The simulated outputs (absolute, the model's operating point added).
     x0 : ndarray, shape (n,)
         The initial state estimated by least squares (zero if not estimated).
+    horizon : int or None
+        The prediction horizon asked for (samples), or None.
+    predicted : ndarray, shape (N, p), or None
+        The ``horizon``-step-ahead predictions: each sample from the outputs measured up to
+        ``horizon`` samples before it, through the model's innovations form (its noise gain
+        ``K``); a model without one (white measurement noise) predicts by simulating.
+    prediction_fit : ndarray, shape (p,), or None
+        Fit in percent per output of the predictions.
     """
 
     fit: NDArray[np.float64]
     simulated: NDArray[np.float64]
     x0: NDArray[np.float64]
+    horizon: int | None = None
+    predicted: NDArray[np.float64] | None = None
+    prediction_fit: NDArray[np.float64] | None = None
 
 
-def compare(model: StateSpaceModel, experiment: Experiment, *, initial_state: str = "estimate") -> Comparison:
+def compare(model: StateSpaceModel, experiment: Experiment, *, initial_state: str = "estimate",
+            horizon: int | None = None) -> Comparison:
     """Simulate ``model`` on a record's inputs and score it per output.
 
     The model maps ``u - u0`` to ``y - y0`` (its own operating point). With
     ``initial_state="estimate"`` (default) the state at the record's first sample is the
     least-squares fit of the free response to what the forced response leaves unexplained,
     so a record that starts anywhere is judged on the model's dynamics, not on its start;
-    ``"zero"`` starts from rest.
+    ``"zero"`` starts from rest. ``horizon`` (samples) also scores the ``horizon``-step-ahead
+    predictions (:class:`Comparison`), the predictor started from that same state.
 
     Examples
     --------
@@ -144,7 +158,34 @@ def compare(model: StateSpaceModel, experiment: Experiment, *, initial_state: st
         x0 = np.linalg.lstsq((O * w[None, :, None]).reshape(N * p, n), (rest * w).reshape(N * p), rcond=None)[0]
         forced = forced + O @ x0
     sim = forced + model.y0
-    return Comparison(fit_percent(experiment.y, sim), sim, x0)
+    if horizon is None:
+        return Comparison(fit_percent(experiment.y, sim), sim, x0)
+    k = check_int(horizon, "horizon", minimum=1)
+    pred = sim if model.noise_gain is None else _predictions(model, experiment, x0, k)
+    return Comparison(fit_percent(experiment.y, sim), sim, x0, k, pred, fit_percent(experiment.y, pred))
+
+
+def _predictions(model: StateSpaceModel, e: Experiment, x0: NDArray[np.float64], k: int) -> NDArray[np.float64]:
+    """``k``-step-ahead predictions of the innovations form: the one-step predictor's states, each
+    carried ``k - 1`` samples further on the inputs alone."""
+    if model.output_delay.any():
+        raise DataError("predictions of a model with output dead times and a noise model are not supported; "
+                        "compare its simulation (no horizon) instead")
+    aug = model.with_delays_as_states()            # input dead times as shift registers, the plant first
+    n, N = aug.n_states, e.n_samples
+    K = np.zeros((n, model.n_outputs))
+    K[: model.n_states] = model.noise_gain
+    A, B, C, D = aug.A, aug.B, aug.C, aug.D
+    v, z = e.u - model.u0, e.y - model.y0
+    X = np.zeros((N, n))                             # X[t] = x(t | t-1)
+    x = np.zeros(n)
+    x[: model.n_states] = x0
+    for t in range(N):
+        X[t] = x
+        x = A @ x + B @ v[t] + K @ (z[t] - C @ x - D @ v[t])
+    for _ in range(k - 1):                           # x(t | t-1-j) from x(t-1 | t-1-j), one sample on
+        X = np.vstack([X[:1], X[:-1] @ A.T + v[:-1] @ B.T])
+    return X @ C.T + v @ D.T + model.y0
 
 
 @dataclass(frozen=True, eq=False)
