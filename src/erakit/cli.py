@@ -75,9 +75,9 @@ def _add_identify_options(p: argparse.ArgumentParser) -> None:
                    help="estimate an offset per record (constant), also a drift (linear), or the drift where BIC "
                         "prefers it on general records (default auto)")
     p.add_argument("--noise-model", default="auto", choices=NOISE_MODELS,
-                   help="general records: white measurement noise (none), the innovations form fitted by "
-                        "prediction error (innovations: coloured disturbances, loops closed), or the better by "
-                        "BIC (default auto)")
+                   help="general records: white measurement noise (none); the plant fitted with the "
+                        "innovations form's noise model by prediction error (innovations: loops closed); or the "
+                        "output-error plant with its own noise gain where BIC prefers it (default auto)")
 
 
 def _identify_options(args: argparse.Namespace) -> IdentifyOptions:

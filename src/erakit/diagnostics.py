@@ -35,7 +35,7 @@ def identification_warnings(model: StateSpaceModel, res: EraResult, est: MarkovE
     for j, share in feedback_inputs(records):
         head = (f"{model.inputs[j]} follows the past outputs ({100 * share:.0f} % of its variance beyond what "
                 "its own past explains): the record looks taken with a loop closed")
-        if model.noise_gain is not None:
+        if str(model.provenance.get("refinement", "")).startswith("prediction-error"):
             out.append(f"{head}; the model was fitted with a noise model by prediction error, which stays "
                        "consistent there, but what the loop leaves unexcited stays uncertain (see the intervals); "
                        "a dither the controller does not see, or set-point steps, make it informative")

@@ -17,6 +17,7 @@ from typing import Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from ._progress import stage
 from ._validation import check_choice, check_int
@@ -99,10 +100,11 @@ class IdentifyOptions:
         What the noise is taken to be on general records. ``"none"``: white measurement noise (an
         output-error fit, maximum likelihood for that). ``"innovations"``: the innovations form
         ``x+ = A x + B u + K e, y = C x + D u + e``, a noise model fitted with the plant by prediction
-        error (consistent with coloured disturbances and with a loop closed); the model carries ``K``.
-        ``"auto"`` (default): the innovations form where it lowers BIC, its channel orders grown
-        again by prediction error where the records look taken in closed loop. Step and impulse
-        tests keep the output-error fit.
+        error (consistent with coloured disturbances and with a loop closed; where the records look
+        taken in closed loop its channel orders are grown again by prediction error); the model
+        carries ``K``. ``"auto"`` (default): the output-error plant, and beside it its own noise model
+        (the gain ``K`` fitted with the plant held) where that lowers BIC. Step and impulse tests keep
+        the output-error fit.
     policy : SearchPolicy
         Budgets and margins of the model-selection searches (:mod:`erakit.search`).
 
@@ -303,6 +305,16 @@ def identify(experiments: Experiment | Sequence[Experiment],
     (6, 'step')
     """
     opts = IdentifyOptions.of(options).replace(**changes)
+    # BLAS threads only contend on erakit's matrices (small, or FFT-structured where they are large:
+    # the randomized Hankel SVD), with each other and with the cores a fleet's workers share; measured
+    # by benchmarks/threads.py
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _identify(experiments, opts, validate, provenance)
+
+
+def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOptions, validate: Sequence[Experiment],
+              provenance: Mapping[str, Any] | None) -> Identification:
+    """:func:`identify` with its options resolved."""
     stage("reading the tests")
     records = _recognise(experiments, opts.method)
     general = opts.method == "okid" or (opts.method == "auto" and any(i.kind == "general" for i in records.tests))
@@ -318,6 +330,13 @@ def identify(experiments: Experiment | Sequence[Experiment],
         stage("dead times")
         est, din, dout = _dead_times(est, records)
     real = Realizations.first_of(est, est_raw, records, okid_est, opts, prov, (din, dout))
+    return _finish(records, est, est_raw, okid_est, real, opts, general, all_steps, closed, validate)
+
+
+def _finish(records: Records, est: MarkovEstimate, est_raw: MarkovEstimate, okid_est: OkidEstimate | None,
+            real: Realizations, opts: IdentifyOptions, general: bool, all_steps: bool, closed: bool,
+            validate: Sequence[Experiment]) -> Identification:
+    """The refinement and its searches, the fits, residual tests, validation and warnings."""
     res, refinement, notes = real.first, None, []
     if opts.refine and not real.noise_free:
         # a general record may start anywhere: where one does not start at rest, every record's initial
@@ -542,9 +561,12 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
             note = f": BIC {drift.bic():.1f} against {ref.bic():.1f} without the drift"
             ref, chosen = replace(drift, model=drift.model.replace(uncertainty=drift.uncertainty())), drifting
     if general and o.noise_model != "none" and chosen.domain == "raw":
+        # by default the plant stays the output-error one and gains its noise model: on the closed-loop
+        # benchmark (benchmarks/closed_loop.py) the prediction-error searches from the data still land
+        # in worse optima than output error's, though the prediction-error optimum near the truth is better
         forced = o.noise_model == "innovations"
-        noise = fit_noise_model(chosen, ref, regrow=closed, forced=forced, policy=o.policy)
-        if noise.changed and not (closed or forced):
+        noise = fit_noise_model(chosen, ref, regrow=closed and forced, forced=forced, policy=o.policy)
+        if noise.changed and not forced:
             # open loop: the output-error plant and its intervals, with its own noise model beside them
             ref = replace(ref, model=ref.model.replace(
                 noise_gain=noise.refinement.noise_gain, innovations_covariance=noise.refinement.innovations_covariance,
