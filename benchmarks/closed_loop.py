@@ -9,9 +9,9 @@ with the inputs (coloured by the plant on the outputs) and white sensor noise. S
 the identified open-loop model against the true plant over 1000 s (benchmark.md), min over the four
 channels. Rows:
 
-- erakit, default options (erakit.identify(record): the output-error plant, with its noise gain);
-- erakit with the plant fitted by prediction error (noise_model="innovations": the innovations form,
-  its channel orders grown again by prediction error);
+- erakit, default options (erakit.identify(record)): the loop is detected and the plant fitted with
+  its noise model by prediction error (its order scanned, its channels grown again);
+- erakit with white measurement noise assumed (noise_model="none": output error);
 - the references, each fitted from the true plant with the true structure (D = 0): the
   prediction-error fit started from the truth and its true Kalman gain (the issue's yardstick), and
   the output-error fit started from the truth.
@@ -47,12 +47,12 @@ def main() -> None:
     args = ap.parse_args()
     plant = cooling_plant(dt=2.0)
     K = true_gain(plant)
-    rows = {"erakit (default)": [], "erakit, noise_model='innovations'": [],
+    rows = {"erakit (default)": [], "erakit, noise_model='none'": [],
             "prediction error from the truth": [], "output error from the truth": []}
     times = {k: [] for k in rows}
     for seed in range(args.seeds):
         e = simulate_closed_loop_test(seed=seed)
-        for label, kw in (("erakit (default)", {}), ("erakit, noise_model='innovations'", {"noise_model": "innovations"})):
+        for label, kw in (("erakit (default)", {}), ("erakit, noise_model='none'", {"noise_model": "none"})):
             t0 = time.perf_counter()
             m = ek.identify(e, **kw).model
             times[label].append(time.perf_counter() - t0)
@@ -70,7 +70,7 @@ def main() -> None:
     for label, f in rows.items():
         print(f"{label:38s} median {np.median(f):7.1f} %  range {min(f):8.1f}..{max(f):6.1f}  "
               f"median time {np.median(times[label]):5.1f} s   per seed: {' '.join(f'{v:.0f}' for v in f)}")
-    for label in ("erakit (default)", "erakit, noise_model='innovations'"):
+    for label in ("erakit (default)", "erakit, noise_model='none'"):
         gap = np.median(rows["prediction error from the truth"]) - np.median(rows[label])
         print(f"{label}: median {gap:.1f} points below the prediction-error fit from the truth (target: at most 3)")
 

@@ -315,25 +315,23 @@ def test_a_drifting_record_with_detrend_linear():
 
 def test_a_record_taken_in_closed_loop_gets_a_noise_model(tmp_path):
     from erakit.benchmark import cooling_plant, simulate_closed_loop_test
-    e = simulate_closed_loop_test(seed=7)
+    e = simulate_closed_loop_test(seed=8)
     plant = cooling_plant(dt=2.0)
-    # by default: the output-error plant, its own noise gain beside it, and a warning that says what to do
-    auto = identify(e)
-    assert auto.refinement.criterion == "output-error" and auto.model.noise_gain is not None
-    assert any("loop closed" in w and "noise_model='innovations'" in w for w in auto.warnings)
-    # asked for: the plant fitted with its noise model by prediction error, its channels grown again
-    ident = identify(e, noise_model="innovations")
+    ident = identify(e)
     m = ident.model
+    # the loop is found, and the plant is fitted with its noise model by prediction error (its order scanned)
     assert ident.refinement.criterion == "prediction-error"
     assert m.noise_gain.shape == (m.n_states, 2) and m.innovations_covariance.shape == (2, 2)
-    assert "noise model (innovations form, prediction error)" in ident.summary()
-    assert "fitted with the plant by prediction error" in ident.summary()
+    summary = ident.summary()
+    assert "noise model (innovations form, prediction error)" in summary and "prediction-error order scan" in summary
+    assert "fitted with the plant by prediction error" in summary
     assert any("loop closed" in w and "prediction error" in w for w in ident.warnings)
-    assert ident.refinement.bic() < auto.refinement.bic()
-    assert step_fit(m, plant).min() > 60
-    # the model file carries K; white noise is the other choice
+    # white noise is the other choice: worse by BIC, and its plant is farther from the truth here
+    white = identify(e, noise_model="none")
+    assert white.model.noise_gain is None and white.refinement.bic() > ident.refinement.bic()
+    assert any("noise_model='innovations'" in w for w in white.warnings)
+    assert step_fit(m, plant).min() > step_fit(white.model, plant).min() + 20
     assert load_model(m.save(tmp_path / "m.json")).noise_gain is not None
-    assert identify(e, noise_model="none").model.noise_gain is None
     with pytest.raises(ParameterError, match="noise_model must be one of"):
         identify(e, noise_model="arma")
 

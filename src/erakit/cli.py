@@ -76,8 +76,8 @@ def _add_identify_options(p: argparse.ArgumentParser) -> None:
                         "prefers it on general records (default auto)")
     p.add_argument("--noise-model", default="auto", choices=NOISE_MODELS,
                    help="general records: white measurement noise (none); the plant fitted with the "
-                        "innovations form's noise model by prediction error (innovations: loops closed); or the "
-                        "output-error plant with its own noise gain where BIC prefers it (default auto)")
+                        "innovations form's noise model by prediction error (innovations); or that where a loop "
+                        "looks closed, else the output-error plant with its own noise gain, by BIC (default auto)")
 
 
 def _identify_options(args: argparse.Namespace) -> IdentifyOptions:

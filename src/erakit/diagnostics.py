@@ -41,8 +41,8 @@ def identification_warnings(model: StateSpaceModel, res: EraResult, est: MarkovE
                        "a dither the controller does not see, or set-point steps, make it informative")
         else:
             out.append(f"{head}, where an output-error model is biased by the noise the loop feeds back; identify "
-                       "with noise_model='innovations' (--noise-model innovations), open the loop for the test, "
-                       "or add a dither the controller does not see")
+                       "with noise_model='innovations' (--noise-model innovations), open the loop for the test, or "
+                       "add a dither the controller does not see")
     exact = bool(np.all(fits > 99.9999))
     for k, name in enumerate(model.outputs):
         if not resid.white[k] and not exact:  # rounding-level residuals of exact data are not noise

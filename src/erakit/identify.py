@@ -99,12 +99,14 @@ class IdentifyOptions:
     noise_model : {"auto", "none", "innovations"}
         What the noise is taken to be on general records. ``"none"``: white measurement noise (an
         output-error fit, maximum likelihood for that). ``"innovations"``: the innovations form
-        ``x+ = A x + B u + K e, y = C x + D u + e``, a noise model fitted with the plant by prediction
+        ``x+ = A x + B u + K e, y = C x + D u + e``, the plant fitted with its noise model by prediction
         error (consistent with coloured disturbances and with a loop closed; where the records look
-        taken in closed loop its channel orders are grown again by prediction error); the model
-        carries ``K``. ``"auto"`` (default): the output-error plant, and beside it its own noise model
-        (the gain ``K`` fitted with the plant held) where that lowers BIC. Step and impulse tests keep
-        the output-error fit.
+        taken in closed loop, its order is scanned and its channel orders grown again by prediction
+        error); the model carries ``K``. ``"auto"`` (default): that where the records look taken in
+        closed loop (output error is biased there) and BIC prefers it; on open-loop records the
+        output-error plant (consistent, it simulates best) with its own noise model beside it (the
+        gain ``K`` fitted with the plant held) where that lowers BIC. Step and impulse tests keep the
+        output-error fit.
     policy : SearchPolicy
         Budgets and margins of the model-selection searches (:mod:`erakit.search`).
 
@@ -561,12 +563,14 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
             note = f": BIC {drift.bic():.1f} against {ref.bic():.1f} without the drift"
             ref, chosen = replace(drift, model=drift.model.replace(uncertainty=drift.uncertainty())), drifting
     if general and o.noise_model != "none" and chosen.domain == "raw":
-        # by default the plant stays the output-error one and gains its noise model: on the closed-loop
-        # benchmark (benchmarks/closed_loop.py) the prediction-error searches from the data still land
-        # in worse optima than output error's, though the prediction-error optimum near the truth is better
+        # open loop: the output-error plant (consistent, it simulates best) gains its own noise model;
+        # closed loop or asked for: the plant is fitted with it by prediction error, and where the loop
+        # was closed its order and channels are searched again by prediction error
         forced = o.noise_model == "innovations"
-        noise = fit_noise_model(chosen, ref, regrow=closed and forced, forced=forced, policy=o.policy)
-        if noise.changed and not forced:
+        plant = forced or closed
+        noise = fit_noise_model(chosen, ref, regrow=closed, forced=forced, policy=o.policy,
+                                realize=lambda n: real.at(n).model)
+        if noise.changed and not plant:
             # open loop: the output-error plant and its intervals, with its own noise model beside them
             ref = replace(ref, model=ref.model.replace(
                 noise_gain=noise.refinement.noise_gain, innovations_covariance=noise.refinement.innovations_covariance,

@@ -450,6 +450,7 @@ def absorbed_dead_times(ref: Refinement, *, policy: SearchPolicy = SearchPolicy(
 
 
 def fit_noise_model(problem: FitProblem, chosen: Refinement, *, regrow: bool = False, forced: bool = False,
+                    realize: Callable[[int], StateSpaceModel] | None = None,
                     policy: SearchPolicy = SearchPolicy()) -> Selected:
     """The innovations form against the output-error fit ``chosen``: ``changed`` where it wins by BIC.
 
@@ -484,6 +485,12 @@ def fit_noise_model(problem: FitProblem, chosen: Refinement, *, regrow: bool = F
                         tuple(failures))
     best = _try_innovations(problem, chosen, failures, "the chosen model")
     tried: list[Any] = [("chosen", chosen.model.n_states)]
+    order_note = ""
+    if regrow and realize is not None:
+        scan = _scan_innovations(problem, chosen, realize, failures, tried, policy)
+        if scan is not None and (best is None or scan.bic() < best.bic()):
+            best = scan
+            order_note = f", order {scan.model.n_states} by a prediction-error order scan"
     orders = None
     if regrow and best is not None and 1 < p * q <= policy.noise_channels:
         orders = np.ones((p, q), dtype=np.int64)
@@ -518,12 +525,44 @@ def fit_noise_model(problem: FitProblem, chosen: Refinement, *, regrow: bool = F
             f"white measurement noise (output error) fits better by BIC ({chosen.bic():.1f} against "
             f"{best.bic():.1f} with a noise model)")
         return Selected(chosen, chosen.bic(), tuple(tried), why, tuple(failures), changed=False)
-    how = f", channel orders {orders.tolist()} (outputs by rows) grown again by prediction error" if orders is not None else ""
+    how = order_note + (f", channel orders {orders.tolist()} (outputs by rows) grown again by prediction error"
+                        if orders is not None else "")
     verdict = "asked for" if forced and best.bic() >= chosen.bic() else "fits better by BIC"
     return Selected(best, best.bic(), tuple(tried),
                     f"a noise model (innovations form, prediction error) {verdict} ({best.bic():.1f} against "
                     f"{chosen.bic():.1f} for white measurement noise){how}", tuple(failures),
                     channel_orders=orders)
+
+
+def _scan_innovations(problem: FitProblem, chosen: Refinement, realize: Callable[[int], StateSpaceModel],
+                      failures: list[str], tried: list[Any], policy: SearchPolicy) -> Refinement | None:
+    """Prediction-error fits of ERA's realizations from order 1 up, while BIC falls (``climb_patience``
+    rises in a row end it, ``climb_span`` orders at most): each realization refined by output error for
+    a few evaluations (to find its basin), then with its noise model. Where the loop was closed, the
+    output-error order scan chose on biased errors; its choice is one start, these are the others."""
+    weighted = problem.weighted(chosen.weights)
+    best, rises, last = None, 0, np.inf
+    for n in range(1, policy.climb_span + 1):
+        try:
+            start = realize(n)
+        except ErakitError as exc:
+            failures.append(f"order {n}: {exc}")
+            break
+        if start.n_states < n:
+            break                             # the Hankel matrix holds no more states
+        oe = _try_fit(weighted, start, failures, f"order {n}", budget=3 * policy.race_budget)
+        r = None if oe is None else _try_innovations(problem, oe, failures, f"order {n}", budget=6 * policy.race_budget)
+        tried.append(("prediction error, order", n))
+        if r is None or problem.unresolved(r.model, policy.slowest_mode):
+            continue
+        bic = r.bic()
+        if best is None or bic < best.bic():
+            best = r
+        rises = rises + 1 if bic >= last else 0
+        last = bic
+        if rises >= policy.climb_patience:
+            break
+    return best
 
 
 def _pole_offers(problem: FitProblem, ref: Refinement, policy: SearchPolicy):
