@@ -10,7 +10,7 @@ the identified open-loop model against the true plant over 1000 s (benchmark.md)
 channels. Rows:
 
 - erakit, default options (erakit.identify(record)): the loop is detected and the plant fitted with
-  its noise model by prediction error (its order scanned, its channels grown again);
+  its noise model by prediction error (its order scanned by prediction error);
 - erakit with white measurement noise assumed (noise_model="none": output error);
 - the references, each fitted from the true plant with the true structure (D = 0): the
   prediction-error fit started from the truth and its true Kalman gain (the issue's yardstick), and

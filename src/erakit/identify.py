@@ -101,9 +101,9 @@ class IdentifyOptions:
         output-error fit, maximum likelihood for that). ``"innovations"``: the innovations form
         ``x+ = A x + B u + K e, y = C x + D u + e``, the plant fitted with its noise model by prediction
         error (consistent with coloured disturbances and with a loop closed; where the records look
-        taken in closed loop, its order is scanned and its channel orders grown again by prediction
-        error); the model carries ``K``. ``"auto"`` (default): that where the records look taken in
-        closed loop (output error is biased there) and BIC prefers it; on open-loop records the
+        taken in closed loop, its order is scanned by prediction error); the model carries ``K``.
+        ``"auto"`` (default): that where the records look taken in closed loop (output error is
+        biased there) and BIC prefers it; on open-loop records the
         output-error plant (consistent, it simulates best) with its own noise model beside it (the
         gain ``K`` fitted with the plant held) where that lowers BIC. Step and impulse tests keep the
         output-error fit.
@@ -568,7 +568,7 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
         # was closed its order and channels are searched again by prediction error
         forced = o.noise_model == "innovations"
         plant = forced or closed
-        noise = fit_noise_model(chosen, ref, regrow=closed, forced=forced, policy=o.policy,
+        noise = fit_noise_model(chosen, ref, closed_loop=closed, forced=forced, policy=o.policy,
                                 realize=lambda n: real.at(n).model)
         if noise.changed and not plant:
             # open loop: the output-error plant and its intervals, with its own noise model beside them

@@ -9,9 +9,9 @@ the records, the fitted domain and the weights, with ``fit``, ``weighted``, ``ex
 - :func:`walk_dead_times`: every dead time settled by likelihood, one sample at a time;
 - :func:`grow_channels`: a transfer-function-matrix model (poles of its own per channel)
   grown by BIC, and :func:`compete_channels`, which lets it compete with the shared modes;
-- :func:`fit_noise_model`: the innovations form (a noise model fitted with the plant by
-  prediction error) against the output-error choice, its channel orders grown again where the
-  loop was closed.
+- :func:`fit_noise_model`: the innovations form (a noise model, fitted by prediction error)
+  against the output-error choice: the gain alone for an open-loop plant, the plant with it
+  (and an order scan by prediction error) where the loop was closed.
 
 Every search returns a :class:`Selected` record: the fit it chose, its BIC, what it
 tried, why, and why candidates failed. The budgets, margins and spans are the fields of
@@ -87,9 +87,6 @@ class SearchPolicy:
         With ``structure="auto"``, per-channel models compete only up to this many channels
         (outputs x inputs): beyond, a transfer-function matrix is not a model anyone designs
         on, and it costs a pole per channel.
-    noise_channels : int
-        :func:`fit_noise_model` regrows the channel orders by prediction error (one fit per channel
-        and round) only up to this many channels; beyond, it refits the output-error choice alone.
     slowest_mode : float
         On general records, a candidate with a real mode slower than this many times the longest
         record is no candidate: such a mode fits a drift or an offset, not dynamics the record shows
@@ -117,7 +114,6 @@ class SearchPolicy:
     max_channels: int = 16
     poles_per_channel: int = 3
     slowest_mode: float = 10.0
-    noise_channels: int = 4
 
 
 @dataclass(frozen=True, eq=False)
@@ -449,27 +445,24 @@ def absorbed_dead_times(ref: Refinement, *, policy: SearchPolicy = SearchPolicy(
             if tau < policy.fast_pole_samples * m.dt and delay[a, j] > 0]
 
 
-def fit_noise_model(problem: FitProblem, chosen: Refinement, *, regrow: bool = False, forced: bool = False,
+def fit_noise_model(problem: FitProblem, chosen: Refinement, *, closed_loop: bool = False, forced: bool = False,
                     realize: Callable[[int], StateSpaceModel] | None = None,
                     policy: SearchPolicy = SearchPolicy()) -> Selected:
     """The innovations form against the output-error fit ``chosen``: ``changed`` where it wins by BIC.
 
-    On open-loop records (neither ``regrow`` nor ``forced``) only the noise model is fitted, the
+    On open-loop records (neither ``closed_loop`` nor ``forced``) only the noise model is fitted, the
     plant held (:meth:`~erakit.refine.FitProblem.fit_innovations` with ``plant=False``): output error is
     consistent there and simulates best, and the gain gives observers and predictions their noise
-    model (the caller keeps the plant's own fit and intervals). Otherwise the prediction-error fit (:meth:`~erakit.refine.FitProblem.fit_innovations`) starts from
-    ``chosen`` (its gain from a regression of its simulation errors). With ``regrow`` (records taken with a loop closed, where the
-    output-error search itself is biased: it picks its orders on errors the loop made coloured
-    and correlated with the inputs), the channel orders are grown again by prediction error from
-    one pole per channel (each channel of the refitted model reduced on its own,
-    :func:`~erakit.reduction.channel_model`): each round tries one more pole in every channel and
-    keeps the best where BIC falls. Up to ``noise_channels`` channels; the outputs share the gain, so every
-    candidate is a whole fit. ``forced``: the best prediction-error fit, whatever BIC says.
+    model (the caller keeps the plant's own fit and intervals). Otherwise the plant is fitted with its
+    noise model by prediction error, from ``chosen`` (its gain from a regression of its simulation
+    errors); with ``closed_loop`` (records taken with a loop closed, where the output-error search itself
+    is biased: it picks its order on errors the loop made coloured and correlated with the inputs)
+    also from ``realize(n)`` (ERA's realization of order n), an order scan by prediction error, and the
+    lowest BIC stays. ``forced``: the best prediction-error fit, whatever BIC says.
     """
     failures: list[str] = []
     stage("noise model (prediction error)", "evaluations")
-    p, q = chosen.model.n_outputs, chosen.model.n_inputs
-    if not (regrow or forced):
+    if not (closed_loop or forced):
         # open loop: the output-error plant is consistent and simulates best; the noise model is
         # fitted for it alone (its Kalman predictor), so the plant keeps its fit and its intervals
         noise = _try_innovations(problem, chosen, failures, "the noise model of the chosen plant", plant=False)
@@ -486,52 +479,20 @@ def fit_noise_model(problem: FitProblem, chosen: Refinement, *, regrow: bool = F
     best = _try_innovations(problem, chosen, failures, "the chosen model")
     tried: list[Any] = [("chosen", chosen.model.n_states)]
     order_note = ""
-    if regrow and realize is not None:
+    if closed_loop and realize is not None:
         scan = _scan_innovations(problem, chosen, realize, failures, tried, policy)
         if scan is not None and (best is None or scan.bic() < best.bic()):
             best = scan
             order_note = f", order {scan.model.n_states} by a prediction-error order scan"
-    orders = None
-    if regrow and best is not None and 1 < p * q <= policy.noise_channels:
-        orders = np.ones((p, q), dtype=np.int64)
-        grown = _try_innovations(problem, channel_model(best.model, orders), failures, "one pole per channel")
-        tried.append(orders.tolist())
-        cap = max(policy.poles_per_channel * p * q, best.model.n_states)
-        while grown is not None and orders.sum() < cap:
-            offers = []
-            for added, start, gain in _pole_offers(problem, grown, policy):
-                o2 = orders.copy()
-                for a, j in added:
-                    o2[a, j] += 1
-                if o2.sum() > cap:
-                    continue
-                tried.append(o2.tolist())
-                r = _try_innovations(problem, start, failures, f"orders {o2.tolist()}", gain=gain,
-                                     budget=3 * policy.race_budget)
-                if r is not None and not problem.unresolved(r.model, policy.slowest_mode):
-                    offers.append((r.bic(), o2, r))
-            if not offers:
-                break
-            bic, o2, r = min(offers, key=lambda t: t[0])
-            if bic >= grown.bic():
-                break
-            orders, grown = o2, r
-        if grown is not None and grown.bic() < best.bic():
-            best = grown
-        else:
-            orders = None
     if best is None or (best.bic() >= chosen.bic() and not forced):
         why = "no prediction-error fit succeeded" if best is None else (
             f"white measurement noise (output error) fits better by BIC ({chosen.bic():.1f} against "
             f"{best.bic():.1f} with a noise model)")
         return Selected(chosen, chosen.bic(), tuple(tried), why, tuple(failures), changed=False)
-    how = order_note + (f", channel orders {orders.tolist()} (outputs by rows) grown again by prediction error"
-                        if orders is not None else "")
     verdict = "asked for" if forced and best.bic() >= chosen.bic() else "fits better by BIC"
     return Selected(best, best.bic(), tuple(tried),
                     f"a noise model (innovations form, prediction error) {verdict} ({best.bic():.1f} against "
-                    f"{chosen.bic():.1f} for white measurement noise){how}", tuple(failures),
-                    channel_orders=orders)
+                    f"{chosen.bic():.1f} for white measurement noise){order_note}", tuple(failures))
 
 
 def _scan_innovations(problem: FitProblem, chosen: Refinement, realize: Callable[[int], StateSpaceModel],
@@ -563,31 +524,6 @@ def _scan_innovations(problem: FitProblem, chosen: Refinement, realize: Callable
         if rises >= policy.climb_patience:
             break
     return best
-
-
-def _pole_offers(problem: FitProblem, ref: Refinement, policy: SearchPolicy):
-    """``ref``'s model with one more real pole in a channel, as ``(added, start, gain)`` for every channel
-    (``added`` names it), the gain with a zero row for the new state. The pole and its output
-    coefficient are placed as :meth:`~erakit.refine.FitProblem.extend_channels` places them on the
-    output-error fit at ``ref``'s poles (a cheap, good enough first guess: the prediction-error fit
-    then moves everything)."""
-    at_poles = problem.weighted(ref.residual_rms).fit(ref.model, budget=1)
-    m, K = ref.model, ref.noise_gain
-    offers = problem.extend_channels(at_poles)
-    p, q = m.n_outputs, m.n_inputs
-    groups = [[(a, j)] for a in range(p) for j in range(q)]
-    for added in groups:
-        n_new = len(added)
-        A = np.zeros((m.n_states + n_new, m.n_states + n_new))
-        A[:m.n_states, :m.n_states] = m.A
-        B, C = [m.B], [m.C]
-        for i, key in enumerate(added):
-            g = offers[key].model
-            A[m.n_states + i, m.n_states + i] = g.A[-1, -1]
-            B.append(g.B[-1:])
-            C.append(g.C[:, -1:])
-        start = m.replace(A=A, B=np.vstack(B), C=np.hstack(C))
-        yield added, start, np.vstack([K, np.zeros((n_new, K.shape[1]))])
 
 
 def _try_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, failures: list[str],
