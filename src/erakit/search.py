@@ -498,12 +498,15 @@ def fit_noise_model(problem: FitProblem, chosen: Refinement, *, closed_loop: boo
 def _scan_innovations(problem: FitProblem, chosen: Refinement, realize: Callable[[int], StateSpaceModel],
                       failures: list[str], tried: list[Any], policy: SearchPolicy) -> Refinement | None:
     """Prediction-error fits of ERA's realizations from order 1 up, while BIC falls (``climb_patience``
-    rises in a row end it, ``climb_span`` orders at most): each realization refined by output error for
-    a few evaluations (to find its basin), then with its noise model. Where the loop was closed, the
-    output-error order scan chose on biased errors; its choice is one start, these are the others."""
+    rises in a row end it; at most ``climb_span`` orders and two above ``chosen``'s): each realization
+    refined by output error for a few evaluations (to find its basin), then with its noise model.
+    Where the loop was closed, the output-error order scan chose on biased errors; its choice is one
+    start, these are the others."""
     weighted = problem.weighted(chosen.weights)
     best, rises, last = None, 0, np.inf
-    for n in range(1, policy.climb_span + 1):
+    # no further than two orders above the output-error choice: each candidate is a whole fit of every
+    # parameter, and the loop's bias inflates output error's order rather than shrinking it
+    for n in range(1, min(policy.climb_span, chosen.model.n_states + 2) + 1):
         try:
             start = realize(n)
         except ErakitError as exc:

@@ -190,7 +190,8 @@ def _predictions(model: StateSpaceModel, e: Experiment, x0: NDArray[np.float64],
 
 @dataclass(frozen=True, eq=False)
 class ResidualTests:
-    """Whiteness and input cross-correlation of the simulation residuals.
+    """Whiteness and input cross-correlation of the residuals (simulation errors, or a noise model's one-step
+    prediction errors).
 
     Attributes
     ----------
@@ -227,6 +228,9 @@ def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
                    lags: int = 20, domain: str = "raw") -> ResidualTests:
     """Residual analysis over one or more records (residuals of each record pooled by lag).
 
+    The residuals are the simulation errors; for a model with a noise gain (the innovations form)
+    its one-step prediction errors, which are the ones that should be white.
+
     Parameters
     ----------
     operating_points : sequence of (u0, y0), optional
@@ -247,7 +251,11 @@ def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
     N = 0
     for e, (u0, y0) in zip(exps, ops):
         du = e.u - np.asarray(u0, dtype=float)
-        r = e.y - (model.simulate(du, deviation=True) + np.asarray(y0, dtype=float))
+        if model.noise_gain is not None and not model.output_delay.any():
+            at = model.replace(u0=u0, y0=y0)
+            r = e.y - _predictions(at, e, compare(at, e).x0, 1)
+        else:
+            r = e.y - (model.simulate(du, deviation=True) + np.asarray(y0, dtype=float))
         if domain == "differenced":
             r, du = np.diff(r, axis=0), np.diff(du, axis=0)
         r = r - r.mean(axis=0)
