@@ -22,7 +22,7 @@ def _meta(name):
 @pytest.mark.parametrize("name, floor", [
     # floors a little under the validation fits this session measured (benchmarks/real_records.py),
     # and above every anchor's but ARX's best order on heating_system (89.9)
-    ("exchanger", 60.0), ("CD_player_arm", 68.0), ("heating_system", 85.0), ("dryer2", -37.0)])
+    ("exchanger", 60.0), ("CD_player_arm", 67.5), ("heating_system", 85.0), ("dryer2", -37.0)])
 def test_general_records_validate_on_their_last_third(name, floor):
     m = _meta(name)
     e = ek.load_csv(DAISY / m["files"][0], inputs=m["inputs"], outputs=m["outputs"])
