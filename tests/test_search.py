@@ -15,7 +15,8 @@ from erakit.exceptions import RealizationError
 from erakit.models import coupled_groups
 from erakit.order import OrderChoice
 from erakit.refine import Growth, bic_per_output
-from erakit.search import SearchPolicy, compete_channels, grow_channels, scan_orders, walk_dead_times
+from erakit.search import (SearchPolicy, compete_channels, fit_noise_model, grow_channels, scan_orders,
+                           walk_dead_times)
 
 N_RES = 2000  # residuals of every stub fit
 
@@ -321,3 +322,56 @@ def test_channels_compete_with_shared_modes_by_bic():
     assert not lose.changed and lose.refinement is lose_shared and "shared modes fit better" in lose.reason
     forced = compete_channels(problem, lose_shared, forced=True)
     assert forced.changed and "asked for" in forced.reason
+
+
+class NoiseProblem:
+    """Prediction-error fits whose rms is set by hand per order; output-error fits keep the start's rms."""
+
+    def __init__(self, pem_rms, oe_rms=1.0, fail=()):
+        self.pem_rms, self.oe_rms, self.fail, self.calls = pem_rms, oe_rms, set(fail), []
+
+    def weighted(self, w):
+        return self
+
+    def unresolved(self, model, factor):
+        return []
+
+    def fit(self, model, **kw):
+        return StubFit(model, np.full(2, self.oe_rms), np.full(2, 2 * model.n_states))
+
+    def fit_innovations(self, start, *, gain=None, budget=100, covariance=False, plant=True):
+        model = getattr(start, "model", start)
+        self.calls.append((model.n_states, plant))
+        if model.n_states in self.fail:
+            raise RealizationError("unstable predictor")
+        # the gain adds n parameters per output; a held plant keeps its own
+        return StubFit(model, np.full(2, self.pem_rms[model.n_states]), np.full(2, 3 * model.n_states))
+
+
+def test_noise_model_open_loop_holds_the_plant_and_keeps_the_lower_bic():
+    chosen = StubFit(diag_model(4), np.full(2, 1.0), np.full(2, 8))
+    prob = NoiseProblem({4: 0.5})
+    sel = fit_noise_model(prob, chosen)
+    assert sel.changed and prob.calls == [(4, False)] and "gain K of the output-error plant" in sel.reason
+    # white noise wins where the gain buys too little
+    sel = fit_noise_model(NoiseProblem({4: 0.999}), chosen)
+    assert not sel.changed and sel.refinement is chosen and "white measurement noise" in sel.reason
+
+
+def test_noise_model_closed_loop_scans_orders_by_prediction_error():
+    chosen = StubFit(diag_model(6), np.full(2, 1.0), np.full(2, 12))
+    # BIC by order: falls to order 3, then rises twice in a row (patience 2): orders 4 and 5 end the scan
+    rms = {1: 0.70, 2: 0.55, 3: 0.50, 4: 0.52, 5: 0.53, 6: 0.60, 7: 0.40}
+    prob = NoiseProblem(rms, fail={2})
+    sel = fit_noise_model(prob, chosen, closed_loop=True, realize=diag_model)
+    assert sel.changed and sel.refinement.model.n_states == 3 and "order 3 by a prediction-error order scan" in sel.reason
+    assert [n for n, plant in prob.calls] == [6, 1, 2, 3, 4, 5] and all(plant for _, plant in prob.calls)
+    assert any("order 2: unstable predictor" in f for f in sel.failures)
+    # never further than two orders above the output-error choice (order 7 is not tried)
+    prob = NoiseProblem({n: 0.9 - 0.05 * n for n in range(1, 8)})
+    fit_noise_model(prob, StubFit(diag_model(3), np.full(2, 1.0), np.full(2, 6)), closed_loop=True, realize=diag_model)
+    assert max(n for n, _ in prob.calls) == 5
+    # forced: the best prediction-error fit even where white noise has the lower BIC
+    worse = NoiseProblem({6: 1.2})
+    assert not fit_noise_model(worse, chosen).changed
+    assert fit_noise_model(worse, chosen, forced=True).changed

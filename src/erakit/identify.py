@@ -332,13 +332,6 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
         stage("dead times")
         est, din, dout = _dead_times(est, records)
     real = Realizations.first_of(est, est_raw, records, okid_est, opts, prov, (din, dout))
-    return _finish(records, est, est_raw, okid_est, real, opts, general, all_steps, closed, validate)
-
-
-def _finish(records: Records, est: MarkovEstimate, est_raw: MarkovEstimate, okid_est: OkidEstimate | None,
-            real: Realizations, opts: IdentifyOptions, general: bool, all_steps: bool, closed: bool,
-            validate: Sequence[Experiment]) -> Identification:
-    """The refinement and its searches, the fits, residual tests, validation and warnings."""
     res, refinement, notes = real.first, None, []
     if opts.refine and not real.noise_free:
         # a general record may start anywhere: where one does not start at rest, every record's initial
@@ -540,7 +533,9 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     """The searches on ``problem`` (:func:`_select`); on general records at rest also with their initial
     states estimated (a nonlinear plant may be better linearized about where the fit puts it), the
     lower BIC kept; with ``detrend="auto"`` the chosen fit once more with a drift per record, kept where
-    BIC prefers it. The model's provenance says what of the records' levels was estimated.
+    BIC prefers it; on general records the noise model (:func:`~erakit.search.fit_noise_model`, the
+    plant refitted with it where ``closed`` or asked for). The model's provenance says what of the
+    records' levels was estimated.
 
     The drift is weighed on the chosen model rather than searched for from the start: on measured
     records with coloured disturbances, searches with every extra freedom pick what the white-noise
