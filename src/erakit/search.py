@@ -535,6 +535,6 @@ def _try_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, f
     """``problem.fit_innovations(start)`` (a competing fit), or None with the reason kept in ``failures``."""
     try:
         return problem.fit_innovations(start, gain=gain, budget=budget, plant=plant)
-    except ErakitError as exc:
+    except (ErakitError, np.linalg.LinAlgError) as exc:     # a numerical failure is this candidate's, not the search's
         failures.append(f"{what}: {exc}")
         return None

@@ -183,7 +183,8 @@ def _predictions(model: StateSpaceModel, e: Experiment, x0: NDArray[np.float64],
     for t in range(N):
         X[t] = x
         x = A @ x + B @ v[t] + K @ (z[t] - C @ x - D @ v[t])
-    for _ in range(k - 1):                           # x(t | t-1-j) from x(t-1 | t-1-j), one sample on
+    for _ in range(min(k, N) - 1):                   # x(t | t-1-j) from x(t-1 | t-1-j), one sample on;
+        # beyond the record's length every prediction starts from the first state: no more to do
         X = np.vstack([X[:1], X[:-1] @ A.T + v[:-1] @ B.T])
     return X @ C.T + v @ D.T + model.y0
 
