@@ -61,6 +61,9 @@ def test_k_step_predictions_of_the_innovations_form():
     far = compare(m, exp, initial_state="zero", horizon=200)
     assert one.prediction_fit[0] > compare(m, exp, initial_state="zero", horizon=5).prediction_fit[0] > far.fit[0] - 1
     np.testing.assert_allclose(far.predicted[250:], far.simulated[250:], atol=1e-3)   # 0.95^200: 4e-5
+    # a horizon beyond the record is the record's length (and costs no more)
+    np.testing.assert_array_equal(compare(m, exp, initial_state="zero", horizon=10 ** 12).predicted,
+                                  compare(m, exp, initial_state="zero", horizon=N).predicted)
     # a model without a noise gain predicts by simulating
     plain = compare(m.replace(A=A), exp, initial_state="zero", horizon=3)
     np.testing.assert_array_equal(plain.predicted, plain.simulated)
