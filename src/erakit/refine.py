@@ -418,8 +418,9 @@ class FitProblem:
         """The innovations form ``x+ = A x + B u + K e, y = C x + D u + e`` fitted by prediction-error
         minimization, from the output-error fit ``start`` (its poles, vectors, offsets and initial
         states; or a model, with the records' operating points and rest states) and the gain
-        ``gain`` (n, p, in ``start.model``'s state basis; default zero, where the criterion is an
-        output-error one).
+        ``gain`` (n, p, in ``start.model``'s state basis; by default the least-squares fit of the
+        start's simulation errors by the gain, where that predicts better than none; a prediction-error
+        fit as ``start`` is continued from its own gain).
 
         The one-step prediction errors are white where the model and its noise model are right,
         so their weighted least squares is the maximum-likelihood fit on records with coloured
