@@ -161,6 +161,12 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
                                   title=f"H(0), {er.rows} x {er.cols} blocks ({er.svd_method} SVD)")
     sv_html = (_img(fig_sv.figure, "Hankel singular values") +
                f"<p><b>Order {er.order.order}</b> ({html.escape(er.order.rule)}): {html.escape(er.order.reason)}.</p>")
+    if "operating_point" in model.provenance:
+        sv_html += f"<p><b>Operating point</b>: {html.escape(str(model.provenance['operating_point']))}.</p>"
+    if model.noise_gain is not None:
+        # the same line the summary prints: how the noise model was fitted, and its innovations' std
+        line = next((ln for ln in ident.summary().splitlines() if ln.startswith("noise model:")), "")
+        sv_html += f"<p><b>Noise model</b>: {html.escape(line.removeprefix('noise model: '))}.</p>"
     sections.append(("singular-values", "Hankel singular values and order", sv_html))
     from .era import stabilization_diagram
     stab = stabilization_diagram(er.markov, er.rows, er.cols, max_order=min(30, 2 * er.order.order + 10),
