@@ -371,3 +371,18 @@ def test_white_noise_keeps_the_output_error_fit():
     assert not sel.changed and "white measurement noise" in sel.reason
     forced = fit_noise_model(problem, ident.refinement, forced=True)
     assert forced.changed and forced.refinement.bic() > ident.refinement.bic()
+
+
+def test_predictor_recursion_of_a_pair_with_a_tiny_imaginary_part():
+    # eig returns a near-repeated real pole as a complex pair with imaginary parts of 1e-13: only one
+    # member is run, and it must count twice, as for any pair (the sample loop is the reference)
+    from erakit._modal import layout_from
+    from erakit._predictor import Predictor
+    from erakit.benchmark import cooling_plant
+    lay, _, _ = layout_from(cooling_plant(dt=2.0), np.zeros((2, 2), bool), 1, initial_states=True)
+    pr = Predictor(lay, [np.zeros((60, 2))], [np.zeros((60, 2))], [0, 0], [0, 0], False)
+    Ab = np.array([[0.9, -3e-13], [3e-13, 0.9]])
+    G, x0 = np.random.default_rng(0).standard_normal((3, 2, 60)), np.ones((3, 2))
+    modal = pr._modes(Ab)
+    assert modal[0] == "modal"
+    np.testing.assert_allclose(pr._filter(modal, G, x0), pr._filter(("direct", Ab), G, x0), atol=1e-12)

@@ -100,10 +100,10 @@ class Predictor:
         if np.linalg.cond(V) > MAX_CONDITION:
             return ("direct", Ab)
         Vi = np.linalg.inv(V)
-        # a pair's partner carries the conjugate state (real forcing, real initial state): run one of them
+        # a pair's partner carries the conjugate state (real forcing, real initial state): run the member
+        # with the positive imaginary part, twice; a real eigenvalue (exactly real from LAPACK) once
         keep = lam.imag >= 0
-        real = np.abs(lam.imag) <= 1e-12 * np.maximum(np.abs(lam), 1e-300)
-        w = np.where(real, 1.0, 2.0)[keep]
+        w = np.where(lam.imag[keep] > 0, 2.0, 1.0)
         return ("modal", lam[keep], V[:, keep], Vi[keep], w)
 
     @staticmethod
@@ -129,10 +129,11 @@ class Predictor:
                 xi[:, i] = signal.lfilter([0.0, 1.0], [1.0, -l], Gm[:, i], axis=-1, zi=x0m[:, i: i + 1])[0]
         return ((V * w if C is None else (C @ V) * w) @ xi).real
 
-    def predict(self, th):
-        """Per record: the states ``x^`` (n, T), the prediction errors (p, T); None for an unstable predictor."""
+    def predict(self, th, m=None):
+        """Per record: the states ``x^`` (n, T), the prediction errors (p, T); None for an unstable predictor.
+        ``m``: the predictor's :meth:`_modes` where the caller has them already."""
         A, B, C, D, K, off, drift, x0 = self.unpack(th)
-        m = self._modes(A - K @ C)
+        m = self._modes(A - K @ C) if m is None else m
         if m is None:
             return None
         Bb = B - K @ D
@@ -214,7 +215,7 @@ class Predictor:
         m = self._modes(A - K @ C)
         if m is None:
             return None
-        pred = self.predict(th)
+        pred = self.predict(th, m)
         cols = np.asarray(cols, dtype=np.int64)
         mat = cols[cols < self.i_k]
         dM = self._matrix_derivatives(th, mat)

@@ -255,7 +255,7 @@ def _kalman(A, C, Qw, Rv, S=None) -> tuple[NDArray, NDArray]:
 
 def _innovations_noise(model: StateSpaceModel, dm: _DesignModel) -> tuple[NDArray, NDArray, NDArray] | None:
     """The identified noise model on the design states: ``(Q, R, S)`` of ``x+ = A x + B u + K e``,
-    ``y = C x + e`` (``Q = K S K^T``, ``R = Sigma``, ``S = K Sigma``), the delay states unreached by
+    ``y = C x + e`` (``Q = K Sigma K^T``, ``R = Sigma``, ``S = K Sigma``), the delay states unreached by
     the noise; None where the model carries no ``K`` or delays its outputs (the noise would then
     reach the measurement late, which this form does not say)."""
     K, Sig = model.noise_gain, model.innovations_covariance
