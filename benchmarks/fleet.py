@@ -41,13 +41,16 @@ def main() -> None:
         res = run_fleet(man, d / "out", workers=args.workers, options=options)
         t_run = time.perf_counter() - t0
         truth = json.loads((d / "in" / "truth.json").read_text())
-        broken = {u: t["broken"] for u, t in truth.items() if t["broken"]}
+        broken = {u: t["broken"] for u, t in truth.items() if t["expected"] == "failed"}
+        gapped = {u for u, t in truth.items() if t["expected"] == "warning"}
         caught = sum(1 for r in res.rows if r["unit"] in broken and r["status"] != "ok")
         false_fail = [r for r in res.rows if r["unit"] not in broken and r["status"] != "ok"]
+        warned = sum(1 for r in res.rows if r["unit"] in gapped and r["status"] == "ok" and r["warnings"])
         print(f"units {args.units} (broken {len(broken)}), workers {args.workers}, options {options}")
         print(f"generate: {t_gen:.1f} s; fleet end to end: {t_run:.1f} s "
               f"({t_run / args.units * args.workers:.2f} s per unit per worker)")
         print(f"broken units failed with a reason: {caught}/{len(broken)}; good units that failed: {len(false_fail)}")
+        print(f"units with a logging gap identified from their segments, with a warning: {warned}/{len(gapped)}")
         for r in res.rows:
             if r["unit"] in broken:
                 print(f"  {r['unit']} ({broken[r['unit']]}): {r['error'][:110]}")

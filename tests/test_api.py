@@ -3,6 +3,8 @@
 import ast
 from pathlib import Path
 
+import numpy as np
+
 import erakit
 
 SRC = Path(erakit.__file__).parent
@@ -12,7 +14,8 @@ PUBLIC = [
     "Identification", "IdentifyOptions", "MarkovEstimate", "ModalTable", "Mode", "ModelError", "ModelFileError",
     "OrderChoice", "ParameterError", "RealizationError", "SearchPolicy", "StateSpaceModel", "TestInfo", "TestPlan",
     "__version__", "analyze_experiment", "block_hankel", "default_hankel_size", "era", "fit_percent",
-    "hankel_svd", "identify", "load_csv", "load_model", "markov_from_experiments", "plan_test", "select_order",
+    "export_controller", "export_model", "hankel_svd", "identify", "load_csv", "load_model", "load_recording", "Recording", "markov_from_experiments",
+    "plan_test", "select_order",
     "simulation_fit", "step_fit",
     # reduction and control
     "ControlStudy", "HinfNorm", "Interaction", "Limits", "LinearController", "LoopResult", "MpcController",
@@ -22,11 +25,11 @@ PUBLIC = [
 
 # each module may import only from modules of a lower layer number
 LAYERS = {
-    "exceptions": 0, "_progress": 0, "_version": 0, "_validation": 1, "_numerics": 1, "data": 2, "models": 2,
+    "exceptions": 0, "_progress": 0, "_version": 0, "_validation": 1, "_numerics": 1, "_tables": 1, "_html": 1, "data": 2, "models": 2,
     "markov": 3, "hankel": 3, "indicators": 3, "planning": 3, "reduction": 3, "_modal": 3, "order": 4,
     "_simulator": 4, "_predictor": 4, "era": 5, "refine": 5, "validation": 5, "search": 6, "control": 6, "diagnostics": 6,
     "identify": 7,
-    "closed_loop": 8, "benchmark": 8, "fleet": 9, "plots": 9, "report": 10, "cli": 11,
+    "closed_loop": 8, "benchmark": 8, "export": 3, "fleet": 9, "plots": 9, "report": 10, "cli": 11,
 }
 ROOT = SRC.parents[1]
 
@@ -84,3 +87,22 @@ def test_matplotlib_and_control_are_lazy():
     code = "import erakit, sys; print('matplotlib' in sys.modules, 'control' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["False", "False"]
+
+
+def test_notebook_summaries_show_what_the_report_shows():
+    from erakit.benchmark import cooling_plant, simulate_step_tests
+    from erakit.closed_loop import capacity_step, control_study
+
+    ident = erakit.identify(simulate_step_tests(noise="measurement", level=0.02, seed=0))
+    page = ident._repr_html_()
+    m = ident.model
+    assert f"Order {m.n_states}" in page and ident.era.order.reason.split(";")[0] in page
+    assert page.count("<circle") == min(40, ident.era.singular_values.size)  # the Hankel values, inline
+    assert f"{m.modes()[0].time_constant_s:.4g}" in page and f"{m.dc_gain()[1, 1]:.4g}" in page
+    assert f"{ident.fits[0, 0]:.2f} %" in page and "step_valve: step of +2 on valve" in page
+    noisy = m.replace(noise_gain=np.zeros((m.n_states, 2)), innovations_covariance=np.eye(2))
+    assert "innovations std superheat 1, power 1" in noisy._repr_html_()
+    plant = cooling_plant(dt=1.0)
+    study = control_study(plant, design="pi", plant=plant, scenario=capacity_step(plant))
+    html = study._repr_html_()
+    assert all(row[0] in html and row[1] in html for row in study.table())

@@ -60,8 +60,8 @@ def _csv(tmp_path, name, t, u, y):
 
 
 @pytest.mark.parametrize("case,match", [
-    ("nan", "gap"), ("text", "non-numeric"), ("column", "no column named 'power'"),
-    ("nonuniform", "not uniformly sampled"), ("decreasing", "not strictly increasing"),
+    ("nan", "no row has every named column filled"), ("text", "non-numeric"), ("column", "no column named 'power'"),
+    ("nonuniform", "sampling interval varies by up to 50 %"), ("decreasing", "not strictly increasing"),
     ("single", "1 sample"), ("constant", "no input moves"), ("general", "speed never move"),
     ("fewsamples", "too few samples"),
     ("short", "needs 2001 Markov parameters"), ("missing", "cannot read"), ("order", "--order"),
@@ -71,8 +71,9 @@ def test_identify_bad_input(case, match, step_files, tmp_path, capsys):
     text = Path(files[0]).read_text()
     bad = tmp_path / "bad.csv"
     extra = []
-    if case == "nan":
-        bad.write_text(text.replace("\n10,", "\n10,nan,", 1).replace("nan,40", "nan", 1))
+    if case == "nan":  # the valve logger lost every sample
+        lines = text.splitlines()
+        bad.write_text("\n".join([lines[0]] + [",".join([r.split(",")[0], "", *r.split(",")[2:]]) for r in lines[1:]]))
     elif case == "text":
         lines = text.splitlines()
         lines[5] = lines[5].rsplit(",", 1)[0] + ",hot"

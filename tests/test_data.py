@@ -11,22 +11,24 @@ def write(tmp_path, text, name="t.csv"):
 
 
 GOOD = "time,valve,speed,superheat,power\n" + "\n".join(
-    f"{k},{40 + 2 * (k >= 5)},{55},{8 - 0.1 * max(0, k - 5)},{1500}" for k in range(20))
+    f"{k},{40 + 2 * (k >= 5)},{55},{8 - 0.1 * max(0, k - 5)},{1500 + 3 * max(0, k - 5)}" for k in range(60))
 
 
 def test_load_good_csv(tmp_path):
     e = load_csv(write(tmp_path, GOOD), inputs=["valve", "speed"], outputs=["superheat", "power"])
-    assert e.u.shape == (20, 2) and e.y.shape == (20, 2) and e.dt == 1.0
+    assert e.u.shape == (60, 2) and e.y.shape == (60, 2) and e.dt == 1.0
     assert e.inputs == ("valve", "speed")
 
 
 @pytest.mark.parametrize("text,match", [
     (GOOD.replace("superheat", "superheatt"), r"no column named 'superheat'.*did you mean 'superheatt'"),
-    (GOOD.replace("\n3,", "\n3.7,", 1), "not uniformly sampled"),
+    (GOOD.replace("\n3,", "\n3.7,", 1), r"sampling interval varies by up to 70 % \(0.3 s from row 5"),
     (GOOD.replace("\n3,", "\n1,", 1), "not strictly increasing"),
-    (GOOD.replace(",1500\n", ",nan\n", 1), "row 2, column 'power'.*gap"),
+    (GOOD.replace(",1500\n", ",nan\n", 1), r"1 row\(s\) from row 2 \(t=0 s\) with empty cells.*gap-free"),
     (GOOD.replace(",1500\n", ",abc\n", 1), "row 2, column 'power' has a non-numeric value 'abc'"),
-    (GOOD.replace(",1500\n", ",\n", 1), "row 2, column 'power' has an empty cell"),
+    (GOOD.replace("\n30,42,55,5.5,", "\n30,42,55,,", 1), r"a gap after row 31 \(t=29 s\) until row 33 \(t=31 s\)"),
+    (GOOD.replace("\n30,42,55,5.5,1575", "\n30,42,55,5.5", 1), "row 32 has 4 fields but the header has 5"),
+    (GOOD.replace("\n30,42,55,5.5,1575", "\n30,42,55,5,5,1575", 1), "row 32 has 6 fields.*decimal comma"),
     ("time,valve,speed,superheat,power\n0,40,55,8,1500\n", "1 sample"),
     ("time,valve,speed,superheat,power\n", "no data rows"),
     ("", "empty"),
@@ -49,7 +51,7 @@ def test_column_named_twice(tmp_path):
 def test_step_impulse_and_general_are_recognised():
     t = np.arange(200.0)
     step = np.where(t >= 30, 42.0, 40.0)
-    y = np.zeros((200, 1))
+    y = np.random.default_rng(0).normal(size=(200, 1))  # a live sensor
     info = analyze_experiment(Experiment(t, np.c_[step, np.full(200, 55.0)], y))
     assert (info.kind, info.start, info.moving_inputs) == ("step", 30, (0,))
     assert info.amplitude[0] == pytest.approx(2.0) and info.u0[1] == pytest.approx(55.0)
@@ -81,7 +83,7 @@ def test_noisy_input_step_is_still_a_step():
     rng = np.random.default_rng(0)
     t = np.arange(300.0)
     u = np.where(t >= 50, 2.0, 0.0) + 0.01 * rng.standard_normal(300)
-    info = analyze_experiment(Experiment(t, u, np.zeros(300)))
+    info = analyze_experiment(Experiment(t, u, rng.standard_normal(300)))
     assert info.kind == "step" and abs(info.start - 50) <= 1 and info.amplitude[0] == pytest.approx(2.0, abs=0.01)
 
 
@@ -124,9 +126,10 @@ def test_an_input_moving_at_every_sample_is_an_excitation_not_noise():
     # a filtered (low-frequency) excitation beside a step also moves; white sensor noise does not
     slow = np.convolve(rng.standard_normal(460), np.ones(60) / 60, mode="valid")[:400] + 55
     step = np.where(t >= 100, 42.0, 40.0)
-    assert analyze_experiment(Experiment(t, np.c_[step, slow], np.zeros(400))).moving_inputs == (0, 1)
+    live = rng.standard_normal(400)  # a live sensor
+    assert analyze_experiment(Experiment(t, np.c_[step, slow], live)).moving_inputs == (0, 1)
     noisy = 55 + 0.01 * rng.standard_normal(400)
-    info = analyze_experiment(Experiment(t, np.c_[step, noisy], np.zeros(400)))
+    info = analyze_experiment(Experiment(t, np.c_[step, noisy], live))
     assert info.kind == "step" and info.moving_inputs == (0,)
 
 
@@ -165,3 +168,54 @@ def test_records_split_and_part():
     assert (a.n_samples, b.n_samples, b.time[0], b.source) == (20, 10, 20.0, "r[20:30]")
     with pytest.raises(DataError, match="fewer than 2 samples"):
         e.split(0.99)
+
+
+@pytest.mark.parametrize("fault,match", [
+    ("constant", r"output 'superheat' reads 8 in every sample while the inputs move"),
+    ("overflow", r"output 'power' has 1 spike\(s\).*row 702 \(t = 700 s: 1e\+308\).*remove those rows"),
+    ("glitch", r"output 'superheat' has 2 spike\(s\).*row 302 \(t = 300 s.*row 902 \(t = 900 s"),
+    ("cut", r"output 'power' reads 156 in its last row \(row 1501, t = 1499 s\) against about 15\d\d"),
+])
+def test_sensor_faults_are_refused_by_row_and_time(fault, match):
+    from erakit.benchmark import simulate_step_tests
+
+    e = simulate_step_tests(noise="measurement", level=0.02, seed=1)[0]
+    y = e.y.copy()
+    if fault == "constant":
+        y[:, 0] = 8.0
+    elif fault == "overflow":
+        y[700, 1] = 1e308
+    elif fault == "glitch":  # two samples 60 noise levels off: a bit error
+        noise = np.std(np.diff(e.y[:, 0])) / np.sqrt(2)
+        y[[300, 900], 0] += 60 * noise
+    elif fault == "cut":  # the logger stopped writing mid-number: 1500.3 became 156
+        y[-1, 1] = 156.0
+    bad = Experiment(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs, source="t.csv")
+    with pytest.raises(DataError, match=match):
+        analyze_experiment(bad)
+    assert analyze_experiment(e).kind == "step"  # the clean record passes
+
+
+def test_a_pulse_through_the_feedthrough_is_no_spike():
+    t = np.arange(200.0)
+    u = np.zeros(200)
+    u[100] = 1.0
+    rng = np.random.default_rng(0)
+    y = 0.01 * rng.standard_normal(200) + 5.0 * u  # D = 5: the output jumps with the pulse, for one sample
+    assert analyze_experiment(Experiment(t, u, y)).kind == "impulse"
+
+
+def test_a_poor_fit_on_an_identification_record_is_warned_about():
+    from erakit import identify
+    from erakit.benchmark import simulate_step_tests
+
+    tests = simulate_step_tests(noise="measurement", level=0.02, seed=2)
+    e = tests[0]
+    rng = np.random.default_rng(3)
+    y = e.y.copy()
+    y[:, 0] += rng.normal(0, 8.0, e.n_samples)  # a sensor so noisy that the 11 K response is buried
+    ident = identify([Experiment(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs, source="drifty"), tests[1]])
+    assert ident.fits[0, 0] < 50
+    assert any(w.startswith("the model explains only") and "of superheat on drifty" in w
+               and "buried in the noise" in w for w in ident.warnings)
+    assert not any("of power on" in w and w.startswith("the model explains only") for w in ident.warnings)

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from erakit import DataError
+from erakit import DataError, ParameterError
 from erakit.benchmark.fleet import make_fleet
 from erakit.cli import main
 from erakit.fleet import identify_unit, read_manifest, run_fleet
@@ -22,18 +22,22 @@ def fleet(tmp_path_factory):
     return d, man, res
 
 
-def test_broken_units_fail_with_their_reason_and_the_others_succeed(fleet):
+def test_broken_units_fail_with_their_reason_gaps_warn_and_the_others_succeed(fleet):
     _, man, res = fleet
     truth = json.loads((man.parent / "truth.json").read_text())
-    reasons = {"frozen-sensor": "frozen", "nan-gap": "empty", "no-step": "no input moves"}
+    reasons = {"frozen-sensor": "frozen", "no-step": "no input moves"}
+    seen = set()
     for row in res.rows:
         kind = truth[row["unit"]]["broken"]
-        if kind is None:
+        seen.add(truth[row["unit"]]["expected"])
+        if truth[row["unit"]]["expected"] == "failed":
+            assert row["status"] == "failed" and reasons[kind] in row["error"], (kind, row["error"])
+        else:
             assert row["status"] == "ok", row
             assert row["order"] >= 2 and row["fit_min_percent"] > 80, row
-        else:
-            assert row["status"] == "failed" and reasons[kind] in row["error"], (kind, row["error"])
-    assert res.n_ok == 3 and res.n_failed == 3
+            assert ("a gap after row" in row["warning_messages"]) == (kind == "nan-gap"), row
+    assert seen == {"ok", "warning", "failed"}
+    assert res.n_ok == 4 and res.n_failed == 2
 
 
 def test_fleet_rows_equal_a_single_identification(fleet):
@@ -88,3 +92,18 @@ def test_a_missing_data_file_fails_its_unit_only(tmp_path):
     rows = [identify_unit(u, OPTIONS)["row"] for u in read_manifest(man)]
     assert rows[0]["status"] == "ok" and np.isfinite(rows[0]["fit_min_percent"])
     assert rows[1]["status"] == "failed" and "unit0001_speed.csv" in rows[1]["error"]
+
+
+def test_two_runs_on_one_folder_never_both_write(tmp_path):
+    import fcntl
+
+    man = make_fleet(tmp_path / "in", units=1, n_samples=300)
+    out = tmp_path / "out"
+    out.mkdir()
+    with open(out / ".erakit-fleet.lock", "a+") as held:  # as a running fleet holds it
+        held.write("pid 1 on plant-server")
+        held.flush()
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(ParameterError, match=r"another erakit fleet run \(pid 1 on plant-server\) is writing"):
+            run_fleet(man, out, workers=1, progress=False)
+    assert not (out / "units").exists() or not any((out / "units").iterdir())

@@ -44,10 +44,11 @@ def test_noise_estimate_matches_truth():
 def test_missing_input_and_general_records():
     t = np.arange(100.0)
     u = np.c_[np.where(t >= 10, 1.0, 0.0), np.zeros(100)]
-    e = Experiment(t, u, np.zeros((100, 1)), inputs=["a", "b"])
+    live = np.random.default_rng(0).normal(size=(100, 1))  # a live sensor
+    e = Experiment(t, u, live, inputs=["a", "b"])
     with pytest.raises(ExcitationError, match="no test moves input.*b"):
         markov_from_experiments([e])
-    g = Experiment(t, np.c_[u[:, 0], np.where(t >= 50, 1.0, 0.0)], np.zeros((100, 1)), inputs=["a", "b"])
+    g = Experiment(t, np.c_[u[:, 0], np.where(t >= 50, 1.0, 0.0)], live, inputs=["a", "b"])
     with pytest.raises(ExcitationError, match="general"):
         markov_from_experiments([g])
 

@@ -211,3 +211,65 @@ def test_innovations_gain_round_trips_and_is_dropped_with_the_basis(tmp_path, rn
     del obj["innovations_covariance"]
     with pytest.raises(ModelFileError, match="come together"):
         model_from_dict(obj)
+
+
+@pytest.mark.parametrize("how,match", [
+    ("utf16", "not UTF-8 text"), ("latin1", "not UTF-8 text"), ("pickle", "not UTF-8 text|not valid JSON"),
+    ("deep", "nests deeper than 64 levels"), ("bigint", "integer of 4301 digits"),
+    ("dt1e400", "'dt' must be a number of seconds"), ("delay1e400", "'output_delay' must hold"),
+    ("delay1e6", "from 0 to 10000"), ("string", "numbers only"), ("bool", "numbers only"),
+    ("duplicate", "'format' appear more than once"), ("nan", "NaN is not a JSON number"),
+    ("states", "at most 2000 states"), ("fifo", "not a regular file"),
+])
+def test_model_file_hostile_inputs_get_one_clear_error(tmp_path, rng, how, match):
+    import os
+    import pickle
+
+    m = random_stable(rng, 2, 1, 1)
+    text = json.dumps(m.to_dict())
+    p = tmp_path / "m.json"
+    if how == "utf16":
+        p.write_text(text, encoding="utf-16")
+    elif how == "latin1":
+        p.write_bytes(text.replace('"x"', '"\u00e9"').encode("latin-1") + b'\xe9')
+    elif how == "pickle":
+        p.write_bytes(pickle.dumps(m.to_dict()))
+    elif how == "deep":
+        p.write_text(text[:-1] + ', "x": ' + "[" * 5000 + "]" * 5000 + "}")
+    elif how == "bigint":
+        p.write_text(text.replace('"dt": 1.0', '"dt": ' + "9" * 4301))
+    elif how == "dt1e400":
+        p.write_text(text.replace('"dt": 1.0', '"dt": 1e400'))
+    elif how == "delay1e400":
+        p.write_text(text.replace('"output_delay": [0]', '"output_delay": [1e400]'))
+    elif how == "delay1e6":
+        p.write_text(text.replace('"output_delay": [0]', '"output_delay": [1000000]'))
+    elif how == "string":
+        obj = m.to_dict()
+        obj["A"][0][0] = "0.5"
+        p.write_text(json.dumps(obj))
+    elif how == "bool":
+        obj = m.to_dict()
+        obj["D"][0][0] = True
+        p.write_text(json.dumps(obj))
+    elif how == "duplicate":
+        p.write_text(text[:-1] + ', "format": "evil"}')
+    elif how == "nan":
+        p.write_text(text.replace('"dt": 1.0', '"dt": NaN'))
+    elif how == "states":
+        big = np.zeros((2001, 2001))
+        obj = m.to_dict()
+        obj.update(A=big.tolist(), B=np.zeros((2001, 1)).tolist(), C=np.zeros((1, 2001)).tolist())
+        p.write_text(json.dumps(obj))
+    elif how == "fifo":
+        os.mkfifo(p)
+    assert '"dt": 1.0' in text and '"output_delay": [0]' in text
+    with pytest.raises(ModelFileError, match=match):
+        load_model(p)
+
+
+def test_delays_realized_as_states_are_bounded(rng):
+    m = random_stable(rng, 2, 1, 1)
+    assert m.replace(output_delay_s=[1000.0]).with_delays_as_states().n_states == 1002
+    with pytest.raises(ModelError, match="would make 5002 states, above erakit's 2000"):
+        m.replace(output_delay_s=[5000.0]).with_delays_as_states()

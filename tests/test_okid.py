@@ -71,7 +71,7 @@ def test_okid_refusals():
     with pytest.raises(ExcitationError, match="speed never move"):
         identify([e])
     short = Experiment(np.arange(12.0), np.c_[40 + (np.arange(12) % 3 == 0), 55 + (np.arange(12) % 2 == 0)],
-                       np.zeros((12, 2)))
+                       np.random.default_rng(1).normal(size=(12, 2)))
     with pytest.raises(ExcitationError, match="too few samples"):
         identify([short])
     with pytest.raises(ExcitationError, match="ERA/DC needs step or impulse"):

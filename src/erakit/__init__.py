@@ -8,11 +8,13 @@ Layers, each importing only from those above it (private modules hold one
 mechanism each and are used only by the layer below them)::
 
     exceptions, _progress, _version   errors, the progress line, the version
-    _validation, _numerics            argument checks and files; robust noise, least squares, the solver
-    data, models                      records (CSV) and state-space models (files)
+    _validation, _numerics, _tables   argument checks and files; robust noise, least squares, the solver;
+                                      columns from CSV, Parquet and DataFrames (pyarrow)
+    data, models                      records (segments at gaps, resampled jitter) and state-space models (files)
     markov, hankel, indicators        Markov parameters, dead times, OKID; Hankel SVDs; modal indicators
     reduction, planning, _modal       balanced / modal reduction and channel models; test plans;
                                       the modal parameterization of the refinement
+    export                            models to MATLAB (.m, .mat) and python-control; PI / LQI controllers as C
     order, _simulator                 the order from the singular values; the refinement's simulator
     era, refine, validation           ERA; the maximum-likelihood fit problem; fits and residual tests
     search, control, diagnostics      order / dead-time / structure searches; PI, LQI and MPC designs;
@@ -26,8 +28,9 @@ from ._version import __version__
 
 from .closed_loop import ControlStudy, LoopResult, Scenario, capacity_step, control_study, simulate_loop
 from .control import Interaction, Limits, LinearController, MpcController, design_lqi, design_mpc, design_pi, interaction
-from .data import Experiment, TestInfo, analyze_experiment, load_csv
+from .data import Experiment, Recording, TestInfo, analyze_experiment, load_csv, load_recording
 from .era import EraResult, default_hankel_size, era
+from .export import export_controller, export_model
 from .exceptions import (
     DataError,
     ErakitError,
@@ -52,7 +55,7 @@ __all__ = sorted([
     "Identification", "IdentifyOptions", "MarkovEstimate", "ModalTable", "Mode", "ModelError", "ModelFileError",
     "OrderChoice", "ParameterError", "RealizationError", "SearchPolicy", "StateSpaceModel", "TestInfo", "TestPlan",
     "__version__", "analyze_experiment", "block_hankel", "default_hankel_size", "era", "fit_percent",
-    "hankel_svd", "identify", "load_csv", "load_model", "markov_from_experiments", "plan_test", "select_order",
+    "export_controller", "export_model", "hankel_svd", "identify", "load_csv", "load_model", "load_recording", "Recording", "markov_from_experiments", "plan_test", "select_order",
     "simulation_fit", "step_fit",
     "ControlStudy", "HinfNorm", "Interaction", "Limits", "LinearController", "LoopResult", "MpcController",
     "Reduction", "Scenario", "capacity_step", "control_study", "design_lqi", "design_mpc", "design_pi",

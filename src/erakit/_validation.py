@@ -88,25 +88,49 @@ def check_names(names: Sequence[str] | None, count: int, kind: str) -> tuple[str
     return names
 
 
-def write_atomic(path: str | os.PathLike[str], text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file and a rename."""
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    if not directory.is_dir():
-        raise ParameterError(f"cannot write {path}: folder {directory} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{path.name}.", suffix=".tmp")
+def write_atomic(path: str | os.PathLike[str], content: str | bytes) -> Path:
+    """Write ``content`` (text as UTF-8, or bytes) to ``path`` through a temporary file and a rename."""
+    return write_all({path: content})[0]
+
+
+def write_all(files: Mapping[str | os.PathLike[str], str | bytes]) -> list[Path]:
+    """Write several files so that either all of them appear or none does: each goes to a
+    temporary file beside its target first, and the renames follow only when every write
+    succeeded (a full disk or a read-only folder leaves nothing behind, and the targets as they were)."""
+    targets = [Path(p) for p in files]
+    for path in targets:
+        directory = path.parent if str(path.parent) else Path(".")
+        if not directory.is_dir():
+            raise ParameterError(f"cannot write {path}: folder {directory} does not exist")
+        if path.exists() and not path.is_file():
+            raise ParameterError(f"cannot write {path}: it exists and is not a regular file")
+    if len({p.resolve() for p in targets}) < len(targets):
+        raise ParameterError("two outputs name the same file; give each its own name")
+    temps: list[str] = []
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
         umask = os.umask(0)
         os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a normal file follows the umask
-        os.replace(tmp, path)
+        for path, content in zip(targets, files.values()):
+            fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".", prefix=f".{path.name}.",
+                                       suffix=".tmp")
+            temps.append(tmp)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(content.encode("utf-8") if isinstance(content, str) else content)
+            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a normal file follows the umask
+        for tmp, path in zip(temps, targets):
+            os.replace(tmp, path)
+    except OSError as exc:
+        for tmp in temps:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        raise ParameterError(f"cannot write {targets[len(temps) - 1] if temps else targets[0]}: "
+                             f"{exc.strerror or exc}") from None
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        for tmp in temps:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
         raise
-    return path
+    return targets
 
 
 def jsonable(obj: Any) -> Any:

@@ -10,8 +10,10 @@ all computation).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -52,9 +54,31 @@ def _check_out(path: str) -> Path:
     p = Path(path)
     if p.exists() and p.is_dir():
         raise ParameterError(f"output {path} is a folder; give a file name")
+    if p.exists() and not p.is_file():
+        raise ParameterError(f"output {path} exists and is not a regular file (a device or a pipe); give a file name")
     if not p.parent.exists():
         raise ParameterError(f"cannot write {path}: folder {p.parent} does not exist")
     return p
+
+
+def _check_outs(outputs: Sequence[str | None], inputs: Sequence[str]) -> list[Path | None]:
+    """The output paths, each checked, none the same file as an input or as another output."""
+    outs = [None if o is None else _check_out(o) for o in outputs]
+    given = [o for o in outs if o is not None]
+    if len({o.resolve() for o in given}) < len(given):
+        raise ParameterError("two outputs (-o, --report) name the same file; give each its own name")
+    for o in given:
+        for i in inputs:
+            if Path(i).exists() and o.exists() and os.path.samefile(o, i) or o.resolve() == Path(i).resolve():
+                raise ParameterError(f"output {o} is also an input; write the output to another file")
+    return outs
+
+
+def _write(files: dict[Path | None, str | bytes | None]) -> list[Path]:
+    """Every output of a command, all or none (temporary files renamed once all are written)."""
+    from ._validation import write_all
+
+    return write_all({p: c for p, c in files.items() if p is not None and c is not None})
 
 
 def _add_identify_options(p: argparse.ArgumentParser) -> None:
@@ -93,10 +117,11 @@ def _build() -> _Parser:
     sub = parser.add_subparsers(dest="command", parser_class=_Parser)
 
     p = sub.add_parser("identify", help="identify a model from CSV test records")
-    p.add_argument("files", nargs="+", help="CSV files, one test each (header row, time column)")
+    p.add_argument("files", nargs="+", help="CSV or Parquet files, one test each (header row, time column); "
+                                            "gaps split a record into segments")
     p.add_argument("--inputs", required=True, help="input column names, comma-separated")
     p.add_argument("--outputs", required=True, help="output column names, comma-separated")
-    p.add_argument("--time", default="time", help="time column (seconds; default 'time')")
+    _add_reading_options(p)
     _add_identify_options(p)
     p.add_argument("--validate", nargs="+", default=[], metavar="FILE",
                    help="held-out CSV records to score the model on (not used for fitting)")
@@ -109,8 +134,8 @@ def _build() -> _Parser:
 
     p = sub.add_parser("compare", help="score a model on a record: fit per output, initial state estimated")
     p.add_argument("model", help="model file (erakit-model/1)")
-    p.add_argument("file", help="CSV record with the model's input and output columns and a time column")
-    p.add_argument("--time", default="time", help="time column (default 'time')")
+    p.add_argument("file", help="CSV or Parquet record with the model's input and output columns and a time column")
+    _add_reading_options(p)
     p.add_argument("--initial-state", default="estimate", choices=["estimate", "zero"],
                    help="estimate the record's initial state by least squares (default) or start from rest")
     p.add_argument("--horizon", type=int,
@@ -122,8 +147,8 @@ def _build() -> _Parser:
 
     p = sub.add_parser("simulate", help="simulate a model on the inputs of a CSV file")
     p.add_argument("model", help="model file (erakit-model/1)")
-    p.add_argument("file", help="CSV file with the model's input columns and a time column")
-    p.add_argument("--time", default="time", help="time column (default 'time')")
+    p.add_argument("file", help="CSV or Parquet file with the model's input columns and a time column")
+    _add_reading_options(p)
     p.add_argument("-o", "--output", required=True, help="CSV file to write (time, inputs, simulated outputs)")
 
     p = sub.add_parser("reduce", help="reduce a model with a proven error bound")
@@ -144,6 +169,15 @@ def _build() -> _Parser:
     p.add_argument("--seed", type=int, default=0, help="measurement-noise seed of the scenario")
     p.add_argument("-o", "--output", required=True, help="result file to write (JSON)")
     p.add_argument("--report", help="also write an HTML report with the closed-loop plots")
+
+    p = sub.add_parser("export", help="a model for MATLAB or python-control, or a controller as C")
+    p.add_argument("file", help="a model file (erakit-model/1) or, for --to c, the result file of 'erakit control'")
+    p.add_argument("--to", required=True, choices=["matlab", "mat", "python", "c"],
+                   help="matlab: a .m script building ss(A,B,C,D,Ts) with names, operating point and delays; "
+                        "mat: the same as a .mat file; python: a python-control snippet; c: the PI or LQI "
+                        "controller as a C header and source (anti-windup and limits as designed)")
+    p.add_argument("-o", "--output", required=True,
+                   help="file to write (for --to c the .c file; the .h is written beside it)")
 
     p = sub.add_parser("fleet", help="identify many machines in parallel on Dask (resumable)")
     p.add_argument("manifest", help="CSV with columns unit, files (;-separated), inputs, outputs[, time]")
@@ -178,29 +212,58 @@ def _build() -> _Parser:
     return parser
 
 
-def _identify(args: argparse.Namespace) -> int:
+def _add_reading_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--time", default="time",
+                   help="time column: seconds or ISO 8601 timestamps such as 2026-03-01 12:00:05[+01:00] "
+                        "(default 'time')")
+    p.add_argument("--delimiter", help="CSV delimiter (default: detected from the header: , ; or tab)")
+    p.add_argument("--decimal", choices=[".", ","], help="decimal sign (default: detected; ',' with ';' files)")
+
+
+def _read(files: Sequence[str], inputs: list[str], outputs: list[str], args: argparse.Namespace):
+    """Every file's segments (gaps split a record) and what was said about them."""
+    from .data import load_recording
+
+    exps, warnings = [], []
+    for f in files:
+        rec = load_recording(f, inputs=inputs, outputs=outputs, time=args.time, delimiter=args.delimiter,
+                             decimal=args.decimal)
+        exps.extend(rec.segments)
+        warnings.extend(rec.warnings)
+    return exps, warnings
+
+
+def _read_one(path: str, inputs: list[str], outputs: list[str], args: argparse.Namespace):
     from .data import load_csv
+
+    return load_csv(path, inputs=inputs, outputs=outputs, time=args.time, delimiter=args.delimiter,
+                    decimal=args.decimal)
+
+
+def _identify(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from .identify import identify
 
     inputs, outputs = _names(args.inputs, "inputs"), _names(args.outputs, "outputs")
     options = _identify_options(args)
-    out = _check_out(args.output)
-    rep = _check_out(args.report) if args.report else None
-    exps = [load_csv(f, inputs=inputs, outputs=outputs, time=args.time) for f in args.files]
-    held = [load_csv(f, inputs=inputs, outputs=outputs, time=args.time) for f in args.validate]
+    out, rep = _check_outs([args.output, args.report], [*args.files, *args.validate])
+    exps, said = _read(args.files, inputs, outputs, args)
+    held, said_held = _read(args.validate, inputs, outputs, args)
     if args.split is not None:
         parts = [e.split(args.split) for e in exps]
         exps, held = [a for a, _ in parts], held + [b for _, b in parts]
     # long identifications report their stage: redrawn on a terminal, a line every few seconds in a log
     with _progress(args.progress):
         ident = identify(exps, options, validate=held)
+    if said or said_held:
+        ident = dataclasses.replace(ident, warnings=(*said, *said_held, *ident.warnings))
     html = None
     if rep is not None:
         from .report import identification_report
 
         html = identification_report(ident)
-    ident.model.save(out)
-    return _finish(out, rep, html, ident.summary())
+    return _finish({out: ident.model.to_json(), rep: html}, ident.summary())
 
 
 def _progress(asked: bool):
@@ -211,30 +274,24 @@ def _progress(asked: bool):
     return Progress(sys.stderr, after=1.0 if asked else 5.0, interval=5.0, lines=True)
 
 
-def _finish(out, rep, html: str | None, summary: str) -> int:
-    """After the main file is written: the report (if asked for), the summary, what was written."""
-    if rep is not None:
-        from ._validation import write_atomic
-
-        write_atomic(rep, html)
+def _finish(files: dict[Path | None, str | None], summary: str) -> int:
+    """Write every output (all or none), then the summary and what was written."""
+    written = _write(files)
     print(summary)
-    print(f"wrote {out}" + (f" and {rep}" if rep else ""))
+    print("wrote " + " and ".join(str(p) for p in written))
     return 0
 
 
 def _compare(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from .data import Experiment, load_csv
+    from .data import Experiment
     from .models import load_model
     from .validation import compare
 
     model = load_model(args.model)
-    out = _check_out(args.output) if args.output else None
-    rep = _check_out(args.report) if args.report else None
-    if out is not None and rep is not None and out.resolve() == rep.resolve():
-        raise ParameterError("-o and --report name the same file; give two names")
-    exp = load_csv(args.file, inputs=list(model.inputs), outputs=list(model.outputs), time=args.time)
+    out, rep = _check_outs([args.output, args.report], [args.model, args.file])
+    exp = _read_one(args.file, list(model.inputs), list(model.outputs), args)
     if abs(exp.dt - model.dt) > 1e-6 * model.dt:
         raise ParameterError(f"{args.file} is sampled at dt={exp.dt:g} s but the model has dt={model.dt:g} s; "
                              "resample the record to the model's sample time")
@@ -251,7 +308,7 @@ def _compare(args: argparse.Namespace) -> int:
         src = "through the noise gain K" if model.noise_gain is not None else "no noise model: the simulation"
         summary += (f"\n{exp.source}: {cmp.horizon}-step prediction fit ({src}): "
                     + ", ".join(f"{n} {f:.2f} %" for n, f in zip(model.outputs, cmp.prediction_fit)))
-    written = []
+    text = None
     if out is not None:
         names = [f"{n}_measured" for n in model.outputs]
         cols = [f"{n}_simulated" for n in model.outputs]
@@ -259,32 +316,28 @@ def _compare(args: argparse.Namespace) -> int:
         if cmp.predicted is not None:
             cols += [f"{n}_predicted_{cmp.horizon}" for n in model.outputs]
             values = np.hstack([cmp.simulated, cmp.predicted])
-        Experiment(exp.time, exp.y, values, inputs=names, outputs=cols, source=str(out)).to_csv(out, time_column=args.time)
-        written.append(str(out))
-    if rep is not None:
-        from ._validation import write_atomic
-
-        write_atomic(rep, html)
-        written.append(str(rep))
+        text = Experiment(exp.time, exp.y, values, inputs=names, outputs=cols, source=str(out)).csv_text(
+            time_column=args.time)
+    written = _write({out: text, rep: html})
     print(summary)
     if written:
-        print("wrote " + " and ".join(written))
+        print("wrote " + " and ".join(str(p) for p in written))
     return 0
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from .data import Experiment, load_csv
+    from .data import Experiment
     from .models import load_model
 
     model = load_model(args.model)
-    out = _check_out(args.output)
-    exp = load_csv(args.file, inputs=list(model.inputs), outputs=[], time=args.time)
+    (out,) = _check_outs([args.output], [args.model, args.file])
+    exp = _read_one(args.file, list(model.inputs), [], args)
     if abs(exp.dt - model.dt) > 1e-6 * model.dt:
         raise ParameterError(f"{args.file} is sampled at dt={exp.dt:g} s but the model has dt={model.dt:g} s; "
                              "resample the inputs to the model's sample time")
     y = model.simulate(exp.u)
-    Experiment(exp.time, exp.u, y, inputs=model.inputs, outputs=model.outputs, source=str(out)).to_csv(
-        out, time_column=args.time)
+    _write({out: Experiment(exp.time, exp.u, y, inputs=model.inputs, outputs=model.outputs,
+                            source=str(out)).csv_text(time_column=args.time)})
     print(f"simulated {exp.n_samples} samples of {', '.join(model.outputs)}; wrote {out}")
     return 0
 
@@ -294,9 +347,9 @@ def _reduce(args: argparse.Namespace) -> int:
     from .reduction import reduce
 
     model = load_model(args.model)
-    out = _check_out(args.output)
+    (out,) = _check_outs([args.output], [args.model])
     red = reduce(model, args.order, method=args.method)
-    red.model.save(out)
+    _write({out: red.model.to_json()})
     hsv = ", ".join(f"{v:.4g}" for v in red.hankel_singular_values)
     print(f"Hankel singular values: {hsv}")
     print(str(red))
@@ -307,14 +360,12 @@ def _reduce(args: argparse.Namespace) -> int:
 def _control(args: argparse.Namespace) -> int:
     import json
 
-    from ._validation import write_atomic
     from .closed_loop import capacity_step, control_study
     from .models import load_model
 
     model = load_model(args.model)
     plant = load_model(args.plant) if args.plant else model
-    out = _check_out(args.output)
-    rep = _check_out(args.report) if args.report else None
+    out, rep = _check_outs([args.output, args.report], [args.model, *([args.plant] if args.plant else [])])
     scenario = capacity_step(plant, seed=args.seed)
     study = control_study(model, design=args.design, reduce_to=args.reduce, reduction_method=args.reduce_method,
                           plant=plant, scenario=scenario)
@@ -323,8 +374,37 @@ def _control(args: argparse.Namespace) -> int:
         from .report import control_report
 
         html = control_report(study)
-    write_atomic(out, json.dumps(study.to_dict(), indent=1))
-    return _finish(out, rep, html, study.summary())
+    return _finish({out: json.dumps(study.to_dict(), indent=1), rep: html}, study.summary())
+
+
+def _export(args: argparse.Namespace) -> int:
+    from .export import c_controller, controller_limits, mat_bytes, matlab_script, python_snippet
+    from .models import load_model
+
+    (out,) = _check_outs([args.output], [args.file])
+    if args.to == "c":
+        import json
+
+        if out.suffix != ".c":
+            raise ParameterError(f"name the C source file with .c (got {out.name}); the header is written beside it")
+        h = out.with_suffix(".h")
+        _check_outs([str(h)], [args.file])
+        try:
+            result = json.loads(Path(args.file).read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise ParameterError(f"cannot read the control result {args.file}: {exc}") from None
+        ctrl, limits = controller_limits(result)
+        header, source = c_controller(ctrl, limits, name=out.stem)
+        written = _write({h: header, out: source})
+        print(f"{ctrl['design'].upper()} controller, {len(ctrl['F'])} state(s), dt = {ctrl['dt']:g} s: "
+              f"call {out.stem}_step once per sample")
+    else:
+        model = load_model(args.file)
+        content = {"matlab": matlab_script, "mat": mat_bytes, "python": python_snippet}[args.to](model)
+        written = _write({out: content})
+        print(f"model of {model.n_states} states, dt = {model.dt:g} s, for {args.to}")
+    print("wrote " + " and ".join(str(p) for p in written))
+    return 0
 
 
 def _fleet(args: argparse.Namespace) -> int:
@@ -408,7 +488,6 @@ def _demo(args: argparse.Namespace) -> int:
     from .benchmark.paper import reproduce_paper
     from .closed_loop import control_study
     from .identify import identify
-    from ._validation import write_atomic
     from .report import paper_report
     from .validation import step_fit
 
@@ -425,11 +504,8 @@ def _demo(args: argparse.Namespace) -> int:
                           plant=cooling_plant(dt=1.0), scenario=None)
     html = paper_report(repro, ident, units=units, control=study)
     out.mkdir(parents=True, exist_ok=True)
-    for e in tests:
-        e.to_csv(out / f"{e.source}.csv")
-    ident.model.save(out / "model.json")
-    write_atomic(out / "report.html", html)
-    write_atomic(out / "control.json", json.dumps(study.to_dict(), indent=1))
+    _write({**{out / f"{e.source}.csv": e.csv_text() for e in tests}, out / "model.json": ident.model.to_json(),
+            out / "report.html": html, out / "control.json": json.dumps(study.to_dict(), indent=1)})
     fits = step_fit(ident.model, cooling_plant(dt=1.0))
     print(ident.summary())
     print("Table 1: " + ", ".join(f"{k} {v[0]:.4e} / {v[1]:.4e}" for k, v in repro.table1.items()))
@@ -450,14 +526,27 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.print_help()
             return 2
         commands = {"identify": _identify, "compare": _compare, "simulate": _simulate, "reduce": _reduce, "control": _control,
-                    "fleet": _fleet, "benchmark": _benchmark, "demo": _demo, "plan-test": _plan}
-        return commands[args.command](args)
+                    "fleet": _fleet, "export": _export, "benchmark": _benchmark, "demo": _demo, "plan-test": _plan}
+        # numerical warnings are no message for a user: where they matter, a check raises a clear error
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            warnings.filterwarnings("ignore", module="matplotlib")
+            return commands[args.command](args)
     except ErakitError as exc:
         print(f"erakit: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("erakit: error: interrupted", file=sys.stderr)
         return 130
+    except MemoryError:
+        print("erakit: error: out of memory; use a shorter record (or fewer, or a longer sample time)", file=sys.stderr)
+        return 2
+    except Exception as exc:  # a bug: one line and how to report it (ERAKIT_DEBUG=1 shows the traceback)
+        if os.environ.get("ERAKIT_DEBUG"):
+            raise
+        print(f"erakit: error: internal error {type(exc).__name__}: {str(exc)[:300]}; please report it with "
+              "the command and its files (ERAKIT_DEBUG=1 shows the traceback)", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":  # pragma: no cover

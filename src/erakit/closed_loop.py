@@ -392,6 +392,14 @@ class ControlStudy:
         lines += ["  " + r[0].ljust(w) + "".join(f"{v:>14s}" for v in r[1:]) for r in rows]
         return "\n".join(lines)
 
+    def _repr_html_(self) -> str:
+        """The notebook summary: the design, its model and the closed-loop metrics against the baseline."""
+        from ._html import block, lines, table
+
+        head = self.summary().splitlines()[0]
+        metrics = table(["metric", *(r.design for r in self.runs())], self.table())
+        return block(f"Control study: {self.design}", [lines([head]), metrics])
+
     def to_dict(self) -> dict[str, Any]:
         """The JSON-ready result file (``erakit-control-result/1``)."""
         out: dict[str, Any] = {

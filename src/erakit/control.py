@@ -345,6 +345,8 @@ class LinearController:
         return {
             "format": CONTROLLER_FORMAT, "design": self.design, "dt": self.dt,
             "Ak": self.Ak.tolist(), "Bk": self.Bk.tolist(), "Ck": self.Ck.tolist(), "Dk": self.Dk.tolist(),
+            # the anti-windup form (the state update sees the applied input): what export --to c runs
+            "F": self.F.tolist(), "G": self.G.tolist(), "H": self.H.tolist(),
             "controller_inputs": [f"r_{n}" for n in self.outputs] + [f"y_{n}" for n in self.outputs],
             "controller_outputs": [f"u_{n}" for n in self.inputs],
             "units": "deviations from the operating point", "u0": self.u0.tolist(), "y0": self.y0.tolist(),

@@ -1,8 +1,10 @@
 """Experiments: measured input/output records, CSV loading, and test recognition.
 
 An :class:`Experiment` holds one uniformly sampled record (time, inputs,
-outputs, names). :func:`load_csv` reads one from a CSV file with a header row,
-validating everything a real file can get wrong. :func:`analyze_experiment`
+outputs, names). :func:`load_recording` reads what plant loggers write (CSV with
+timestamps or seconds, ``;`` and decimal commas, Parquet, a pandas DataFrame; gaps
+split it into segments, jitter is resampled), validating everything a real file can
+get wrong; :func:`load_csv` reads one gap-free record. :func:`analyze_experiment`
 recognises what kind of test a record is (a step on one input, a pulse on one
 input, or a general record) and measures its operating point: the mean of the
 inputs and outputs over the rest period before the first input change.
@@ -10,22 +12,21 @@ inputs and outputs over the rest period before the first input change.
 
 from __future__ import annotations
 
-import csv
-import difflib
-import math
 import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._numerics import diff_noise_std, robust_std
+from ._numerics import MAD_TO_STD, diff_noise_std, robust_std
 from ._validation import as_matrix, check_names, write_atomic
 from .exceptions import DataError, ExcitationError, ParameterError
 
-__all__ = ["Experiment", "Records", "TestInfo", "analyze_experiment", "load_csv", "rest_drift", "TEST_KINDS"]
+__all__ = ["Experiment", "Recording", "Records", "TestInfo", "analyze_experiment", "load_csv", "load_recording",
+           "rest_drift", "TEST_KINDS"]
 
 #: The kinds of test :func:`analyze_experiment` recognises.
 TEST_KINDS = ("step", "impulse", "general")
@@ -52,6 +53,8 @@ class Experiment:
         Signal names.
     source : str
         Where the record came from (a file name), used in messages.
+    notes : sequence of str
+        How the record was read (resampled, when it starts), shown in summaries.
 
     Examples
     --------
@@ -70,10 +73,11 @@ class Experiment:
     inputs: tuple[str, ...] = field(default=())
     outputs: tuple[str, ...] = field(default=())
     source: str = "data"
+    notes: tuple[str, ...] = ()
 
     def __init__(self, time: ArrayLike, u: ArrayLike, y: ArrayLike, *,
                  inputs: Sequence[str] | None = None, outputs: Sequence[str] | None = None,
-                 source: str = "data") -> None:
+                 source: str = "data", notes: Sequence[str] = ()) -> None:
         t = np.ravel(np.asarray(time, dtype=float))
         u = as_matrix(u, f"{source}: inputs", shape=(t.size, None))
         y = as_matrix(y, f"{source}: outputs", shape=(t.size, None))
@@ -98,6 +102,7 @@ class Experiment:
         object.__setattr__(self, "inputs", check_names(inputs, u.shape[1], "u"))
         object.__setattr__(self, "outputs", check_names(outputs, y.shape[1], "y"))
         object.__setattr__(self, "source", str(source))
+        object.__setattr__(self, "notes", tuple(str(n) for n in notes))
         for a in (t, u, y):
             a.setflags(write=False)
 
@@ -111,11 +116,48 @@ class Experiment:
         """Number of samples N."""
         return self.time.size
 
+    @classmethod
+    def from_dataframe(cls, frame: Any, *, inputs: Sequence[str], outputs: Sequence[str],
+                       time: str | None = None) -> Experiment:
+        """The record held in a pandas DataFrame (pandas itself stays optional for erakit).
+
+        Parameters
+        ----------
+        frame : pandas.DataFrame
+            Numeric input and output columns; the time in a DatetimeIndex (or an index of
+            seconds) with ``time=None``, else in column ``time`` (timestamps or seconds).
+        inputs, outputs : sequence of str
+            Column names.
+        time : str, optional
+            The time column (default: the index).
+
+        Raises
+        ------
+        DataError
+            As :func:`load_recording`; also for a frame with gaps (NaN rows, missing
+            timestamps): :func:`load_recording` returns its segments.
+
+        Examples
+        --------
+        >>> import numpy as np, pandas as pd
+        >>> from erakit import Experiment
+        >>> idx = pd.date_range("2026-03-01 12:00", periods=100, freq="5s", tz="Europe/Berlin")
+        >>> df = pd.DataFrame({"valve": np.r_[np.zeros(20), np.ones(80)], "temp": np.zeros(100)}, index=idx)
+        >>> e = Experiment.from_dataframe(df, inputs=["valve"], outputs=["temp"])
+        >>> e.dt, e.notes
+        (5.0, ('starts 2026-03-01 11:00:00',))
+        """
+        rec = load_recording(frame, inputs=inputs, outputs=outputs, time=time)
+        if len(rec.segments) > 1 or rec.warnings:
+            raise DataError(f"{rec.warnings[0]}; this needs one gap-free record: erakit.load_recording(frame, ...) "
+                            "returns its segments")
+        return rec.segments[0]
+
     def part(self, start: int, stop: int | None = None) -> Experiment:
         """Samples ``start .. stop-1`` as a record of their own (e.g. an identification / validation split)."""
         stop = self.n_samples if stop is None else stop
         return Experiment(self.time[start:stop], self.u[start:stop], self.y[start:stop], inputs=self.inputs,
-                          outputs=self.outputs, source=f"{self.source}[{start}:{stop}]")
+                          outputs=self.outputs, source=f"{self.source}[{start}:{stop}]", notes=self.notes)
 
     def split(self, fraction: float) -> tuple[Experiment, Experiment]:
         """The first ``floor(fraction N)`` samples and the rest (the convention of a validation split)."""
@@ -127,87 +169,230 @@ class Experiment:
                             "of fewer than 2 samples; use a longer record or another fraction")
         return self.part(0, k), self.part(k)
 
-    def to_csv(self, path: str | os.PathLike[str], *, time_column: str = "time") -> Path:
-        """Write the record as CSV (header row, time column first), atomically."""
+    def csv_text(self, *, time_column: str = "time") -> str:
+        """The record as CSV text (header row, time column first, 12 significant digits)."""
         header = [time_column, *self.inputs, *self.outputs]
         rows = np.column_stack([self.time, self.u, self.y])
         lines = [",".join(header)] + [",".join(f"{v:.12g}" for v in r) for r in rows]
-        return write_atomic(path, "\n".join(lines) + "\n")
+        return "\n".join(lines) + "\n"
+
+    def to_csv(self, path: str | os.PathLike[str], *, time_column: str = "time") -> Path:
+        """Write the record as CSV (header row, time column first), atomically."""
+        return write_atomic(path, self.csv_text(time_column=time_column))
 
 
-def load_csv(path: str | os.PathLike[str], *, inputs: Sequence[str], outputs: Sequence[str],
-             time: str = "time") -> Experiment:
-    """Load one experiment from a CSV file with a header row.
+#: Largest sampling interval, in typical intervals, that is still the same sampling: a longer one is a gap.
+GAP_FACTOR = 1.5
+#: Largest deviation of a sampling interval from the typical one that is resampled (a fraction).
+MAX_JITTER = 0.05
+#: Shortest segment between gaps that is kept (samples): a shorter one carries its own initial
+#: state and offsets and hardly anything else.
+MIN_SEGMENT = 20
+
+
+@dataclass(frozen=True, eq=False)
+class Recording:
+    """What one file (or frame) held: its gap-free segments, each an :class:`Experiment`.
+
+    Attributes
+    ----------
+    segments : tuple of Experiment
+        The usable parts between gaps, in time order (one for a gap-free record).
+    warnings : tuple of str
+        The gaps, and the segments dropped (too short, or no input moving in them).
+    source : str
+        The file name (or ``"DataFrame"``).
+    """
+
+    segments: tuple[Experiment, ...]
+    warnings: tuple[str, ...]
+    source: str
+
+
+def load_recording(source: str | os.PathLike[str] | Any, *, inputs: Sequence[str], outputs: Sequence[str],
+                   time: str | None = "time", delimiter: str | None = None,
+                   decimal: str | None = None) -> Recording:
+    """Load a record as plant loggers write it: CSV, Parquet or a pandas DataFrame.
+
+    The time is seconds or ISO 8601 timestamps (``2026-03-01 12:00:05``, with or without
+    a zone such as ``+01:00`` or ``Z``); the sample time is the typical interval. Rows
+    with an empty or NaN cell among the named columns, and intervals longer than
+    ``GAP_FACTOR`` typical ones (missing rows), are gaps: they split the record into
+    segments, identified as separate experiments of the same plant (each with its own
+    offsets and initial state). Sampling jitter up to ``MAX_JITTER`` is resampled onto a
+    uniform grid by linear interpolation (each segment's ``notes`` say so); more is refused.
 
     Parameters
     ----------
-    path : path-like
-        The CSV file. Columns are named by the header; other columns are ignored.
+    source : path-like or pandas.DataFrame
+        A CSV file with a header row (delimiter ``,``, ``;`` or tab and the decimal sign
+        detected from the header and the first rows), a Parquet file (by its content), or
+        a DataFrame.
     inputs, outputs : sequence of str
-        Column names of the inputs and outputs, in the order the model will use
-        (``outputs`` may be empty, e.g. to simulate a model on recorded inputs).
-    time : str
-        Name of the time column (seconds, uniformly sampled).
+        Column names of the inputs and outputs (``outputs`` may be empty).
+    time : str or None
+        The time column; for a DataFrame None takes the index (a DatetimeIndex or seconds).
+    delimiter, decimal : str, optional
+        Override the detected delimiter (one character) and decimal sign (``.`` or ``,``).
+
+    Returns
+    -------
+    Recording
 
     Raises
     ------
     DataError
-        For a missing file, an unknown column (with the closest names offered),
-        non-numeric or empty cells (with row and column), non-uniform time, or a
-        record of fewer than 2 samples.
+        A file that is not a regular readable file, an unknown or repeated column (with the
+        closest names offered), a row with another number of fields, a non-numeric or
+        infinite cell (row and column named), time not increasing, jitter beyond
+        ``MAX_JITTER`` (the worst interval named), or no segment long enough.
+
+    Examples
+    --------
+    >>> import numpy as np, pandas as pd
+    >>> from erakit import load_recording
+    >>> t = pd.date_range("2026-03-01 12:00", periods=200, freq="2s")
+    >>> u = (np.arange(200) >= 50).astype(float)
+    >>> df = pd.DataFrame({"valve": u, "temp": 0.5 * u}, index=t)
+    >>> df.iloc[120:130] = np.nan  # the logger lost 20 s
+    >>> rec = load_recording(df, inputs=["valve"], outputs=["temp"], time=None)
+    >>> [e.n_samples for e in rec.segments], rec.segments[0].dt
+    ([120], 2.0)
+    >>> print(rec.warnings[0])  # doctest: +ELLIPSIS
+    DataFrame: a gap after row 119 (2026-03-01 12:03:58) until row 130 (2026-03-01 12:04:20) (20 s without ...
+    >>> print(rec.warnings[1])  # doctest: +ELLIPSIS
+    DataFrame rows 130-199: no input moves between these gaps, segment dropped ...
     """
-    path = Path(path)
+    from ._tables import from_frame, is_parquet, read_csv, read_parquet
+
     inputs, outputs = list(inputs), list(outputs)
     if not inputs:
         raise DataError("name at least one input column")
-    dup = {c for c in inputs + outputs + [time] if (inputs + outputs + [time]).count(c) > 1}
+    names = inputs + outputs + ([time] if time is not None else [])
+    dup = sorted({c for c in names if names.count(c) > 1})
     if dup:
-        raise DataError(f"column(s) {sorted(dup)} named more than once among time, inputs and outputs")
-    try:
-        with path.open(newline="", encoding="utf-8-sig") as fh:
-            rows = list(csv.reader(fh))
-    except OSError as exc:
-        raise DataError(f"cannot read {path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise DataError(f"{path} is not a UTF-8 text CSV file") from None
-    rows = [r for r in rows if any(c.strip() for c in r)]
-    if not rows:
-        raise DataError(f"{path} is empty; expected a header row and data rows")
-    header = [h.strip() for h in rows[0]]
-    index = {}
-    for name in [time] + inputs + outputs:
-        if name not in header:
-            close = difflib.get_close_matches(name, header, n=3)
-            hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-            raise DataError(f"{path}: no column named {name!r} (columns: {', '.join(header)}){hint}")
-        index[name] = header.index(name)
-    body = rows[1:]
-    if not body:
-        raise DataError(f"{path} has a header but no data rows")
-    cols = [time] + inputs + outputs
-    idx = [index[name] for name in cols]
-    try:  # the common case in one conversion; a bad cell is found and named by the loop below
-        data = np.array([[row[j] for j in idx] for row in body], dtype=float)
-        clean = bool(np.all(np.isfinite(data)))
-    except (ValueError, IndexError):
-        data, clean = np.empty((len(body), len(cols))), False
-    for r, row in enumerate(() if clean else body):
-        for c, name in enumerate(cols):
-            j = index[name]
-            cell = row[j].strip() if j < len(row) else ""
+        raise DataError(f"column(s) {dup} named more than once among time, inputs and outputs")
+    if hasattr(source, "columns") and hasattr(source, "index"):
+        table = from_frame(source, inputs + outputs, time)
+    else:
+        if time is None:
+            raise DataError("name the time column of a file (time=...)")
+        path = Path(source)
+        table = (read_parquet(path, inputs + outputs, time) if is_parquet(path)
+                 else read_csv(path, inputs + outputs, time, delimiter=delimiter, decimal=decimal))
+    return _segments(table, inputs, outputs)
+
+
+def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
+    """Split a table at its gaps, resample jitter, and build one Experiment per segment."""
+    t, src, q = table.seconds, table.source, len(inputs)
+    if t.size < 2:
+        raise DataError(f"{src}: the record has {t.size} sample(s); at least 2 are needed to know the sample "
+                        "time (and many more to identify a model)")
+    d = np.diff(t)
+    if np.any(d <= 0):
+        k = int(np.argmax(d <= 0))
+        raise DataError(f"{src}: time is not strictly increasing ({table.when(k)} is followed by "
+                        f"{table.when(k + 1)}); sort the record or remove repeated rows")
+    present = np.all(np.isfinite(table.values), axis=1)
+    kept = np.flatnonzero(present)
+    if kept.size < 2:
+        raise DataError(f"{src}: {'no row has' if kept.size == 0 else 'only one row has'} every named column "
+                        f"filled ({t.size} rows); fill in the empty cells")
+    dt = float(np.median(d))
+    # a missing row (a long interval) or a run of empty cells: either ends a segment
+    breaks = np.flatnonzero((np.diff(t[kept]) > GAP_FACTOR * dt) | (np.diff(kept) > 1))
+    bounds = np.split(kept, breaks + 1)
+    warnings, resample, worst = [], 0.0, (0.0, 0)
+    for seg in bounds:
+        if seg.size >= 2:
+            dev = np.abs(np.diff(t[seg]) / dt - 1.0)
+            k = int(np.argmax(dev))
+            if dev[k] > worst[0]:
+                worst = (float(dev[k]), int(seg[k]))
+    if worst[0] > MAX_JITTER:
+        k = worst[1]
+        raise DataError(f"{src}: the sampling interval varies by up to {100 * worst[0]:.0f} % ({t[k + 1] - t[k]:.6g} s "
+                        f"from {table.when(k)} against a typical {dt:.6g} s); erakit resamples jitter up to "
+                        f"{100 * MAX_JITTER:.0f} %: fix the logger's clock or resample the record to a fixed "
+                        "sample time first")
+    if worst[0] > UNIFORM_RTOL:
+        resample = worst[0]
+        # the logger's period (3 digits: records resampled apart share it); any grid is exact in time
+        dt = float(f"{np.median(np.concatenate([np.diff(t[seg]) for seg in bounds])):.3g}")
+    for lo, hi, where in ((0, kept[0], "before the first"), (kept[-1] + 1, t.size, "after the last")):
+        if hi > lo:
+            warnings.append(f"{src}: {hi - lo} row(s) from {table.when(lo)} with empty cells {where} complete row, "
+                            "not used")
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        i, j = int(a[-1]), int(b[0])
+        warnings.append(f"{src}: a gap after {table.when(i)} until {table.when(j)} ({t[j] - t[i] - dt:.6g} s "
+                        "without a complete row): the record is identified as separate segments, each with its "
+                        "own offsets and initial state")
+    segments = []
+    for seg in bounds:
+        label = f"{src} rows {table.first_row + seg[0]}-{table.first_row + seg[-1]}" if len(bounds) > 1 else src
+        if seg.size < MIN_SEGMENT and len(bounds) > 1:
+            warnings.append(f"{label}: a segment of {seg.size} sample(s) between gaps, dropped (fewer than "
+                            f"{MIN_SEGMENT}: it could only fit its own initial state)")
+            continue
+        whole = slice(seg[0], seg[-1] + 1)  # a segment is whole rows between gaps: a view, not a copy
+        ts, vals = t[whole], table.values[whole]
+        notes: tuple[str, ...] = ()
+        if resample:
+            grid = ts[0] + dt * np.arange(int(np.floor((ts[-1] - ts[0]) / dt + 1e-9)) + 1)
+            vals = np.column_stack([np.interp(grid, ts, v) for v in vals.T])
+            ts = grid
+            notes = (f"resampled onto a uniform {dt:g} s grid by linear interpolation (sampling intervals varied "
+                     f"by up to {100 * resample:.1f} %)",)
+        if table.stamps is not None:
+            notes += (f"starts {str(table.stamps[seg[0]].astype('datetime64[s]')).replace('T', ' ')}",)
+        exp = Experiment(ts, vals[:, :q], vals[:, q:],
+                         inputs=inputs, outputs=outputs, source=label, notes=notes)
+        if len(bounds) > 1 and outputs:
             try:
-                val = float(cell)
-            except ValueError:
-                what = "an empty cell" if not cell else f"a non-numeric value {cell!r}"
-                raise DataError(f"{path}: row {r + 2}, column {name!r} has {what}; "
-                                "fix or remove that row") from None
-            if not math.isfinite(val):
-                raise DataError(f"{path}: row {r + 2}, column {name!r} is {cell!r}; erakit needs "
-                                "gap-free records: remove or repair the gap")
-            data[r, c] = val
-    q = len(inputs)
-    return Experiment(data[:, 0], data[:, 1:1 + q], data[:, 1 + q:], inputs=inputs, outputs=outputs,
-                      source=str(path))
+                analyze_experiment(exp)
+            except ExcitationError:
+                warnings.append(f"{label}: no input moves between these gaps, segment dropped (with its own "
+                                "offsets and initial state it says nothing about the inputs' effect)")
+                continue
+        segments.append(exp)
+    if not segments:
+        longest = max(b.size for b in bounds)
+        raise DataError(f"{src}: no usable segment between its gaps (the longest has {longest} sample(s), "
+                        f"{MIN_SEGMENT} are needed, with an input moving); fill in the gaps or record again")
+    return Recording(tuple(segments), tuple(warnings), src)
+
+
+def load_csv(path: str | os.PathLike[str], *, inputs: Sequence[str], outputs: Sequence[str],
+             time: str = "time", delimiter: str | None = None, decimal: str | None = None) -> Experiment:
+    """Load one gap-free experiment from a CSV (or Parquet) file with a header row.
+
+    As :func:`load_recording` (timestamps, detected delimiter and decimal sign, jitter
+    resampled), for a record without gaps.
+
+    Parameters
+    ----------
+    path : path-like
+        The file. Columns are named by the header; other columns are ignored.
+    inputs, outputs : sequence of str
+        Column names of the inputs and outputs, in the order the model will use
+        (``outputs`` may be empty, e.g. to simulate a model on recorded inputs).
+    time : str
+        Name of the time column (seconds or ISO 8601 timestamps).
+    delimiter, decimal : str, optional
+        Override the detected delimiter and decimal sign.
+
+    Raises
+    ------
+    DataError
+        As :func:`load_recording`; also for a record with gaps (with the fix).
+    """
+    rec = load_recording(path, inputs=inputs, outputs=outputs, time=time, delimiter=delimiter, decimal=decimal)
+    if len(rec.segments) > 1 or rec.warnings:
+        raise DataError(f"{rec.warnings[0]}; this needs one gap-free record: load it with "
+                        "erakit.load_recording (its segments), or fill in the gap")
+    return rec.segments[0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -271,6 +456,49 @@ def _input_tolerance(x: NDArray[np.float64]) -> float:
         return 1e-9 * scale  # a commanded signal on a few levels: every change is a move
     noise = float(diff_noise_std(x)) if x.size > 1 else 0.0
     return max(1e-9 * scale, 5.0 * noise)
+
+
+#: A sample is a spike where it stands out of its six neighbours by this many sample-to-sample noise
+#: levels while they agree with each other (a logger's glitch, a bit error, a cut-off last row).
+SPIKE_FACTOR = 30.0
+
+
+def _check_outputs(exp: Experiment) -> None:
+    """Refuse an output that is constant throughout, one with isolated spikes or a cut-off last
+    row (named by row and time), and one that freezes (:func:`_check_frozen_outputs`)."""
+    N = exp.n_samples
+    change = np.r_[False, np.any(np.diff(exp.u, axis=0) != 0, axis=1)]  # an input differs from the sample before
+    # within two samples of an input change an output may jump by itself (a pulse through D): no spike there
+    near_move = np.convolve(change, np.ones(5), mode="same") > 0
+    for i, name in enumerate(exp.outputs):
+        y = exp.y[:, i]
+        if np.ptp(y) == 0:
+            raise DataError(f"{exp.source}: output {name!r} reads {y[0]:.6g} in every sample while the inputs move: a "
+                            "dead or disconnected sensor; repair it, or leave that output out (--outputs)")
+        if N < 8:
+            continue
+        d = np.diff(y)
+        d = d[d != 0] if np.count_nonzero(d) >= 8 else d  # the noise where the sensor is live (not clipped, held)
+        level = MAD_TO_STD * float(np.median(np.abs(d - np.median(d))))
+        limit = SPIKE_FACTOR * max(level, 1e-12 * float(np.max(np.abs(y))))
+        win = np.lib.stride_tricks.sliding_window_view(y, 7)
+        nb = np.delete(win, 3, axis=1)
+        dev = np.abs(win[:, 3] - np.median(nb, axis=1))
+        bad = np.flatnonzero((dev > limit) & (np.ptp(nb, axis=1) < dev / 4) & ~near_move[3:N - 3]) + 3
+        tail = y[-4:-1]
+        cut = abs(y[-1] - np.median(tail)) > limit and np.ptp(tail) < abs(y[-1] - np.median(tail)) / 4 \
+            and not near_move[-1]
+        if bad.size:
+            rows = ", ".join(f"row {k + 2} (t = {exp.time[k]:g} s: {y[k]:.6g})" for k in bad[:3])
+            more = f" and {bad.size - 3} more" if bad.size > 3 else ""
+            raise DataError(f"{exp.source}: output {name!r} has {bad.size} spike(s) far out of its neighbours "
+                            f"(more than {SPIKE_FACTOR:g} x its noise): {rows}{more}; a logger glitch? remove those "
+                            "rows (the record is then split at them) or repair them")
+        if cut:
+            raise DataError(f"{exp.source}: output {name!r} reads {y[-1]:.6g} in its last row (row {N + 1}, "
+                            f"t = {exp.time[-1]:g} s) against about {np.median(tail):.6g} before it: a record cut off "
+                            "in its last line? remove that row")
+    _check_frozen_outputs(exp)
 
 
 def _check_frozen_outputs(exp: Experiment) -> None:
@@ -350,9 +578,9 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
                                   "are constant); a test needs a step, a pulse or another excitation (a record "
                                   "that starts with the step already applied needs its inputs as deviations "
                                   "from their level before the step)")
-        _check_frozen_outputs(exp)
+        _check_outputs(exp)
         return info
-    _check_frozen_outputs(exp)
+    _check_outputs(exp)
     start = int(first[list(moving)].min())
     u0 = exp.u[:start].mean(axis=0)
     y0 = exp.y[:start].mean(axis=0)

@@ -43,12 +43,34 @@ def identification_warnings(model: StateSpaceModel, res: EraResult, est: MarkovE
             out.append(f"{head}, where an output-error model is biased by the noise the loop feeds back; identify "
                        "with noise_model='innovations' (--noise-model innovations), open the loop for the test, or "
                        "add a dither the controller does not see")
+    for (e, i), row in zip(records, fits):
+        for k, name in enumerate(model.outputs):
+            if row[k] < POOR_FIT:
+                out.append(_poor_fit(model, e, i, name, float(row[k]), resid.white[k]))
     exact = bool(np.all(fits > 99.9999))
     for k, name in enumerate(model.outputs):
         if not resid.white[k] and not exact:  # rounding-level residuals of exact data are not noise
             out.append(f"the residuals of {name} are not white (Ljung-Box p = {resid.whiteness_p[k]:.2g}): "
                        "unmodelled dynamics or coloured noise; try a higher order or check the sensor")
     return out
+
+
+#: A model that explains less than this share (%) of an output on a record it was built from gets a warning.
+POOR_FIT = 50.0
+
+
+def _poor_fit(model: StateSpaceModel, e: Experiment, i: TestInfo, name: str, fit: float, white: bool) -> str:
+    """The warning for a poor fit on an identification record, with the causes that fit what was seen."""
+    causes = []
+    if i.kind == "general" and not i.at_rest:
+        causes.append("a drift or a disturbance the inputs do not explain (try --detrend linear or "
+                      "--noise-model innovations)")
+    if not white:
+        causes.append("dynamics the order leaves out (try a higher --order)")
+    causes.append("an output that hardly responds to these inputs (its response buried in the noise), a "
+                  "nonlinearity, or a damaged record (look at the plot)")
+    return (f"the model explains only {fit:.1f} % of {name} on {e.source}, a record it was built from: likely "
+            + "; or ".join(causes))
 
 
 def _model_warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate) -> list[str]:

@@ -11,7 +11,7 @@ Output folder::
     models/<unit>.json     the model of each good unit (erakit-model/1)
     units/<unit>.json      the summary row of each finished unit (what makes a rerun resumable)
     summary.parquet        one row per unit (status, order, fit, time constants, DC gains,
-    summary.csv            dead times, error message, seconds)
+    summary.csv            dead times, error message, warnings and their text, seconds)
 
 Input files must be readable by the workers (the local cluster, or shared storage for an
 existing cluster given by its scheduler address).
@@ -23,6 +23,7 @@ import csv
 import io
 import json
 import os
+import socket
 import sys
 import time
 import traceback
@@ -33,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import write_atomic
+from ._validation import write_all, write_atomic
 from .exceptions import DataError, ErakitError, ParameterError
 from .identify import IdentifyOptions
 
@@ -95,19 +96,25 @@ def read_manifest(path: str | os.PathLike[str]) -> list[FleetUnit]:
 
 def identify_unit(unit: FleetUnit, options: IdentifyOptions | Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Identify one unit with ``options``; never raises. Returns ``{"row": summary row, "model": model dict or None}``."""
-    from .data import load_csv
+    from .data import load_recording
     from .identify import identify
 
     t0 = time.perf_counter()
     row: dict[str, Any] = {"unit": unit.unit, "status": "failed", "order": None, "fit_min_percent": None,
                            "time_constants_s": [], "error": "", "seconds": 0.0}
     try:
-        exps = [load_csv(f, inputs=unit.inputs, outputs=unit.outputs, time=unit.time) for f in unit.files]
+        exps, said = [], []
+        for f in unit.files:  # a logging gap splits a test into segments, and is counted as a warning
+            rec = load_recording(f, inputs=unit.inputs, outputs=unit.outputs, time=unit.time)
+            exps.extend(rec.segments)
+            said.extend(rec.warnings)
         ident = identify(exps, options)
         m = ident.model
         g = m.dc_gain()
         row.update(status="ok", order=m.n_states, fit_min_percent=float(np.min(ident.fits)),
-                   time_constants_s=[float(v) for v in m.modes().time_constants_s], warnings=len(ident.warnings))
+                   time_constants_s=[float(v) for v in m.modes().time_constants_s],
+                   warnings=len(said) + len(ident.warnings),
+                   warning_messages=" | ".join([*said, *ident.warnings]))
         for i, yo in enumerate(m.outputs):
             row[f"dead_time_{yo}_s"] = float(m.output_delay_s[i])
             for j, ui in enumerate(m.inputs):
@@ -133,6 +140,7 @@ class FleetResult:
     seconds: float
     summary_csv: Path
     summary_parquet: Path | None
+    workers_lost: int = 0
 
     @property
     def n_ok(self) -> int:
@@ -144,19 +152,22 @@ class FleetResult:
 
     def describe(self) -> str:
         lines = [f"{len(self.rows)} units: {self.n_ok} identified, {self.n_failed} failed "
-                 f"({self.n_done_now} run now, {self.n_skipped} already done) in {self.seconds:.1f} s"]
+                 f"({self.n_done_now} run now, {self.n_skipped} already done) in {self.seconds:.1f} s"
+                 + (f"; {self.workers_lost} worker(s) lost during the run (their units were rerun by the others "
+                    "or failed with the reason)" if self.workers_lost else "")]
         for r in self.rows:
             if r["status"] != "ok":
                 lines.append(f"  {r['unit']}: {r['error']}")
         return "\n".join(lines)
 
 
-def _progress(done: int, total: int, failed: int, t0: float, stream) -> None:
+def _progress(done: int, total: int, failed: int, t0: float, stream, *, lost: int = 0) -> None:
     el = time.perf_counter() - t0
     eta = el / done * (total - done) if done else float("nan")
     bar = "#" * int(30 * done / max(total, 1))
     stream.write(f"\rfleet [{bar:<30s}] {done}/{total} units, {failed} failed, {el:.0f} s"
-                 + (f", ETA {eta:.0f} s" if done and done < total else "") + " ")
+                 + (f", ETA {eta:.0f} s" if done and done < total else "")
+                 + (f", {lost} worker(s) lost" if lost > 0 else "") + " ")
     stream.flush()
 
 
@@ -201,18 +212,45 @@ def _write_summary(rows: list[dict[str, Any]], out: Path) -> tuple[Path, Path | 
             v = ";".join(f"{x:.6g}" for x in v) if isinstance(v, list) else ("" if v is None else v)
             cells.append(f"{v:.6g}" if isinstance(v, float) else str(v))
         writer.writerow(cells)
-    write_atomic(csv_path, buf.getvalue())
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError:
-        return csv_path, None
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     table = pa.Table.from_pylist([{c: r.get(c) for c in cols} for r in rows])
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
     pq_path = out / "summary.parquet"
-    tmp = pq_path.with_name(pq_path.name + ".tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, pq_path)
+    write_all({csv_path: buf.getvalue(), pq_path: sink.getvalue().to_pybytes()})  # unique temp names, both or neither
     return csv_path, pq_path
+
+
+class _FolderLock:
+    """One run per output folder: an exclusive lock on ``.erakit-fleet.lock`` (released by the
+    system if the run dies, so a crash never leaves the folder locked)."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / ".erakit-fleet.lock"
+        self.fh = None
+
+    def __enter__(self) -> _FolderLock:
+        import fcntl
+
+        self.fh = self.path.open("a+")
+        try:
+            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self.fh.seek(0)
+            who = self.fh.read().strip() or "another process"
+            self.fh.close()
+            raise ParameterError(f"another erakit fleet run ({who}) is writing to {self.path.parent}; wait for it "
+                                 "to finish (a rerun then resumes) or give another output folder") from None
+        self.fh.seek(0)
+        self.fh.truncate()
+        self.fh.write(f"pid {os.getpid()} on {socket.gethostname()}")
+        self.fh.flush()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.fh.close()  # closing releases the lock
 
 
 def run_fleet(manifest: str | os.PathLike[str], out_dir: str | os.PathLike[str], *, scheduler: str | None = None,
@@ -242,7 +280,13 @@ def run_fleet(manifest: str | os.PathLike[str], out_dir: str | os.PathLike[str],
         raise ParameterError(f"output {out} exists and is not a folder")
     (out / "models").mkdir(parents=True, exist_ok=True)
     (out / "units").mkdir(exist_ok=True)
-    stream = sys.stderr if stream is None else stream
+    with _FolderLock(out):
+        return _run_locked(units, out, scheduler=scheduler, workers=workers, options=options, progress=progress,
+                           retry_failed=retry_failed, stream=sys.stderr if stream is None else stream)
+
+
+def _run_locked(units: list[FleetUnit], out: Path, *, scheduler: str | None, workers: int, options: IdentifyOptions,
+                progress: bool, retry_failed: bool, stream) -> FleetResult:
     rows: dict[str, dict[str, Any]] = {}
     todo = []
     for u in units:
@@ -259,15 +303,26 @@ def run_fleet(manifest: str | os.PathLike[str], out_dir: str | os.PathLike[str],
         todo.append(u)
     t0 = time.perf_counter()
     skipped = len(units) - len(todo)
+    lost = 0
     if todo:
         from distributed import as_completed
 
         client, cluster = _client(scheduler, workers)
         try:
             futures = client.map(identify_unit, todo, options=options, pure=False)
+            unit_of = {f.key: u for f, u in zip(futures, todo)}
             done = failed = 0
+            started = fewest = _n_workers(client)
             for fut in as_completed(futures):
-                res = fut.result()
+                try:
+                    res = fut.result()
+                except Exception as exc:  # the unit's worker died (each time Dask retried it): say so
+                    uid = unit_of[fut.key].unit
+                    res = {"model": None, "row": {"unit": uid, "status": "failed", "order": None,
+                                                  "fit_min_percent": None, "time_constants_s": [], "seconds": 0.0,
+                                                  "error": f"the worker identifying this unit was lost "
+                                                           f"({type(exc).__name__}): out of memory or killed?"}}
+                fewest = min(fewest, _n_workers(client))
                 row = res["row"]
                 if res["model"] is not None:
                     write_atomic(out / "models" / f"{row['unit']}.json", json.dumps(res["model"], indent=1))
@@ -277,13 +332,21 @@ def run_fleet(manifest: str | os.PathLike[str], out_dir: str | os.PathLike[str],
                 done += 1
                 failed += row["status"] != "ok"
                 if progress:
-                    _progress(done, len(todo), failed, t0, stream)
+                    _progress(done, len(todo), failed, t0, stream, lost=started - fewest)
             if progress:
                 stream.write("\n")
+            lost = started - fewest
         finally:
             client.close()
             if cluster is not None:
                 cluster.close()
     ordered = [rows[u.unit] for u in units]
     csv_path, pq_path = _write_summary(ordered, out)
-    return FleetResult(ordered, len(todo), skipped, time.perf_counter() - t0, csv_path, pq_path)
+    return FleetResult(ordered, len(todo), skipped, time.perf_counter() - t0, csv_path, pq_path, lost)
+
+
+def _n_workers(client: Any) -> int:
+    try:
+        return len(client.scheduler_info().get("workers", {}))
+    except Exception:  # a scheduler that cannot answer counts as unchanged
+        return 0

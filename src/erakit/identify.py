@@ -230,7 +230,7 @@ class Identification:
         """A plain-text summary: tests, order and why, modes, fits."""
         lines = [f"erakit {__version__}: {self.method} identification, {len(self.experiments)} experiment(s)"]
         for e, t in zip(self.experiments, self.tests):
-            lines.append(f"  {e.source}: {t.describe(e)}")
+            lines.append(f"  {e.source}: {t.describe(e)}" + "".join(f"; {n}" for n in e.notes))
         lines.append(f"Hankel {self.era.rows} x {self.era.cols} blocks, SVD {self.era.svd_method}")
         lines.append(f"order {self.era.order.order}: {self.era.order.reason}")
         if "operating_point" in self.model.provenance:
@@ -259,6 +259,27 @@ class Identification:
             lines.append(f"validation on {e.source}: {fits}")
         lines.extend(f"warning: {w}" for w in self.warnings)
         return "\n".join(lines)
+
+
+    def _repr_html_(self) -> str:
+        """The notebook summary: what the report shows, in brief (records, order and why, the
+        Hankel singular values, modes, fits, warnings)."""
+        from ._html import block, hsv_svg, lines, model_parts, section, table
+
+        recs = [f"{e.source}: {t.describe(e)}" + "".join(f"; {n}" for n in e.notes)
+                for e, t in zip(self.experiments, self.tests)]
+        parts = [section("Records", lines(recs)),
+                 section(f"Order {self.era.order.order}", lines([self.era.order.reason])),
+                 hsv_svg(self.era.singular_values, self.era.order.order)]
+        parts += model_parts(self.model)
+        names = list(self.model.outputs)
+        rows = [[f"fit on {e.source}", *(f"{v:.2f} %" for v in f)] for e, f in zip(self.experiments, self.fits)]
+        rows += [[f"validation on {e.source}", *(f"{v:.2f} %" for v in f)] for e, _, f in self.validation]
+        parts.append(section("Fits (simulation, initial state estimated where a record needs it)",
+                                   table(["", *names], rows)))
+        if self.warnings:
+            parts.append(section("Warnings", lines(self.warnings, warn=True)))
+        return block(f"erakit {__version__}: {self.method} identification, {self.model.n_states} states", parts)
 
 
 def identify(experiments: Experiment | Sequence[Experiment],
@@ -310,8 +331,18 @@ def identify(experiments: Experiment | Sequence[Experiment],
     # BLAS threads only contend on erakit's matrices (small, or FFT-structured where they are large:
     # the randomized Hankel SVD), with each other and with the cores a fleet's workers share; measured
     # by benchmarks/threads.py
-    with threadpool_limits(limits=1, user_api="blas"):
-        return _identify(experiments, opts, validate, provenance)
+    with threadpool_limits(limits=1, user_api="blas"), np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        try:
+            ident = _identify(experiments, opts, validate, provenance)
+        except np.linalg.LinAlgError as exc:  # numpy's and scipy's alike
+            raise DataError(f"the identification's linear algebra failed ({exc}): the records hold a signal "
+                            "that is constant, or values near the floating-point limit (1e308), or too few samples "
+                            "for the order; check the records (or give --order / order= a smaller value)") from None
+    if not (np.all(np.isfinite(ident.model.A)) and np.all(np.isfinite(ident.model.B))
+            and np.all(np.isfinite(ident.model.C)) and np.all(np.isfinite(ident.model.D))):
+        raise DataError("the identified model has non-finite entries: the records' values overflow the "
+                        "arithmetic (values near 1e308?); rescale the signals (e.g. other units) and try again")
+    return ident
 
 
 def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOptions, validate: Sequence[Experiment],

@@ -310,6 +310,12 @@ class StateSpaceModel:
         return (f"StateSpaceModel(n={self.n_states}, inputs={list(self.inputs)}, "
                 f"outputs={list(self.outputs)}, {kind})")
 
+    def _repr_html_(self) -> str:
+        """The notebook summary: size, sample time, dead times, modes, DC gain, noise model."""
+        from ._html import block, model_parts
+
+        return block(f"StateSpaceModel: {self.n_states} states", model_parts(self))
+
     # ------------------------------------------------------------- responses
     def poles(self) -> NDArray[np.complex128]:
         """Eigenvalues of A (z-plane for discrete, s-plane for continuous)."""
@@ -527,6 +533,11 @@ class StateSpaceModel:
         self._require_discrete("with_delays_as_states")
         if not self.has_delays:
             return self
+        total = self.n_states + int(self.input_delay.sum() + self.output_delay.sum())
+        if total > MAX_STATES:
+            raise ModelError(f"the dead times ({self.input_delay.tolist()} / {self.output_delay.tolist()} samples) "
+                             f"would make {total} states, above erakit's {MAX_STATES}; resample the model to a "
+                             "longer sample time (fewer delay samples) or design without the delays")
         A, B, C, D = self.A, self.B, self.C, self.D
         for j, d in enumerate(self.input_delay):
             for _ in range(int(d)):
@@ -621,9 +632,13 @@ class StateSpaceModel:
                                                     "innovations_covariance": self.innovations_covariance.tolist()}),
         }
 
+    def to_json(self) -> str:
+        """The ``erakit-model/1`` file's text."""
+        return json.dumps(self.to_dict(), indent=1) + "\n"
+
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the model file atomically (no half-written file on failure)."""
-        return write_atomic(path, json.dumps(self.to_dict(), indent=1) + "\n")
+        return write_atomic(path, self.to_json())
 
 
 # ---------------------------------------------------------------- helpers
@@ -769,24 +784,80 @@ _REQUIRED = ("format", "dt", "inputs", "outputs", "A", "B", "C", "D", "u0", "y0"
 # optional: "uncertainty" (95 % intervals from the identification)
 
 
+#: Bounds of a model file: its size, the nesting of its JSON, the digits of one integer, the states,
+#: and the dead time in samples (realized as states by control design and export: beyond this
+#: a model stands for a record far longer than any it could have come from).
+MAX_MODEL_FILE_BYTES = 64 * 2 ** 20
+MAX_JSON_DEPTH = 64
+MAX_STATES = 2000
+MAX_DELAY_SAMPLES = 10_000
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    keys = [k for k, _ in pairs]
+    dup = sorted({k for k in keys if keys.count(k) > 1})
+    if dup:
+        raise ModelFileError(f"the key(s) {', '.join(repr(k) for k in dup)} appear more than once in one object; "
+                             "a model file names each field once")
+    return dict(pairs)
+
+
+def _int(text: str) -> int:
+    if len(text.lstrip("-")) > 30:
+        raise ModelFileError(f"an integer of {len(text)} digits; a model file's numbers are at most 30 digits")
+    return int(text)
+
+
+def _constant(name: str) -> float:
+    raise ModelFileError(f"{name} is not a JSON number; a model file holds finite numbers only")
+
+
+def _depth(text: str) -> int:
+    """The deepest nesting of brackets outside strings (JSON's own parser recurses on it)."""
+    import re
+
+    bare = np.frombuffer(re.sub(r'"(?:\\.|[^"\\])*"', '""', text).encode(), dtype=np.uint8)
+    step = np.isin(bare, (ord("["), ord("{"))).astype(np.int64) - np.isin(bare, (ord("]"), ord("}")))
+    return int(np.max(np.cumsum(step), initial=0))
+
+
 def load_model(path: str | os.PathLike[str]) -> StateSpaceModel:
     """Read and validate an ``erakit-model/1`` file.
 
     Raises
     ------
     ModelFileError
-        If the file is missing, not JSON, or any field is missing or malformed;
-        the message names the field.
+        If the file is missing, not a regular file, larger than ``MAX_MODEL_FILE_BYTES``,
+        not UTF-8 JSON, nested deeper than ``MAX_JSON_DEPTH``, has a key twice in one
+        object, or any field is missing or malformed; the message names the field.
     """
+    import stat
+
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        st = path.stat()
+        if not stat.S_ISREG(st.st_mode):
+            raise ModelFileError(f"model file {path} is not a regular file (a folder, a pipe or a device)")
+        if st.st_size > MAX_MODEL_FILE_BYTES:
+            raise ModelFileError(f"model file {path} is {st.st_size / 2 ** 20:.0f} MiB; model files are at most "
+                                 f"{MAX_MODEL_FILE_BYTES // 2 ** 20} MiB (is it a model file?)")
+        raw = path.read_bytes()
     except OSError as exc:
         raise ModelFileError(f"cannot read model file {path}: {exc.strerror or exc}") from None
     try:
-        obj = json.loads(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ModelFileError(f"model file {path} is not UTF-8 text (a model file is JSON written by erakit)") from None
+    if _depth(text) > MAX_JSON_DEPTH:
+        raise ModelFileError(f"model file {path} nests deeper than {MAX_JSON_DEPTH} levels; it is no model file")
+    try:
+        obj = json.loads(text, object_pairs_hook=_no_duplicates, parse_int=_int, parse_constant=_constant)
+    except ModelFileError as exc:
+        raise ModelFileError(f"model file {path}: {exc}") from None
     except json.JSONDecodeError as exc:
         raise ModelFileError(f"model file {path} is not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    except (RecursionError, ValueError, OverflowError) as exc:
+        raise ModelFileError(f"model file {path} cannot be read as JSON ({type(exc).__name__})") from None
     return model_from_dict(obj, source=str(path))
 
 
@@ -801,8 +872,8 @@ def model_from_dict(obj: Any, *, source: str = "model") -> StateSpaceModel:
     if obj["format"] != FORMAT:
         raise ModelFileError(f"{source}: field 'format' is {obj['format']!r}; expected {FORMAT!r}")
     dt = obj["dt"]
-    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not dt > 0 or not math.isfinite(dt):
-        raise ModelFileError(f"{source}: field 'dt' must be a number > 0 (seconds); got {dt!r}")
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0 < dt <= 1e9 or not math.isfinite(dt):
+        raise ModelFileError(f"{source}: field 'dt' must be a number of seconds in (0, 1e9]; got {str(dt)[:40]}")
     for key in ("inputs", "outputs"):
         if not isinstance(obj[key], list) or not all(isinstance(s, str) for s in obj[key]):
             raise ModelFileError(f"{source}: field {key!r} must be a list of names")
@@ -812,6 +883,8 @@ def model_from_dict(obj: Any, *, source: str = "model") -> StateSpaceModel:
         val = obj[key]
         if not isinstance(val, list) or any(not isinstance(r, list) for r in val):
             raise ModelFileError(f"{source}: field {key!r} must be a list of rows")
+        if any(isinstance(v, bool) or not isinstance(v, (int, float)) for r in val for v in r):
+            raise ModelFileError(f"{source}: field {key!r} must hold numbers only (no strings, booleans or null)")
         try:
             arr = np.array(val, dtype=float)
         except (TypeError, ValueError):
@@ -825,6 +898,9 @@ def model_from_dict(obj: Any, *, source: str = "model") -> StateSpaceModel:
             raise ModelFileError(f"{source}: field {key!r} contains non-finite numbers")
         return arr
 
+    if isinstance(obj["A"], list) and len(obj["A"]) > MAX_STATES:
+        raise ModelFileError(f"{source}: field 'A' has {len(obj['A'])} rows; erakit models have at most "
+                             f"{MAX_STATES} states")
     A = matrix("A", None, None)
     n = A.shape[0]
     if A.shape != (n, n):
@@ -837,8 +913,11 @@ def model_from_dict(obj: Any, *, source: str = "model") -> StateSpaceModel:
                 isinstance(v, (int, float)) and not isinstance(v, bool) for v in val):
             raise ModelFileError(f"{source}: field {key!r} must be a list of {size} number(s)")
         arr = np.array(val, dtype=float)
-        if integer and (np.any(arr < 0) or np.any(arr != np.round(arr))):
-            raise ModelFileError(f"{source}: field {key!r} must hold whole numbers of samples >= 0")
+        if integer and (np.any(arr < 0) or np.any(arr != np.round(arr)) or np.any(arr > MAX_DELAY_SAMPLES)):
+            raise ModelFileError(f"{source}: field {key!r} must hold whole numbers of samples from 0 to "
+                                 f"{MAX_DELAY_SAMPLES}")
+        if not np.all(np.isfinite(arr)):
+            raise ModelFileError(f"{source}: field {key!r} must hold finite numbers")
         return arr
 
     u0, y0 = vector("u0", q), vector("y0", p)

@@ -5,9 +5,13 @@ factor in ``1 +- spread`` (default 30 %), sensor dead times of 0-8 s (superheat)
 (power), its own operating point, and measurement noise ``level`` (benchmark.md). About one
 unit in 25 is broken on purpose, in one of three ways a building operator meets:
 
-* ``frozen-sensor``: the superheat reading sticks at one value from 40 % to 75 % of a test;
-* ``nan-gap``: a logging gap leaves empty cells in a test;
-* ``no-step``: the valve test never stepped (the input stays at rest).
+* ``frozen-sensor``: the superheat reading sticks at one value from 40 % to 75 % of a test (it fails);
+* ``nan-gap``: a logging gap leaves 30 empty cells in a test (it is identified from the segments
+  before and after the gap, with a warning);
+* ``no-step``: the valve test never stepped (the input stays at rest; it fails).
+
+``truth.json`` says per unit what is broken and what a correct run does with it (``expected``:
+``"ok"``, ``"warning"`` or ``"failed"``).
 """
 
 from __future__ import annotations
@@ -23,9 +27,11 @@ from .._validation import check_int, check_positive, write_atomic
 from ..models import StateSpaceModel
 from .plant import COOLING_INPUTS, COOLING_OUTPUTS, simulate_step_tests, stack_channels
 
-__all__ = ["BROKEN_KINDS", "cooling_variant", "make_fleet"]
+__all__ = ["BROKEN_KINDS", "EXPECTED", "cooling_variant", "make_fleet"]
 
 BROKEN_KINDS = ("frozen-sensor", "nan-gap", "no-step")
+#: What a correct fleet run does with each kind of unit.
+EXPECTED = {None: "ok", "frozen-sensor": "failed", "nan-gap": "warning", "no-step": "failed"}
 
 
 def cooling_variant(rng: np.random.Generator, *, spread: float = 0.3) -> StateSpaceModel:
@@ -112,7 +118,7 @@ def make_fleet(out_dir: str | os.PathLike[str], *, units: int, seed: int = 0, le
             _write(e, path, gap)
             files.append(path.relative_to(out).as_posix())
         ct = plant.c2d(1.0).replace(output_delay_s=delays)
-        truth[name] = {"broken": kind, "dc_gain": plant.dc_gain().tolist(), "output_delay_s": list(delays),
+        truth[name] = {"broken": kind, "expected": EXPECTED[kind], "dc_gain": plant.dc_gain().tolist(), "output_delay_s": list(delays),
                        "time_constants_s": sorted(plant.modes().time_constants_s.tolist()),
                        "u0": plant.u0.tolist(), "y0": plant.y0.tolist(), "plant": ct.to_dict()}
         manifest.append({"unit": name, "files": ";".join(files), "inputs": ",".join(COOLING_INPUTS),
