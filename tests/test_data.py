@@ -172,7 +172,8 @@ def test_records_split_and_part():
 
 @pytest.mark.parametrize("fault,match", [
     ("constant", r"output 'superheat' reads 8 in every sample while the inputs move"),
-    ("overflow", r"output 'power' has 1 spike\(s\).*row 702 \(t = 700 s: 1e\+308\).*remove those rows"),
+    ("overflow", r"the outputs hold 1e\+308 at sample 700, beyond what a sensor reads"),
+    ("spike", r"output 'power' has 1 spike\(s\).*row 702 \(t = 700 s: 1e\+06\).*remove those rows"),
     ("glitch", r"output 'superheat' has 2 spike\(s\).*row 302 \(t = 300 s.*row 902 \(t = 900 s"),
     ("cut", r"output 'power' reads 156 in its last row \(row 1501, t = 1499 s\) against about 15\d\d"),
 ])
@@ -185,14 +186,15 @@ def test_sensor_faults_are_refused_by_row_and_time(fault, match):
         y[:, 0] = 8.0
     elif fault == "overflow":
         y[700, 1] = 1e308
+    elif fault == "spike":
+        y[700, 1] = 1e6
     elif fault == "glitch":  # two samples 60 noise levels off: a bit error
         noise = np.std(np.diff(e.y[:, 0])) / np.sqrt(2)
         y[[300, 900], 0] += 60 * noise
     elif fault == "cut":  # the logger stopped writing mid-number: 1500.3 became 156
         y[-1, 1] = 156.0
-    bad = Experiment(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs, source="t.csv")
     with pytest.raises(DataError, match=match):
-        analyze_experiment(bad)
+        analyze_experiment(Experiment(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs, source="t.csv"))
     assert analyze_experiment(e).kind == "step"  # the clean record passes
 
 

@@ -356,3 +356,27 @@ def test_open_loop_records_keep_the_output_error_plant_and_gain_its_noise_model(
     innov = np.sqrt(np.diag(auto.model.innovations_covariance))
     assert np.all(innov < 0.7 * auto.refinement.residual_rms)
     assert "gain K fitted by prediction error for the output-error plant" in auto.summary()
+
+
+def test_units_do_not_change_the_order_or_the_fit():
+    # outputs 12 orders of magnitude apart (uPa-like beside MW-like): the weak one's modes survive
+    truth = cooling_plant(dt=1.0)
+    for scale in ([1e-6, 1e6], [1e3, 1e-3]):
+        S = np.array(scale)
+        tests = [Experiment(e.time, e.u, e.y * S, inputs=e.inputs, outputs=e.outputs, source=e.source)
+                 for e in simulate_step_tests()]
+        m = identify(tests).model
+        back = m.replace(C=m.C / S[:, None], D=m.D / S[:, None], y0=m.y0 / S)
+        assert m.n_states == 6 and step_fit(back, truth).min() > 99.9
+
+
+def test_a_pulse_too_weak_for_the_noise_is_warned_about_with_its_gain_interval():
+    from erakit.benchmark import simulate_impulse_tests
+
+    ident = identify(simulate_impulse_tests(noise="measurement", level=0.05, seed=1))
+    said = [w for w in ident.warnings if w.startswith("the DC gain speed -> power is")]
+    assert said and "the pulse is too short or too weak for the noise" in said[0]
+    unc = ident.model.uncertainty
+    assert f"+- {unc['dc_gain_ci95'][1][1]:.2g}" in said[0]
+    quiet = identify(simulate_impulse_tests(noise="measurement", level=0.005, seed=1))
+    assert not any(w.startswith("the DC gain") for w in quiet.warnings)

@@ -29,6 +29,8 @@ MAX_FILE_BYTES = 4 * 2 ** 30
 #: Longest header line and longest row of a CSV file (bytes).
 MAX_HEADER_BYTES = 2 ** 16
 MAX_ROW_BYTES = 2 ** 23
+#: Largest magnitude of a value: beyond it no sensor reads, and arithmetic on it overflows.
+MAX_VALUE = 1e150
 #: Delimiters recognised in a header line, in order of preference on a tie.
 DELIMITERS = (",", ";", "\t")
 
@@ -62,6 +64,10 @@ class Table:
 def _missing(name: str, available: Sequence[str], source: str) -> DataError:
     close = difflib.get_close_matches(name, list(available), n=3)
     hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+    if len(available) == 1 and name in available[0]:  # one column holding all the names: another delimiter
+        seps = [c for c in available[0] if not (c.isalnum() or c in "_-. ")] or [" "]
+        sep = max(set(seps), key=seps.count)
+        hint = f"; is the delimiter {sep!r}? give --delimiter {sep!r} (delimiter={sep!r})"
     shown = ", ".join(available) if len(available) <= 30 else ", ".join(available[:30]) + ", ..."
     return DataError(f"{source}: no column named {name!r} (columns: {shown}){hint}")
 
@@ -168,6 +174,8 @@ def _arrow_error(exc: Exception, path: Path, names: list[str], delimiter: str) -
         shown = value if len(value) <= 40 else value[:40] + "..."
         return DataError(f"{path}: {where} has a non-numeric value {shown!r} (numbers are written like "
                          "1500 or -2.5e-3); fix or remove that row")
+    if "Could not skip initial" in msg:
+        return DataError(f"{path} has a header but no data rows")
     if "straddl" in msg or "block" in msg:
         return DataError(f"{path}: a row is longer than {MAX_ROW_BYTES // 2 ** 20} MiB; erakit reads rows up to "
                          "that length: remove the oversized cell")
@@ -310,11 +318,12 @@ def _table(cols: dict[Any, Any], columns: Sequence[str], time: str | None, sourc
         col = cols.pop(name)
         values[:, j] = pc.cast(col, pa.float64()).to_numpy(zero_copy_only=False)
         del col
-        bad = np.isinf(values[:, j])
+        bad = np.abs(values[:, j]) > MAX_VALUE  # NaN compares False: an empty cell is a gap, not this
         if bad.any():
             i = int(np.argmax(bad))
-            raise DataError(f"{source}: row {first_row + i}, column {name!r} is infinite (or beyond 1.8e308); "
-                            "fix or remove that row")
+            what = "infinite (or beyond 1.8e308)" if np.isinf(values[i, j]) else f"{values[i, j]:.6g}"
+            raise DataError(f"{source}: row {first_row + i}, column {name!r} is {what}, beyond what a sensor "
+                            f"reads (|x| > {MAX_VALUE:g}); fix or remove that row")
     if key is None and None not in cols:  # no time column asked for
         return Table(np.arange(n, dtype=float), None, values, tuple(columns), source, first_row)
     tcol = cols[key]
@@ -337,7 +346,14 @@ def _table(cols: dict[Any, Any], columns: Sequence[str], time: str | None, sourc
             raise DataError(f"{source}: row {first_row + i}: the time is not a finite number; fix that row")
     else:
         text = tcol.to_pylist()
-        sample = next((v for v in text if v is not None), "")
+
+        def number(v: Any) -> bool:
+            try:
+                float(v)
+                return True
+            except (TypeError, ValueError):
+                return False
+        sample = next((v for v in text if v is not None and not number(v)), "")
         mixed = " (some with a zone, some without?)" if re.search(r"\d[T ]\d.*([+-]\d\d:?\d\d|Z)$", str(sample)) \
             else ""
         raise DataError(f"{source}: the time column {label} holds neither seconds nor ISO 8601 timestamps "

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ._numerics import MAD_TO_STD, diff_noise_std, robust_std
+from ._tables import MAX_VALUE
 from ._validation import as_matrix, check_names, write_atomic
 from .exceptions import DataError, ExcitationError, ParameterError
 
@@ -83,6 +84,11 @@ class Experiment:
         y = as_matrix(y, f"{source}: outputs", shape=(t.size, None))
         if not np.all(np.isfinite(t)):
             raise DataError(f"{source}: the time column contains NaN or infinite values")
+        for what, a in (("inputs", u), ("outputs", y)):
+            if a.size and np.max(np.abs(a)) > MAX_VALUE:
+                k = int(np.argmax(np.max(np.abs(a), axis=1)))
+                raise DataError(f"{source}: the {what} hold {a[k][np.argmax(np.abs(a[k]))]:.6g} at sample {k}, beyond "
+                                f"what a sensor reads (|x| > {MAX_VALUE:g}); fix or remove that sample")
         if t.size < 2:
             raise DataError(f"{source}: the record has {t.size} sample(s); at least 2 are needed "
                             "to know the sample time (and many more to identify a model)")

@@ -32,6 +32,7 @@ def identification_warnings(model: StateSpaceModel, res: EraResult, est: MarkovE
     out = _model_warnings(model, res, est)
     for e, i in records:
         out += _record_warnings(model, e, i)
+    out += _gain_warnings(model, records)
     for j, share in feedback_inputs(records):
         head = (f"{model.inputs[j]} follows the past outputs ({100 * share:.0f} % of its variance beyond what "
                 "its own past explains): the record looks taken with a loop closed")
@@ -52,6 +53,38 @@ def identification_warnings(model: StateSpaceModel, res: EraResult, est: MarkovE
         if not resid.white[k] and not exact:  # rounding-level residuals of exact data are not noise
             out.append(f"the residuals of {name} are not white (Ljung-Box p = {resid.whiteness_p[k]:.2g}): "
                        "unmodelled dynamics or coloured noise; try a higher order or check the sensor")
+    return out
+
+
+#: A DC gain whose 95 % interval is wider than this fraction of it gets a warning (where the channel
+#: matters: its steady effect is at least a tenth of the largest on that output).
+GAIN_SPREAD = 0.25
+
+
+def _gain_warnings(model: StateSpaceModel, records: Records) -> list[str]:
+    """DC gains the tests leave uncertain, with the test that should have pinned them."""
+    unc = model.uncertainty
+    if "dc_gain" not in unc or "dc_gain_ci95" not in unc:
+        return []
+    g, half = np.asarray(unc["dc_gain"], float), np.asarray(unc["dc_gain_ci95"], float)
+    kinds: dict[int, str] = {}
+    for _, i in records:
+        for j in i.moving_inputs:
+            kinds.setdefault(j, i.kind)
+    out = []
+    effect = np.abs(g) * np.max([np.abs(i.amplitude) for _, i in records], axis=0)[None, :]
+    for r, yo in enumerate(model.outputs):
+        for c, ui in enumerate(model.inputs):
+            if not (np.isfinite(half[r, c]) and half[r, c] > GAIN_SPREAD * abs(g[r, c])
+                    and effect[r, c] >= 0.1 * effect[r].max() > 0):
+                continue
+            fix = {"impulse": "the pulse is too short or too weak for the noise: a longer or larger pulse, or a "
+                              "step test, pins it",
+                   "step": "the step is too small for the noise, or the record too short for the slow modes"}.get(
+                kinds.get(c, ""), "the record excites it too little at low frequency: longer or slower excitation "
+                                  "pins it")
+            out.append(f"the DC gain {ui} -> {yo} is {g[r, c]:.4g} +- {half[r, c]:.2g} (95 %, "
+                       f"+-{100 * half[r, c] / abs(g[r, c]):.0f} %): {fix}")
     return out
 
 

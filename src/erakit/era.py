@@ -156,6 +156,15 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
         If the Markov parameters are all zero, too short for the Hankel size,
         or the order exceeds the Hankel rank.
 
+    Notes
+    -----
+    Where the outputs' rows (or the inputs' columns) of ``h[1:]`` differ in RMS by more than
+    ``CHANNEL_SPREAD`` (1000: units such as Pa beside K), the Hankel matrix is built from
+    ``Sy^-1 h_k Su``, those rows and columns at unit RMS, so that the weakest channel's modes
+    are not lost under the rounding of the strongest; the realization is scaled back
+    (``B = B_s Su^-1``, ``C = Sy C_s``) and the singular values reported are the scaled
+    matrix's (at the raw sequence's overall RMS). Closer channels are realized as measured.
+
     Examples
     --------
     >>> import numpy as np
@@ -188,6 +197,11 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
     check_choice(svd, "svd", ("auto", "dense", "randomized"))
     if noise is None:
         noise = markov_noise_std(h)
+    # units must not choose the order: the SVD sees every output and input at a comparable size
+    # (h_s = Sy^-1 h Su); the realization is scaled back (B = B_s Su^-1, C = Sy C_s)
+    raw, (sy, su) = h, _channel_scales(h)
+    h = raw / sy[None, :, None] * su[None, None, :]
+    noise = np.asarray(noise, dtype=float).reshape(p, q) / sy[:, None] * su[None, :]
     auto = order == "auto"
     if not auto:
         order = check_int(order, "order", minimum=1)
@@ -229,6 +243,7 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
     U, s, V = sv.U[:, :n], sv.s[:n], sv.V[:, :n]
     A, B, C = _realize(h, rows, cols, U, s, V, sv.method)
     lam, ind = modal_indicators(A, B, C, U, s, V, rows, cols, p, q)
+    B, C, h = B / su[None, :], sy[:, None] * C, raw
     prov = {"method": "era", "hankel_rows": rows, "hankel_cols": cols, "svd": sv.method,
             "order_rule": choice.rule, "order_reason": choice.reason}
     prov.update(provenance or {})
@@ -236,6 +251,34 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
                             hankel_singular_values=sv.spectrum, provenance=prov)
     model = model.replace(mode_indicators=_align_indicators(model, lam, ind))
     return EraResult(model, sv.spectrum, choice, rows, cols, sv.method, sv.residual, h)
+
+
+#: Rows (outputs) or columns (inputs) of the Markov sequence whose RMS differ by more than this factor
+#: are scaled to a common size before the Hankel SVD; closer ones are realized as measured.
+CHANNEL_SPREAD = 1e3
+
+
+def _channel_scales(h: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per-output and per-input scales for the Hankel SVD: ones, unless the rows (or the columns)
+    of ``h[1:]`` differ in RMS by more than ``CHANNEL_SPREAD`` (units such as Pa beside K, or
+    1e-6 beside 1e6), which then get unit RMS; the scaled sequence keeps the raw one's overall RMS."""
+    L, p, q = h.shape
+
+    def rms(a: NDArray[np.float64], axes: tuple[int, int]) -> NDArray[np.float64]:
+        r = np.sqrt(np.mean(a ** 2, axis=axes))
+        return np.where(r > 0, r, 1.0)
+
+    def spread(r: NDArray[np.float64]) -> bool:
+        return r.size > 1 and float(r.max() / r.min()) > CHANNEL_SPREAD
+
+    sy = rms(h[1:], (0, 2))
+    sy = sy if spread(sy) else np.ones(p)
+    su = 1.0 / rms(h[1:] / sy[None, :, None], (0, 1))
+    su = su if spread(su) else np.ones(q)
+    if np.all(sy == 1) and np.all(su == 1):
+        return sy, su
+    scaled = h[1:] / sy[None, :, None] * su[None, None, :]
+    return sy * float(np.sqrt(np.mean(scaled ** 2)) / np.sqrt(np.mean(h[1:] ** 2))), su
 
 
 def _realize(h, rows, cols, U, s, V, method):
