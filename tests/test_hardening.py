@@ -117,3 +117,19 @@ def test_identify_refuses_what_it_cannot_use_in_one_line(tmp_path, capsys):
             assert code == 2 and err.count("\n") == 1 and err.startswith("erakit: error: "), (family, err)
             assert not (tmp_path / "m.json").exists()
 
+
+
+def test_the_draws_that_once_broke_identify_now_keep_the_contract(tmp_path, capsys):
+    # benchmarks/hardening.py (seed 0) found these: a step test ending 4 samples after its step (the
+    # end-of-record check indexed past it) and a fit whose gain ratio overflowed the damping update
+    rng = np.random.default_rng(0)
+    for k in range(1668):
+        data, family = malformed_csv(rng)
+        if k not in (344, 1146, 1667):
+            continue
+        p = tmp_path / f"draw{k}.csv"
+        p.write_bytes(data)
+        code = main(["identify", str(p), "--inputs", "valve,speed", "--outputs", "superheat,power",
+                     "-o", str(tmp_path / f"m{k}.json")])
+        _, err = capsys.readouterr()
+        assert code in (0, 2) and (code == 0 or err.count("\n") == 1), (k, family, err)

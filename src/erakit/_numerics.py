@@ -119,7 +119,7 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
                 break
             J = jac(x)
             d = np.maximum(d, np.linalg.norm(J, axis=0))
-            lam *= max(1 / 3, 1 - (2 * rho - 1) ** 3)
+            lam *= max(1 / 3, 1 - (2 * min(rho, 1.0) - 1) ** 3)  # rho >= 1 gives 1/3 (and never overflows)
             nu = 2.0
         elif tiny:
             break            # not even a tiny step lowers the cost: at the minimum to rounding

@@ -166,7 +166,9 @@ def _step_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo, noise: ND
     out = []
     j = i.moving_inputs[0]
     resp = e.y[i.start:] - i.y0
-    tail = max(5, resp.shape[0] // 10)
+    tail = min(max(5, resp.shape[0] // 10), resp.shape[0])  # a record may end a few samples after its step
+    if tail < 3:
+        return out
     steady = resp[-tail:].mean(axis=0)
     for k, name in enumerate(e.outputs):
         if noise[k] > 0 and abs(steady[k]) < 10 * noise[k] and abs(model.dc_gain()[k, j]) > 0:
