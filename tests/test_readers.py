@@ -7,7 +7,7 @@ the clean record's model within the noise: the min step fit against the truth wi
 import numpy as np
 import pytest
 
-from erakit import DataError, Experiment, identify, load_csv, load_recording
+from erakit import DataError, Experiment, analyze_experiment, identify, load_csv, load_recording
 from erakit.benchmark import cooling_plant, simulate_step_tests
 from erakit.validation import step_fit
 
@@ -124,7 +124,9 @@ def test_three_percent_jitter_is_resampled(tests, clean_score, tmp_path):
         paths.append(p)
     exps, said = _segments(paths)
     assert said == [] and exps[0].dt == 1.0
-    assert "resampled onto a uniform 1 s grid by linear interpolation" in exps[0].notes[0]
+    assert "resampled onto a uniform 1 s grid" in exps[0].notes[0]
+    # the inputs come from the nearest sample: each step stays a step (the step-test path, not OKID)
+    assert [analyze_experiment(e).kind for e in exps] == ["step", "step"]
     assert abs(_score(exps) - clean_score) < 1.0
 
 

@@ -226,7 +226,9 @@ def load_recording(source: str | os.PathLike[str] | Any, *, inputs: Sequence[str
     ``GAP_FACTOR`` typical ones (missing rows), are gaps: they split the record into
     segments, identified as separate experiments of the same plant (each with its own
     offsets and initial state). Sampling jitter up to ``MAX_JITTER`` is resampled onto a
-    uniform grid by linear interpolation (each segment's ``notes`` say so); more is refused.
+    uniform grid, the inputs taken from the nearest sample (commands, piecewise constant as
+    the discrete model takes them: a step stays a step where it was logged) and the outputs
+    interpolated linearly (each segment's ``notes`` say so); more is refused.
 
     Parameters
     ----------
@@ -347,10 +349,15 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
         notes: tuple[str, ...] = ()
         if resample:
             grid = ts[0] + dt * np.arange(int(np.floor((ts[-1] - ts[0]) / dt + 1e-9)) + 1)
-            vals = np.column_stack([np.interp(grid, ts, v) for v in vals.T])
+            # inputs are commands, piecewise constant as the discrete model takes them: each grid point takes
+            # the nearest logged sample (with jitter under half a sample, the same sample), so a step stays a
+            # step where it was logged; outputs are measurements, interpolated to the grid's instants
+            after = np.clip(np.searchsorted(ts, grid), 1, ts.size - 1)
+            nearest = np.where(grid - ts[after - 1] <= ts[after] - grid, after - 1, after)
+            vals = np.column_stack([vals[nearest, :q], *(np.interp(grid, ts, v) for v in vals[:, q:].T)])
             ts = grid
-            notes = (f"resampled onto a uniform {dt:g} s grid by linear interpolation (sampling intervals varied "
-                     f"by up to {100 * resample:.1f} %)",)
+            notes = (f"resampled onto a uniform {dt:g} s grid (sampling intervals varied by up to "
+                     f"{100 * resample:.1f} %): inputs from the nearest sample, outputs interpolated linearly",)
         if table.stamps is not None:
             notes += (f"starts {str(table.stamps[seg[0]].astype('datetime64[s]')).replace('T', ' ')}",)
         exp = Experiment(ts, vals[:, :q], vals[:, q:],
