@@ -96,7 +96,7 @@ def test_ten_minutes_of_empty_cells(tests, clean_score, tmp_path):
     assert "a gap after row 851 (t=849 s) until row 1452 (t=1450 s) (600 s without a complete row)" in said[0]
     assert "rows 1452-1501: no input moves between these gaps, segment dropped" in said[1]
     assert [e.n_samples for e in exps] == [1500, 850]
-    with pytest.raises(DataError, match="gap-free record: load it with erakit.load_recording"):
+    with pytest.raises(DataError, match="gap-free record: split the file at the gap .*erakit.load_recording"):
         load_csv(paths[1], **IO)
     assert abs(_score(exps) - clean_score) < 1.0
 

@@ -403,8 +403,8 @@ def load_csv(path: str | os.PathLike[str], *, inputs: Sequence[str], outputs: Se
     """
     rec = load_recording(path, inputs=inputs, outputs=outputs, time=time, delimiter=delimiter, decimal=decimal)
     if len(rec.segments) > 1 or rec.warnings:
-        raise DataError(f"{rec.warnings[0]}; this needs one gap-free record: load it with "
-                        "erakit.load_recording (its segments), or fill in the gap")
+        raise DataError(f"{rec.warnings[0]}; this needs one gap-free record: split the file at the gap (in "
+                        "Python, erakit.load_recording returns the segments)")
     return rec.segments[0]
 
 
