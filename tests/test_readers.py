@@ -214,3 +214,28 @@ def test_only_regular_text_files_are_read(tmp_path):
     p.write_text("time,valve\n0,1\n", encoding="utf-16")
     with pytest.raises(DataError, match="UTF-16"):
         load_recording(p, **IO)
+
+
+def test_compare_scores_a_gapped_log_per_segment_and_over_all(tmp_path, capsys):
+    from erakit.benchmark import simulate_random_binary_test
+    from erakit.cli import main
+
+    e = simulate_random_binary_test(level=0.02, seed=1, n_samples=1200)
+    rows = np.column_stack([e.time, e.u, e.y])
+    keep = np.r_[0:500, 530:1200]  # the logger lost 30 rows
+    p = tmp_path / "day2.csv"
+    p.write_text("time," + ",".join(COLUMNS) + "\n" + "\n".join(",".join(f"{v:.10g}" for v in r) for r in rows[keep]))
+    model = tmp_path / "plant.json"
+    cooling_plant(dt=e.dt).save(model)
+    assert main(["compare", str(model), str(p), "-o", str(tmp_path / "fit.csv")]) == 0
+    out = capsys.readouterr().out
+    assert "day2.csv rows 2-501: simulation fit" in out and "day2.csv rows 502-1171: simulation fit" in out
+    assert "simulation fit over its 2 segments" in out and "warning: " in out and "a gap after row 501" in out
+    import re
+
+    overall = [float(v) for v in re.findall(r"(\d+\.\d+) %", out.split("over its 2 segments")[1].splitlines()[0])]
+    from erakit.validation import compare
+
+    whole = compare(cooling_plant(dt=e.dt), e).fit  # the same log without its gap
+    np.testing.assert_allclose(overall, whole, atol=1.0)
+    assert len((tmp_path / "fit.csv").read_text().splitlines()) == 1 + keep.size

@@ -287,39 +287,52 @@ def _compare(args: argparse.Namespace) -> int:
 
     from .data import Experiment
     from .models import load_model
-    from .validation import compare
+    from .validation import compare, fit_percent
 
     model = load_model(args.model)
     out, rep = _check_outs([args.output, args.report], [args.model, args.file])
-    exp = _read_one(args.file, list(model.inputs), list(model.outputs), args)
-    if abs(exp.dt - model.dt) > 1e-6 * model.dt:
-        raise ParameterError(f"{args.file} is sampled at dt={exp.dt:g} s but the model has dt={model.dt:g} s; "
-                             "resample the record to the model's sample time")
-    cmp = compare(model, exp, initial_state=args.initial_state, horizon=args.horizon)
+    # a log with gaps is scored segment by segment (each from its own estimated state), and over all
+    segments, said = _read([args.file], list(model.inputs), list(model.outputs), args)
+    for exp in segments:
+        if abs(exp.dt - model.dt) > 1e-6 * model.dt:
+            raise ParameterError(f"{args.file} is sampled at dt={exp.dt:g} s but the model has dt={model.dt:g} s; "
+                                 "resample the record to the model's sample time")
+    cmps = [compare(model, exp, initial_state=args.initial_state, horizon=args.horizon) for exp in segments]
+    longest = int(np.argmax([e.n_samples for e in segments]))
     html = None
     if rep is not None:
         from .report import comparison_report
 
-        html = comparison_report(model, exp, cmp)
+        html = comparison_report(model, segments[longest], cmps[longest])
     how = "initial state estimated" if args.initial_state == "estimate" else "from rest"
-    summary = (f"{exp.source}: simulation fit ({how}): "
-               + ", ".join(f"{n} {f:.2f} %" for n, f in zip(model.outputs, cmp.fit)))
-    if cmp.horizon is not None:
-        src = "through the noise gain K" if model.noise_gain is not None else "no noise model: the simulation"
-        summary += (f"\n{exp.source}: {cmp.horizon}-step prediction fit ({src}): "
-                    + ", ".join(f"{n} {f:.2f} %" for n, f in zip(model.outputs, cmp.prediction_fit)))
+    lines = []
+
+    def scored(what: str, fits) -> str:
+        return f"{what}: " + ", ".join(f"{n} {f:.2f} %" for n, f in zip(model.outputs, fits))
+    for exp, cmp in zip(segments, cmps):
+        lines.append(scored(f"{exp.source}: simulation fit ({how})", cmp.fit))
+        if cmp.horizon is not None:
+            src = "through the noise gain K" if model.noise_gain is not None else "no noise model: the simulation"
+            lines.append(scored(f"{exp.source}: {cmp.horizon}-step prediction fit ({src})", cmp.prediction_fit))
+    y_all = np.vstack([e.y for e in segments])
+    if len(segments) > 1:
+        lines.append(scored(f"{args.file}: simulation fit over its {len(segments)} segments",
+                            fit_percent(y_all, np.vstack([c.simulated for c in cmps]))))
+        if rep is not None:
+            lines.append(f"the report shows the longest segment, {segments[longest].source}")
+    lines += [f"warning: {w}" for w in said]
     text = None
     if out is not None:
         names = [f"{n}_measured" for n in model.outputs]
         cols = [f"{n}_simulated" for n in model.outputs]
-        values = cmp.simulated
-        if cmp.predicted is not None:
-            cols += [f"{n}_predicted_{cmp.horizon}" for n in model.outputs]
-            values = np.hstack([cmp.simulated, cmp.predicted])
-        text = Experiment(exp.time, exp.y, values, inputs=names, outputs=cols, source=str(out)).csv_text(
-            time_column=args.time)
+        if cmps[0].predicted is not None:
+            cols += [f"{n}_predicted_{cmps[0].horizon}" for n in model.outputs]
+        parts = [Experiment(e.time, e.y, np.hstack([c.simulated] + ([c.predicted] if c.predicted is not None else [])),
+                            inputs=names, outputs=cols, source=str(out)).csv_text(time_column=args.time)
+                 for e, c in zip(segments, cmps)]
+        text = parts[0] + "".join(t.split("\n", 1)[1] for t in parts[1:])  # one header; the gaps stay gaps
     written = _write({out: text, rep: html})
-    print(summary)
+    print("\n".join(lines))
     if written:
         print("wrote " + " and ".join(str(p) for p in written))
     return 0
