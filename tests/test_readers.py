@@ -73,7 +73,7 @@ def test_iso_timestamps_with_and_without_zone(tests, clean_score, tmp_path, zone
     paths = _files(tmp_path, tests, **{e.source: {"stamps": _stamps(e, zone)} for e in tests})
     exps, said = _segments(paths)
     assert said == [] and [e.dt for e in exps] == [1.0, 1.0]
-    hour = "11:00:00" if zone == "+01:00" else "12:00:00"  # a zone is converted to UTC
+    hour = {"": "12:00:00", "+01:00": "11:00:00 UTC", "Z": "12:00:00 UTC"}[zone]  # a zone is converted to UTC
     assert exps[0].notes == (f"starts 2026-03-01 {hour}",)
     np.testing.assert_allclose(exps[0].time, tests[0].time)
     assert abs(_score(exps) - clean_score) < 1.0

@@ -53,10 +53,11 @@ class Table:
     names: tuple[str, ...]
     source: str
     first_row: int
+    zone: str = ""  # " UTC" where the times carried a zone (converted to UTC), for messages
 
     def when(self, i: int) -> str:
         """Row ``i`` for a message: its number and its time."""
-        at = (str(self.stamps[i].astype("datetime64[ms]")).replace("T", " ").removesuffix(".000")
+        at = (str(self.stamps[i].astype("datetime64[ms]")).replace("T", " ").removesuffix(".000") + self.zone
               if self.stamps is not None else f"t={self.seconds[i]:g} s")
         return f"row {self.first_row + i} ({at})"
 
@@ -275,6 +276,7 @@ def from_frame(frame: Any, columns: Sequence[str], time: str | None) -> Table:
         if name not in names:
             raise _missing(name, names, source)
     cols: dict[str, Any] = {}
+    zoned = getattr(frame.index if time is None else frame[time].dtype, "tz", None) is not None
     if time is None:
         index = frame.index
         if getattr(index, "tz", None) is not None:
@@ -288,7 +290,7 @@ def from_frame(frame: Any, columns: Sequence[str], time: str | None) -> Table:
         cols[time] = _frame_column(frame, time, source, numeric=False)
     for name in columns:
         cols[name] = _frame_column(frame, name, source, numeric=True)
-    return _table(cols, columns, time, source, first_row=0)
+    return _table(cols, columns, time, source, first_row=0, zoned=zoned)
 
 
 def _frame_column(frame: Any, name: str, source: str, *, numeric: bool) -> Any:
@@ -307,7 +309,7 @@ def _frame_column(frame: Any, name: str, source: str, *, numeric: bool) -> Any:
 
 
 def _table(cols: dict[Any, Any], columns: Sequence[str], time: str | None, source: str, *,
-           first_row: int) -> Table:
+           first_row: int, zoned: bool = False) -> Table:
     import pyarrow as pa
     import pyarrow.compute as pc
 
@@ -333,6 +335,7 @@ def _table(cols: dict[Any, Any], columns: Sequence[str], time: str | None, sourc
         raise DataError(f"{source}: row {first_row + i} has no time (column {label} is empty there); "
                         "fill it in or remove that row")
     kind = tcol.type
+    zone = " UTC" if (getattr(kind, "tz", None) or zoned) else ""
     if pa.types.is_timestamp(kind) or pa.types.is_date(kind):
         ns = pc.cast(tcol, pa.timestamp("ns", tz=getattr(kind, "tz", None))).cast(pa.int64())
         raw = ns.to_numpy(zero_copy_only=False).astype(np.int64)
@@ -359,4 +362,4 @@ def _table(cols: dict[Any, Any], columns: Sequence[str], time: str | None, sourc
         raise DataError(f"{source}: the time column {label} holds neither seconds nor ISO 8601 timestamps "
                         f"(e.g. {str(sample)[:40]!r}){mixed}; write times as seconds or as "
                         "2026-03-01 12:00:05 / 2026-03-01T12:00:05+01:00")
-    return Table(np.asarray(seconds, dtype=float), stamps, values, tuple(columns), source, first_row)
+    return Table(np.asarray(seconds, dtype=float), stamps, values, tuple(columns), source, first_row, zone)

@@ -151,7 +151,7 @@ class Experiment:
         >>> df = pd.DataFrame({"valve": np.r_[np.zeros(20), np.ones(80)], "temp": np.zeros(100)}, index=idx)
         >>> e = Experiment.from_dataframe(df, inputs=["valve"], outputs=["temp"])
         >>> e.dt, e.notes
-        (5.0, ('starts 2026-03-01 11:00:00',))
+        (5.0, ('starts 2026-03-01 11:00:00 UTC',))
         """
         rec = load_recording(frame, inputs=inputs, outputs=outputs, time=time)
         if len(rec.segments) > 1 or rec.warnings:
@@ -359,7 +359,7 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
             notes = (f"resampled onto a uniform {dt:g} s grid (sampling intervals varied by up to "
                      f"{100 * resample:.1f} %): inputs from the nearest sample, outputs interpolated linearly",)
         if table.stamps is not None:
-            notes += (f"starts {str(table.stamps[seg[0]].astype('datetime64[s]')).replace('T', ' ')}",)
+            notes += (f"starts {str(table.stamps[seg[0]].astype('datetime64[s]')).replace('T', ' ')}{table.zone}",)
         exp = Experiment(ts, vals[:, :q], vals[:, q:],
                          inputs=inputs, outputs=outputs, source=label, notes=notes)
         if len(bounds) > 1 and outputs:

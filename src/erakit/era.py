@@ -363,6 +363,8 @@ def era_family(markov: MarkovEstimate | NDArray[np.float64], rows: int, cols: in
         h, names = np.asarray(markov, dtype=float), {}
     L, p, q = h.shape
     max_order = min(max_order, rows * p, cols * q)
+    d, (sy, su) = h[0], _channel_scales(h)   # the channels scaled as era scales them
+    h = h / sy[None, :, None] * su[None, None, :]
     sv = hankel_svd(h, rows, cols, max_order, method=svd)
     U, s, V = sv.U, sv.s, sv.V
     H1V = (block_hankel(h, rows, cols, 1) @ V) if sv.method == "dense" else HankelOperator(h, rows, cols, 1).matmat(V)
@@ -373,8 +375,8 @@ def era_family(markov: MarkovEstimate | NDArray[np.float64], rows: int, cols: in
             break
         sq = np.sqrt(s[:n])
         A = UtH1V[:n, :n] / sq[:, None] / sq[None, :]
-        out.append(StateSpaceModel(A, sq[:, None] * V[:q, :n].T, U[:p, :n] * sq[None, :], h[0], dt=dt,
-                                   hankel_singular_values=sv.spectrum, **names))
+        out.append(StateSpaceModel(A, sq[:, None] * V[:q, :n].T / su[None, :], sy[:, None] * U[:p, :n] * sq[None, :],
+                                   d, dt=dt, hankel_singular_values=sv.spectrum, **names))
     return out
 
 
