@@ -8,8 +8,8 @@ Layers, each importing only from those above it (private modules hold one
 mechanism each and are used only by the layer below them)::
 
     exceptions, _progress, _version   errors, the progress line, the version
-    _validation, _numerics, _tables   argument checks and files; robust noise, least squares, the solver;
-                                      columns from CSV, Parquet and DataFrames (pyarrow)
+    _validation, _numerics, _tables,  argument checks and files; robust noise, least squares, the solver;
+    _html                             columns from CSV, Parquet and DataFrames (pyarrow); notebook HTML
     data, models                      records (segments at gaps, resampled jitter) and state-space models (files)
     markov, hankel, indicators        Markov parameters, dead times, OKID; Hankel SVDs; modal indicators
     reduction, planning, _modal       balanced / modal reduction and channel models; test plans;
