@@ -88,6 +88,24 @@ def check_names(names: Sequence[str] | None, count: int, kind: str) -> tuple[str
     return names
 
 
+def check_targets(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
+    """Output paths that can be written as files: not a folder, a device or a pipe, in a folder that
+    exists, no two the same file; a :class:`ParameterError` naming the first that cannot."""
+    targets = [Path(p) for p in paths]
+    for path in targets:
+        if path.is_dir():
+            raise ParameterError(f"output {path} is a folder; give a file name")
+        if path.exists() and not path.is_file():
+            raise ParameterError(f"output {path} exists and is not a regular file (a device or a pipe); "
+                                 "give a file name")
+        directory = path.parent if str(path.parent) else Path(".")
+        if not directory.is_dir():
+            raise ParameterError(f"cannot write {path}: folder {directory} does not exist")
+    if len({p.resolve() for p in targets}) < len(targets):
+        raise ParameterError("two outputs name the same file; give each its own name")
+    return targets
+
+
 def write_atomic(path: str | os.PathLike[str], content: str | bytes) -> Path:
     """Write ``content`` (text as UTF-8, or bytes) to ``path`` through a temporary file and a rename."""
     return write_all({path: content})[0]
@@ -97,15 +115,7 @@ def write_all(files: Mapping[str | os.PathLike[str], str | bytes]) -> list[Path]
     """Write several files so that either all of them appear or none does: each goes to a
     temporary file beside its target first, and the renames follow only when every write
     succeeded (a full disk or a read-only folder leaves nothing behind, and the targets as they were)."""
-    targets = [Path(p) for p in files]
-    for path in targets:
-        directory = path.parent if str(path.parent) else Path(".")
-        if not directory.is_dir():
-            raise ParameterError(f"cannot write {path}: folder {directory} does not exist")
-        if path.exists() and not path.is_file():
-            raise ParameterError(f"cannot write {path}: it exists and is not a regular file")
-    if len({p.resolve() for p in targets}) < len(targets):
-        raise ParameterError("two outputs name the same file; give each its own name")
+    targets = check_targets(list(files))
     temps: list[str] = []
     try:
         umask = os.umask(0)

@@ -50,26 +50,17 @@ def _order(text: str) -> int | str:
     return val
 
 
-def _check_out(path: str) -> Path:
-    p = Path(path)
-    if p.exists() and p.is_dir():
-        raise ParameterError(f"output {path} is a folder; give a file name")
-    if p.exists() and not p.is_file():
-        raise ParameterError(f"output {path} exists and is not a regular file (a device or a pipe); give a file name")
-    if not p.parent.exists():
-        raise ParameterError(f"cannot write {path}: folder {p.parent} does not exist")
-    return p
-
-
 def _check_outs(outputs: Sequence[str | None], inputs: Sequence[str]) -> list[Path | None]:
-    """The output paths, each checked, none the same file as an input or as another output."""
-    outs = [None if o is None else _check_out(o) for o in outputs]
-    given = [o for o in outs if o is not None]
-    if len({o.resolve() for o in given}) < len(given):
-        raise ParameterError("two outputs (-o, --report) name the same file; give each its own name")
-    for o in given:
+    """The output paths (None where not given), checked before any work: writable as files, no two
+    the same, none the same file as an input."""
+    from ._validation import check_targets
+
+    checked = iter(check_targets([o for o in outputs if o is not None]))
+    outs = [None if o is None else next(checked) for o in outputs]
+    for o in outs:
         for i in inputs:
-            if Path(i).exists() and o.exists() and os.path.samefile(o, i) or o.resolve() == Path(i).resolve():
+            if o is not None and (o.resolve() == Path(i).resolve()
+                                  or o.exists() and Path(i).exists() and os.path.samefile(o, i)):
                 raise ParameterError(f"output {o} is also an input; write the output to another file")
     return outs
 
@@ -391,30 +382,26 @@ def _control(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from .export import c_controller, controller_limits, mat_bytes, matlab_script, python_snippet
+    from .export import export_controller, export_model
     from .models import load_model
 
-    (out,) = _check_outs([args.output], [args.file])
     if args.to == "c":
         import json
 
-        if out.suffix != ".c":
-            raise ParameterError(f"name the C source file with .c (got {out.name}); the header is written beside it")
-        h = out.with_suffix(".h")
-        _check_outs([str(h)], [args.file])
+        # the header is written beside the source: neither may be an input
+        out, _ = _check_outs([args.output, str(Path(args.output).with_suffix(".h"))], [args.file])
         try:
             result = json.loads(Path(args.file).read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, ValueError) as exc:
             raise ParameterError(f"cannot read the control result {args.file}: {exc}") from None
-        ctrl, limits = controller_limits(result)
-        header, source = c_controller(ctrl, limits, name=out.stem)
-        written = _write({h: header, out: source})
+        written = list(export_controller(result, out))
+        ctrl = result["controller"]
         print(f"{ctrl['design'].upper()} controller, {len(ctrl['F'])} state(s), dt = {ctrl['dt']:g} s: "
               f"call {out.stem}_step once per sample")
     else:
+        (out,) = _check_outs([args.output], [args.file])
         model = load_model(args.file)
-        content = {"matlab": matlab_script, "mat": mat_bytes, "python": python_snippet}[args.to](model)
-        written = _write({out: content})
+        written = [export_model(model, out, to=args.to)]
         print(f"model of {model.n_states} states, dt = {model.dt:g} s, for {args.to}")
     print("wrote " + " and ".join(str(p) for p in written))
     return 0
@@ -445,7 +432,7 @@ def _benchmark(args: argparse.Namespace) -> int:
         man = make_fleet(out, units=args.units, seed=args.seed)
         print(f"wrote {args.units} units' step tests, {man} and {out / 'truth.json'}")
         return 0
-    out = _check_out(args.output)
+    (out,) = _check_outs([args.output], [])
     try:
         delays = [float(v) for v in args.dead_times.split(",")]
     except ValueError:
