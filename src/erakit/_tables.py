@@ -185,9 +185,9 @@ def _arrow_error(exc: Exception, path: Path, names: list[str], delimiter: str) -
     return DataError(f"{path}: cannot be read as CSV ({msg.splitlines()[0][:200]})")
 
 
-def read_csv(path: str | os.PathLike[str], columns: Sequence[str], time: str | None, *,
+def read_csv(path: str | os.PathLike[str], columns: Sequence[str], time: str, *,
              delimiter: str | None = None, decimal: str | None = None) -> Table:
-    """The named columns of a CSV file with a header row (``time`` None: no time column)."""
+    """The named columns and the time column ``time`` of a CSV file with a header row."""
     import pyarrow as pa
     import pyarrow.csv as pcsv
 
@@ -202,7 +202,7 @@ def read_csv(path: str | os.PathLike[str], columns: Sequence[str], time: str | N
     if decimal == delimiter:
         raise DataError(f"{path}: the decimal sign and the delimiter are both {delimiter!r}; "
                         "give --delimiter ';' for decimal commas")
-    wanted = ([time] if time is not None else []) + list(columns)
+    wanted = [time, *columns]
     index = {}
     for name in wanted:
         hits = [j for j, h in enumerate(names) if h == name]
@@ -233,11 +233,11 @@ def read_csv(path: str | os.PathLike[str], columns: Sequence[str], time: str | N
         raise DataError(f"{path} has a header but no data rows")
     cols = {n: table.column(keys[index[n]]) for n in wanted}
     del table  # each column is freed once converted
-    return _table(cols, columns, time, str(path), first_row=2)
+    return _table(cols.pop(time), repr(time), cols, columns, str(path), first_row=2)
 
 
-def read_parquet(path: str | os.PathLike[str], columns: Sequence[str], time: str | None) -> Table:
-    """The named columns of a Parquet file."""
+def read_parquet(path: str | os.PathLike[str], columns: Sequence[str], time: str) -> Table:
+    """The named columns and the time column ``time`` of a Parquet file."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -247,7 +247,7 @@ def read_parquet(path: str | os.PathLike[str], columns: Sequence[str], time: str
         schema = pq.read_schema(path)
     except (pa.ArrowException, OSError) as exc:
         raise DataError(f"{path} cannot be read as Parquet ({str(exc).splitlines()[0][:200]})") from None
-    wanted = ([time] if time is not None else []) + list(columns)
+    wanted = [time, *columns]
     for name in wanted:
         if name not in schema.names:
             raise _missing(name, schema.names, str(path))
@@ -259,7 +259,7 @@ def read_parquet(path: str | os.PathLike[str], columns: Sequence[str], time: str
         raise DataError(f"{path} has no data rows")
     cols = {n: table.column(n) for n in wanted}
     del table
-    return _table(cols, columns, time, str(path), first_row=1)
+    return _table(cols.pop(time), repr(time), cols, columns, str(path), first_row=1)
 
 
 def from_frame(frame: Any, columns: Sequence[str], time: str | None) -> Table:
@@ -275,22 +275,21 @@ def from_frame(frame: Any, columns: Sequence[str], time: str | None) -> Table:
     for name in ([time] if time is not None else []) + list(columns):
         if name not in names:
             raise _missing(name, names, source)
-    cols: dict[str, Any] = {}
     zoned = getattr(frame.index if time is None else frame[time].dtype, "tz", None) is not None
     if time is None:
         index = frame.index
         if getattr(index, "tz", None) is not None:
             index = index.tz_convert("UTC").tz_localize(None)
         try:
-            cols[None] = pa.array(np.asarray(index))
+            tcol = pa.array(np.asarray(index))
         except (pa.ArrowException, TypeError, ValueError):
             raise DataError(f"{source}: its index is neither timestamps nor seconds; give the frame a "
                             "DatetimeIndex or name its time column (time=...)") from None
     else:
-        cols[time] = _frame_column(frame, time, source, numeric=False)
-    for name in columns:
-        cols[name] = _frame_column(frame, name, source, numeric=True)
-    return _table(cols, columns, time, source, first_row=0, zoned=zoned)
+        tcol = _frame_column(frame, time, source, numeric=False)
+    cols = {name: _frame_column(frame, name, source, numeric=True) for name in columns}
+    return _table(tcol, "the index" if time is None else repr(time), cols, columns, source, first_row=0,
+                  zoned=zoned)
 
 
 def _frame_column(frame: Any, name: str, source: str, *, numeric: bool) -> Any:
@@ -308,13 +307,14 @@ def _frame_column(frame: Any, name: str, source: str, *, numeric: bool) -> Any:
         raise DataError(f"{source}: column {name!r} cannot be read as numbers or timestamps") from None
 
 
-def _table(cols: dict[Any, Any], columns: Sequence[str], time: str | None, source: str, *,
+def _table(tcol: Any, label: str, cols: dict[str, Any], columns: Sequence[str], source: str, *,
            first_row: int, zoned: bool = False) -> Table:
+    """The Table of a time column ``tcol`` (named ``label`` in messages) and the value columns ``cols``
+    (pyarrow arrays), each column released once converted."""
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    key = time if time in cols else None
-    n = len(next(iter(cols.values())))
+    n = len(tcol)
     values = np.empty((n, len(columns)))
     for j, name in enumerate(columns):
         col = cols.pop(name)
@@ -326,10 +326,6 @@ def _table(cols: dict[Any, Any], columns: Sequence[str], time: str | None, sourc
             what = "infinite (or beyond 1.8e308)" if np.isinf(values[i, j]) else f"{values[i, j]:.6g}"
             raise DataError(f"{source}: row {first_row + i}, column {name!r} is {what}, beyond what a sensor "
                             f"reads (|x| > {MAX_VALUE:g}); fix or remove that row")
-    if key is None and None not in cols:  # no time column asked for
-        return Table(np.arange(n, dtype=float), None, values, tuple(columns), source, first_row)
-    tcol = cols[key]
-    label = repr(time) if time is not None else "the index"
     if tcol.null_count:
         i = int(np.argmax(np.asarray(pc.is_null(tcol))))
         raise DataError(f"{source}: row {first_row + i} has no time (column {label} is empty there); "

@@ -213,15 +213,11 @@ def _add_reading_options(p: argparse.ArgumentParser) -> None:
 
 def _read(files: Sequence[str], inputs: list[str], outputs: list[str], args: argparse.Namespace):
     """Every file's segments (gaps split a record) and what was said about them."""
-    from .data import load_recording
+    from .data import load_recordings
 
-    exps, warnings = [], []
-    for f in files:
-        rec = load_recording(f, inputs=inputs, outputs=outputs, time=args.time, delimiter=args.delimiter,
-                             decimal=args.decimal)
-        exps.extend(rec.segments)
-        warnings.extend(rec.warnings)
-    return exps, warnings
+    rec = load_recordings(files, inputs=inputs, outputs=outputs, time=args.time, delimiter=args.delimiter,
+                          decimal=args.decimal)
+    return list(rec.segments), list(rec.warnings)
 
 
 def _read_one(path: str, inputs: list[str], outputs: list[str], args: argparse.Namespace):

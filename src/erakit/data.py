@@ -27,7 +27,7 @@ from ._validation import as_matrix, check_names, write_atomic
 from .exceptions import DataError, ExcitationError, ParameterError
 
 __all__ = ["Experiment", "Recording", "Records", "TestInfo", "analyze_experiment", "load_csv", "load_recording",
-           "rest_drift", "TEST_KINDS"]
+           "load_recordings", "rest_drift", "TEST_KINDS"]
 
 #: The kinds of test :func:`analyze_experiment` recognises.
 TEST_KINDS = ("step", "impulse", "general")
@@ -291,6 +291,17 @@ def load_recording(source: str | os.PathLike[str] | Any, *, inputs: Sequence[str
     return _segments(table, inputs, outputs)
 
 
+def load_recordings(sources: Sequence[str | os.PathLike[str] | Any], *, inputs: Sequence[str],
+                    outputs: Sequence[str], time: str | None = "time", delimiter: str | None = None,
+                    decimal: str | None = None) -> Recording:
+    """Several files (or frames) read by :func:`load_recording` as one: every segment and every
+    warning, in the order given (the experiments of one identification)."""
+    recs = [load_recording(s, inputs=inputs, outputs=outputs, time=time, delimiter=delimiter, decimal=decimal)
+            for s in sources]
+    return Recording(tuple(e for r in recs for e in r.segments), tuple(w for r in recs for w in r.warnings),
+                     ", ".join(r.source for r in recs))
+
+
 def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
     """Split a table at its gaps, resample jitter, and build one Experiment per segment."""
     t, src, q = table.seconds, table.source, len(inputs)
@@ -447,8 +458,13 @@ class TestInfo:
     at_first_sample: bool = False
     at_rest: bool = True
 
-    def describe(self, exp: Experiment) -> str:
-        """One sentence, e.g. ``"step of +2 on valve at t = 50 s"``."""
+    def describe(self, exp: Experiment, *, notes: bool = False) -> str:
+        """One sentence, e.g. ``"step of +2 on valve at t = 50 s"``; with ``notes``, how the record
+        was read follows (``exp.notes``: resampled, when it starts)."""
+        text = self._sentence(exp)
+        return text + "".join(f"; {n}" for n in exp.notes) if notes else text
+
+    def _sentence(self, exp: Experiment) -> str:
         if self.kind == "general":
             names = ", ".join(exp.inputs[j] for j in self.moving_inputs)
             return f"general record, inputs moving: {names}"

@@ -96,19 +96,17 @@ def read_manifest(path: str | os.PathLike[str]) -> list[FleetUnit]:
 
 def identify_unit(unit: FleetUnit, options: IdentifyOptions | Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Identify one unit with ``options``; never raises. Returns ``{"row": summary row, "model": model dict or None}``."""
-    from .data import load_recording
+    from .data import load_recordings
     from .identify import identify
 
     t0 = time.perf_counter()
     row: dict[str, Any] = {"unit": unit.unit, "status": "failed", "order": None, "fit_min_percent": None,
                            "time_constants_s": [], "error": "", "seconds": 0.0}
     try:
-        exps, said = [], []
-        for f in unit.files:  # a logging gap splits a test into segments, and is counted as a warning
-            rec = load_recording(f, inputs=unit.inputs, outputs=unit.outputs, time=unit.time)
-            exps.extend(rec.segments)
-            said.extend(rec.warnings)
-        ident = identify(exps, options)
+        # a logging gap splits a test into segments, and is counted as a warning
+        rec = load_recordings(unit.files, inputs=unit.inputs, outputs=unit.outputs, time=unit.time)
+        said = list(rec.warnings)
+        ident = identify(list(rec.segments), options)
         m = ident.model
         g = m.dc_gain()
         row.update(status="ok", order=m.n_states, fit_min_percent=float(np.min(ident.fits)),

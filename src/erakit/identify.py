@@ -230,7 +230,7 @@ class Identification:
         """A plain-text summary: tests, order and why, modes, fits."""
         lines = [f"erakit {__version__}: {self.method} identification, {len(self.experiments)} experiment(s)"]
         for e, t in zip(self.experiments, self.tests):
-            lines.append(f"  {e.source}: {t.describe(e)}" + "".join(f"; {n}" for n in e.notes))
+            lines.append(f"  {e.source}: {t.describe(e, notes=True)}")
         lines.append(f"Hankel {self.era.rows} x {self.era.cols} blocks, SVD {self.era.svd_method}")
         lines.append(f"order {self.era.order.order}: {self.era.order.reason}")
         if "operating_point" in self.model.provenance:
@@ -266,8 +266,7 @@ class Identification:
         Hankel singular values, modes, fits, warnings)."""
         from ._html import block, hsv_svg, lines, model_parts, section, table
 
-        recs = [f"{e.source}: {t.describe(e)}" + "".join(f"; {n}" for n in e.notes)
-                for e, t in zip(self.experiments, self.tests)]
+        recs = [f"{e.source}: {t.describe(e, notes=True)}" for e, t in zip(self.experiments, self.tests)]
         parts = [section("Records", lines(recs)),
                  section(f"Order {self.era.order.order}", lines([self.era.order.reason])),
                  hsv_svg(self.era.singular_values, self.era.order.order)]

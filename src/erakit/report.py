@@ -150,8 +150,7 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
     rows = []
     for e, t in zip(ident.experiments, ident.tests):
         op = ", ".join(f"{n} = {v:.6g}" for n, v in zip(e.inputs + e.outputs, np.r_[t.u0, t.y0]))
-        rows.append([e.source, t.kind, t.describe(e) + "".join(f"; {n}" for n in e.notes), f"{e.dt:g}", e.n_samples,
-                     t.start, op])
+        rows.append([e.source, t.kind, t.describe(e, notes=True), f"{e.dt:g}", e.n_samples, t.start, op])
     data_html = _table(["record", "test", "detected", "dt [s]", "samples", "rest samples", "operating point"],
                        rows, left=3)
     sections.append(("data", "Data and detected tests", data_html))
