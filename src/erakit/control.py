@@ -266,6 +266,19 @@ def _innovations_noise(model: StateSpaceModel, dm: _DesignModel) -> tuple[NDArra
     return Kx @ Sig @ Kx.T, Sig, Kx @ Sig
 
 
+def _plant_noise(model: StateSpaceModel, dm: _DesignModel, *, from_model: bool, sig: NDArray, span: NDArray,
+                 disturbance: float) -> tuple[NDArray, NDArray, NDArray | None, bool]:
+    """The observer's ``(Q, R, S)`` on the design states and whether they are the identified noise
+    model's (``from_model`` and the model carries ``K``): else input disturbances of ``disturbance``
+    x the input ``span`` and white measurement noise ``sig``, without cross-covariance."""
+    n = dm.A.shape[0]
+    noise = _innovations_noise(model, dm) if from_model else None
+    if noise is None:
+        return dm.B @ np.diag((disturbance * span) ** 2) @ dm.B.T + 1e-9 * np.eye(n), np.diag(sig ** 2), None, False
+    Qn, Rn, Sn = noise
+    return Qn + 1e-9 * np.eye(n), Rn, Sn, True
+
+
 def _output_scales(model: StateSpaceModel, y_scale: ArrayLike | None) -> NDArray:
     if y_scale is None:
         # an output error worth one unit input step's worth of response
@@ -483,14 +496,10 @@ def design_lqi(model: StateSpaceModel, *, limits: Limits | None = None, y_scale:
     Kx, Ku, Kz = K[:, :n], K[:, n:n + q], K[:, n + q:]
     sig = _noise_std(model, noise_std)
     span = np.where(np.isfinite(limits.u_max - limits.u_min), limits.u_max - limits.u_min, 100.0)
-    noise = _innovations_noise(model, dm) if noise_std is None else None
-    if noise is None:
-        Qw = dm.B @ np.diag((disturbance * span) ** 2) @ dm.B.T + 1e-9 * np.eye(n)
-        M, Kp = _kalman(dm.A, dm.C, Qw, np.diag(sig ** 2))
-    else:
-        # the identified noise model: the observer is the model's own predictor (gain K)
-        Qn, Rn, Sn = noise
-        M, Kp = _kalman(dm.A, dm.C, Qn + 1e-9 * np.eye(n), Rn, Sn)
+    # with the identified noise model, the observer is the model's own predictor (gain K)
+    Qw, Rv, S, identified = _plant_noise(model, dm, from_model=noise_std is None, sig=sig, span=span,
+                                         disturbance=disturbance)
+    M, Kp = _kalman(dm.A, dm.C, Qw, Rv, S)
     Xr, Ur = _steady_state_map(dm)
     if reference_time is None:
         reference_time = Ti
@@ -511,7 +520,7 @@ def design_lqi(model: StateSpaceModel, *, limits: Limits | None = None, y_scale:
                             {"y_scale": ys.tolist(), "move_scale": rs.tolist(), "integral_time_s": Ti,
                              "reference_time_s": float(reference_time),
                              "noise_std": sig.tolist(), "design_states": int(n + q + p),
-                             "observer": "the model's innovations gain K" if noise is not None else
+                             "observer": "the model's innovations gain K" if identified else
                                          "Kalman filter for input disturbances and noise_std",
                              "state_feedback_spectral_radius": float(np.max(np.abs(cl)))})
 
@@ -549,16 +558,12 @@ class MpcController:
         self.Ce = np.hstack([dm.C, np.eye(p)])
         span = np.where(np.isfinite(limits.u_max - limits.u_min), limits.u_max - limits.u_min, 100.0)
         Qd = np.diag((0.05 * sig) ** 2 + (1e-3 * ys) ** 2)
-        noise = _innovations_noise(model, dm) if noise_from_model else None
-        if noise is None:
-            Qw = la.block_diag(dm.B @ np.diag((disturbance * span) ** 2) @ dm.B.T + 1e-9 * np.eye(n), Qd)
-            self.M, Kp = _kalman(self.Ae, self.Ce, Qw, np.diag(sig ** 2))
-        else:
-            # the identified noise model on the plant's states, a random-walk output disturbance beside it
-            Qn, Rn, Sn = noise
-            self.M, Kp = _kalman(self.Ae, self.Ce, la.block_diag(Qn + 1e-9 * np.eye(n), Qd), Rn,
-                                 np.vstack([Sn, np.zeros((p, p))]))
-        self.observer = "the model's innovations gain K" if noise is not None else \
+        # the plant's noise (the identified model's where it has one), a random-walk output disturbance beside it
+        Qw, Rv, S, identified = _plant_noise(model, dm, from_model=noise_from_model, sig=sig, span=span,
+                                             disturbance=disturbance)
+        self.M, Kp = _kalman(self.Ae, self.Ce, la.block_diag(Qw, Qd), Rv,
+                             None if S is None else np.vstack([S, np.zeros((p, p))]))
+        self.observer = "the model's innovations gain K" if identified else \
             "Kalman filter for input disturbances and noise_std"
         # the predictor's gain beyond A M (the noise model's cross-covariance), applied at commit
         self.predictor_extra = Kp - self.Ae @ self.M
