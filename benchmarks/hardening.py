@@ -6,8 +6,8 @@ each with a 60 s alarm. Counted:
 
 * tracebacks: an exit status other than 0 and 2, or stderr that is not one ``erakit: error:`` line;
 * hangs: a draw that ran past 60 s;
-* partial or lost files: a model file left behind by a failed run, a temporary file left over,
-  an input changed;
+* partial or lost files: an output left behind by a failed run, a temporary file left over,
+  an input changed (checked for both kinds of draw);
 * accepted records whose model fits them poorly (below 50 %) without a warning that says so.
 
     python benchmarks/hardening.py                  # 2000 CSV and 1000 model-file draws
@@ -60,6 +60,23 @@ def run(argv: list[str]) -> tuple[int | str, str, str, float]:
     return code, out.getvalue(), err.getvalue(), time.perf_counter() - t0
 
 
+def breaches(label: str, code: int | str, err: str, src: Path, data: bytes, out: Path) -> list[str]:
+    """What one draw did against the contract: a traceback or hang, a file left by a failed run, a
+    changed input, a temporary file left over (removed, so that the next draw starts clean)."""
+    found = []
+    if code not in (0, 2) or (code == 2 and (err.count("\n") != 1 or not err.startswith("erakit: error: "))):
+        found.append(f"{label}: traceback or hang: {code} {err[:200]!r}")
+    if code == 2 and out.exists():
+        found.append(f"{label}: a failed run left {out.name}")
+    if src.read_bytes() != data:
+        found.append(f"{label}: the input changed")
+    for f in os.listdir(src.parent):
+        if f.endswith(".tmp"):
+            found.append(f"{label}: left {f}")
+            os.unlink(src.parent / f)
+    return found
+
+
 def main_() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--csv", type=int, default=2000)
@@ -80,12 +97,7 @@ def main_() -> None:
                                           "superheat,power", "-o", str(out)])
             slowest = max(slowest, (sec, f"csv {family} #{k}"))
             outcomes[("csv", family, code if code in (0, 2) else "BAD")] += 1
-            if code not in (0, 2) or (code == 2 and (err.count("\n") != 1 or not err.startswith("erakit: error: "))):
-                bad.append(f"csv #{k} ({family}): traceback or hang: {code} {err[:200]!r}")
-            if code == 2 and out.exists():
-                bad.append(f"csv #{k} ({family}): a failed run left {out.name}")
-            if src.read_bytes() != data:
-                bad.append(f"csv #{k} ({family}): the input changed")
+            bad += breaches(f"csv #{k} ({family})", code, err, src, data, out)
             if code == 0:
                 # "fit on rec.csv: superheat 89.44 %, power 89.14 %"
                 fits = [float(item.split()[-2]) for line in stdout.splitlines() if line.startswith("fit on ")
@@ -93,10 +105,6 @@ def main_() -> None:
                 if min(fits, default=100.0) < 50 and "the model explains only" not in stdout:
                     bad.append(f"csv #{k} ({family}): fit {min(fits):.1f} % on its own record, no warning")
                 out.unlink()
-            for f in os.listdir(d):
-                if f.endswith(".tmp"):
-                    bad.append(f"csv #{k} ({family}): left {f}")
-                    os.unlink(d / f)
         base = cooling_plant(dt=1.0, output_delay_s=(2.0, 0.0)).to_dict()
         for k in range(args.models):
             data, family = malformed_model(rng, base)
@@ -105,10 +113,7 @@ def main_() -> None:
             code, _, err, sec = run(["reduce", str(src), "--order", "2", "-o", str(out)])
             slowest = max(slowest, (sec, f"model {family} #{k}"))
             outcomes[("model", family, code if code in (0, 2) else "BAD")] += 1
-            if code not in (0, 2) or (code == 2 and (err.count("\n") != 1 or not err.startswith("erakit: error: "))):
-                bad.append(f"model #{k} ({family}): traceback or hang: {code} {err[:200]!r}")
-            if code == 2 and out.exists():
-                bad.append(f"model #{k} ({family}): a failed run left {out.name}")
+            bad += breaches(f"model #{k} ({family})", code, err, src, data, out)
             if out.exists():
                 out.unlink()
     by = Counter()

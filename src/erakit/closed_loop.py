@@ -380,12 +380,16 @@ class ControlStudy:
         """Rows ``metric, design[, baseline]`` of the headline metrics (as shown by the CLI and report)."""
         return metric_table(self.runs(), self.scenario)
 
-    def summary(self) -> str:
-        head = (f"{self.design} designed on a {self.design_model.n_states}-state model"
+    def _head(self) -> str:
+        """What was designed on what, and closed on what."""
+        return (f"{self.design} designed on a {self.design_model.n_states}-state model"
                 + (f" ({self.reduction.method} reduction of {self.model.n_states}: ||G - Gr||_inf = "
                    f"{self.reduction.hinf_error.value:.3g}, bound {self.reduction.error_bound:.3g})"
                    if self.reduction is not None else "")
                 + f", closed on a {self.plant.n_states}-state plant, scenario {self.scenario.name}")
+
+    def summary(self) -> str:
+        head = self._head()
         rows = self.table()
         w = max(len(r[0]) for r in rows)
         lines = [head, "  " + "metric".ljust(w) + "".join(f"{r.design:>14s}" for r in self.runs())]
@@ -396,9 +400,8 @@ class ControlStudy:
         """The notebook summary: the design, its model and the closed-loop metrics against the baseline."""
         from ._html import block, lines, table
 
-        head = self.summary().splitlines()[0]
         metrics = table(["metric", *(r.design for r in self.runs())], self.table())
-        return block(f"Control study: {self.design}", [lines([head]), metrics])
+        return block(f"Control study: {self.design}", [lines([self._head()]), metrics])
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON-ready result file (``erakit-control-result/1``)."""
