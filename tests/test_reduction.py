@@ -134,3 +134,20 @@ def test_bad_requests_raise_model_errors():
         reduce(StateSpaceModel([[0.9, 0.2], [-0.2, 0.9]], [[1], [0]], [[1, 0]], [[0]], dt=1.0), 1, method="modal")
     with pytest.raises(Exception, match="method"):
         reduce(G, 2, method="hankel")
+
+
+def test_a_weak_direction_keeps_its_hankel_value_and_the_bound_holds():
+    # this model's observability Gramian spans 8 decades: formed explicitly (then factored) its
+    # weakest direction drowned in rounding (s_7 came out 8e-14 instead of 1.2e-3) and balanced
+    # truncation to 6 states broke its own bound (error 1.4e-3 against 1.6e-13)
+    from erakit.hankel import block_hankel
+
+    G = random_stable(4810, 7, 1, 3, True)
+    hsv = hankel_singular_values(G)
+    s = np.linalg.svd(block_hankel(G.markov_parameters(801), 400, 400), compute_uv=False)[:7]
+    np.testing.assert_allclose(hsv, s, rtol=1e-9, atol=1e-9 * s[0])  # the Hankel matrix's own singular values
+    for r in range(7):
+        for method in ("balanced", "dc-matched"):
+            red = reduce(G, r, method=method)
+            assert hsv[r] * (1 - SLACK) <= red.hinf_error.value <= red.error_bound * (1 + SLACK) + 1e-12
+        np.testing.assert_allclose(red.model.dc_gain(), G.dc_gain(), rtol=1e-10, atol=1e-10 * np.abs(G.dc_gain()).max())

@@ -51,27 +51,40 @@ def _require_stable(model: StateSpaceModel, what: str) -> None:
                          f"boundary ({where}). Remove the unstable modes (identify a lower order) first.")
 
 
-def _gramians(model: StateSpaceModel) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def _smith_factor(A: NDArray[np.float64], B: NDArray[np.float64]) -> NDArray[np.float64]:
+    """L with ``L L^T = sum_k A^k B B^T A^kT`` (the discrete Gramian, A stable), by the squared Smith
+    iteration on the factor itself: ``Z <- [Z, A Z]``, ``A <- A^2``, Z compressed by an SVD at each
+    step. The Gramian is never formed, so its small directions keep their own relative accuracy
+    (forming it first loses everything below 1e-16 of its largest eigenvalue: a model with a nearly
+    uncontrollable or unobservable state then balances wrongly and breaks the error bound)."""
+    n = A.shape[0]
+    Z, Ak = B.copy(), A.copy()
+    for _ in range(64):                       # 2^64 terms: far beyond any stable pole's decay
+        AZ = Ak @ Z
+        if not np.any(AZ) or np.linalg.norm(AZ) <= 1e-17 * np.linalg.norm(Z):
+            break
+        U, sv, _ = np.linalg.svd(np.hstack([Z, AZ]), full_matrices=False)
+        Z = U[:, :n] * sv[:n]
+        Ak = Ak @ Ak
+    return Z
+
+
+def _gramian_factors(model: StateSpaceModel) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Factors ``Lp, Lq`` of the controllability and observability Gramians (``P = Lp Lp^T``,
+    ``Q = Lq Lq^T``) of the model's own domain. A continuous model goes through the Cayley
+    transform, which leaves both Gramians unchanged."""
     A, B, C = model.A, model.B, model.C
-    if model.is_discrete:
-        P = la.solve_discrete_lyapunov(A, B @ B.T)
-        Q = la.solve_discrete_lyapunov(A.T, C.T @ C)
-    else:
-        P = la.solve_continuous_lyapunov(A, -B @ B.T)
-        Q = la.solve_continuous_lyapunov(A.T, -C.T @ C)
-    return (P + P.T) / 2, (Q + Q.T) / 2
-
-
-def _factor(P: NDArray[np.float64]) -> NDArray[np.float64]:
-    """L with P = L L^T for a symmetric semidefinite P (eigen-factor; robust to rank loss)."""
-    w, V = np.linalg.eigh(P)
-    return V * np.sqrt(np.clip(w, 0.0, None))
+    if not model.is_discrete:
+        lam = np.abs(np.linalg.eigvals(A))
+        a = float(np.sqrt(lam.max() * lam.min())) if lam.min() > 0 else float(max(lam.max(), 1.0))
+        inv = np.linalg.inv(a * np.eye(A.shape[0]) - A)
+        A, B, C = (a * np.eye(A.shape[0]) + A) @ inv, np.sqrt(2 * a) * inv @ B, np.sqrt(2 * a) * C @ inv
+    return _smith_factor(A, B), _smith_factor(A.T, C.T)
 
 
 def _balance(model: StateSpaceModel):
     """Hankel singular values and the square-root balancing projections (n x k each)."""
-    P, Q = _gramians(model)
-    Lp, Lq = _factor(P), _factor(Q)
+    Lp, Lq = _gramian_factors(model)
     U, s, Vt = np.linalg.svd(Lq.T @ Lp)
     return s, Lp, Lq, U, Vt
 
