@@ -386,3 +386,31 @@ def test_predictor_recursion_of_a_pair_with_a_tiny_imaginary_part():
     modal = pr._modes(Ab)
     assert modal[0] == "modal"
     np.testing.assert_allclose(pr._filter(modal, G, x0), pr._filter(("direct", Ab), G, x0), atol=1e-12)
+
+
+def test_a_general_record_cannot_run_a_mode_out_to_an_integrator():
+    # a drifting record and a start with a slow mode: unbounded, the fit runs that mode to z = 1 within
+    # rounding (a gain of 1e13); with the problem's slowest_mode it stops at SLOWEST_BOUND record lengths,
+    # and where a drift is estimated such a mode is reported as the drift's twin
+    from erakit.data import Records
+    from erakit.refine import SLOWEST_BOUND, FitProblem
+
+    rng = np.random.default_rng(3)
+    N = 400
+    u = np.repeat(rng.choice([-1.0, 1.0], size=(N // 10, 1)), 10, axis=0)
+    plant = StateSpaceModel([[0.8]], [[0.2]], [[1.0]], [[0.0]], dt=1.0)
+    y = plant.simulate(u) + np.linspace(0, 5, N)[:, None] ** 2 + 0.01 * rng.standard_normal((N, 1))
+    records = Records.analyze([Experiment(np.arange(N, dtype=float), u, y)])
+    start = StateSpaceModel(np.diag([0.8, 0.9999]), [[0.2], [0.01]], [[1.0, 1.0]], [[0.0]], dt=1.0)
+    free = FitProblem(records, "raw", initial_states=True).fit(start)
+    bounded = FitProblem(records, "raw", initial_states=True, slowest_mode=1.0).fit(start)
+    assert max(free.model.modes().time_constants_s) > 10 * SLOWEST_BOUND * N      # what the bound prevents
+    taus = bounded.model.modes().time_constants_s
+    assert N < max(taus) <= SLOWEST_BOUND * N * (1 + 1e-9)
+    # within the bound, a candidate beyond slowest_mode (one record) is refused; with a drift estimated too
+    beyond = sorted(t for t in taus if t > N)
+    assert sorted(FitProblem(records, "raw", initial_states=True, slowest_mode=1.0).unresolved(bounded.model)) == beyond
+    assert FitProblem(records, "raw", initial_states=True, slowest_mode=20.0).unresolved(bounded.model) == []
+    drifting = FitProblem(records, "raw", initial_states=True, trend=True, slowest_mode=20.0)
+    assert sorted(drifting.unresolved(bounded.model)) == beyond
+    assert FitProblem(records, "raw").unresolved(free.model) == []     # no bound, nothing refused

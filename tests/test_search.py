@@ -97,7 +97,7 @@ class OrderProblem:
         rms = np.full(2, np.exp((bic - k.sum() * np.log(N_RES)) / N_RES / 2))
         return StubFit(model, rms, k, cost=2.0 if n in self.worse else 0.0, initial_cost=1.0, converged=budget >= 100)
 
-    def unresolved(self, model, factor):
+    def unresolved(self, model):
         return [1e9] if model.n_states in self.unresolved_orders else []
 
     def extend(self, ref):
@@ -272,7 +272,7 @@ class ChannelProblem:
     def response_swing(self, model):
         return np.full((2, 2), self.swing)
 
-    def unresolved(self, model, factor):
+    def unresolved(self, model):
         return []
 
 
@@ -333,7 +333,7 @@ class NoiseProblem:
     def weighted(self, w):
         return self
 
-    def unresolved(self, model, factor):
+    def unresolved(self, model):
         return []
 
     def fit(self, model, **kw):

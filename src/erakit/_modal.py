@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from .models import StateSpaceModel, coupled_groups
 
-__all__ = ["Layout", "R_MAX", "R_MIN", "balanced_residue", "clamp", "dc_gain", "feedthrough", "fixed_entries", "layout_from",
+__all__ = ["Layout", "R_MAX", "R_MIN", "balanced_residue", "clamp", "dc_gain", "feedthrough", "fixed_entries", "inside", "layout_from",
            "markov", "matrices", "modal_blocks", "modes", "to_model"]
 
 
@@ -53,6 +53,7 @@ class Layout:
     ins: NDArray[np.bool_]      # (modes, q)
     initial_states: bool = False
     trend: bool = False          # a linear drift per record and output beside its offset
+    r_min: float = -30.0         # the slowest pole parameter (see clamp): records bound how slow a mode is seen
 
     @property
     def n_trend(self) -> int:
@@ -82,7 +83,7 @@ class Layout:
         """This layout with one more real mode after the others, connecting ``outs`` and ``ins``."""
         return Layout(self.kinds + ("real",), self.offsets + (self.n_modal,), self.n_modal + 1 + self.p + self.q,
                       self.d_mask, self.p, self.q, self.n_exp, np.vstack([self.outs, outs]),
-                      np.vstack([self.ins, ins]), self.initial_states, self.trend)
+                      np.vstack([self.ins, ins]), self.initial_states, self.trend, self.r_min)
 
 
 def modal_blocks(model: StateSpaceModel):
@@ -108,9 +109,10 @@ def modal_blocks(model: StateSpaceModel):
 
 
 def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int, initial_states: bool = False,
-                trend: bool = False) -> tuple[Layout, NDArray[np.float64], NDArray[np.bool_]]:
+                trend: bool = False, r_min: float = -30.0) -> tuple[Layout, NDArray[np.float64], NDArray[np.bool_]]:
     """The layout of ``model`` (modes slowest first), its modal parameters and D entries, and which
-    of those are fixed (outside a mode's channels, or the entry that fixes a mode's scale)."""
+    of those are fixed (outside a mode's channels, or the entry that fixes a mode's scale). A pole
+    slower than ``r_min`` allows (see :func:`clamp`) starts at that bound."""
     lam, Bm, Cm, out_mask, in_mask, group = modal_blocks(model)
     p, q = model.n_outputs, model.n_inputs
     order = np.argsort(-np.abs(lam), kind="stable")
@@ -129,7 +131,7 @@ def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int, i
             if z.imag < 0:
                 i, z = j, lam[j]
             s = np.log(z)
-            r = math.log(max(-s.real, 1e-4))  # unstable pairs start just inside the unit circle
+            r = max(math.log(max(-s.real, 1e-4)), r_min)  # unstable pairs start just inside the unit circle
             c, b = balanced_residue(Cm[:, i] * o_m, Bm[i] * i_m)
             theta += [r, s.imag, *c.real, *c.imag, *b.real, *b.imag]
             kinds.append("pair")
@@ -139,7 +141,7 @@ def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int, i
             # an unstable or aliased ERA pole (noise) starts inside the stable, non-aliased range:
             # the parameterization keeps it there and the fit decides where it goes
             zr = float(np.clip(abs(z.real), 1e-3, 1 - 1e-4))
-            r = math.log(-math.log(zr))
+            r = max(math.log(-math.log(zr)), r_min)
             c, b = balanced_residue(Cm[:, i].real * o_m, Bm[i].real * i_m)
             theta += [r, *c, *b]
             kinds.append("real")
@@ -150,7 +152,7 @@ def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int, i
     theta += list(model.D[free_d])
     lay = Layout(tuple(kinds), tuple(offsets), pos, free_d, p, q, n_exp,
                  np.array(outs, dtype=bool).reshape(-1, p), np.array(ins, dtype=bool).reshape(-1, q), initial_states,
-                 trend)
+                 trend, r_min)
     theta = np.array(theta, dtype=float)
     return lay, theta, fixed_entries(theta, lay)
 
@@ -179,11 +181,17 @@ def fixed_entries(theta: NDArray[np.float64], lay: Layout) -> NDArray[np.bool_]:
 R_MIN, R_MAX = -30.0, 6.0   # the pole parameter's usable range (see clamp)
 
 
-def clamp(r: Any) -> Any:
+def clamp(r: Any, lo: float = R_MIN) -> Any:
     """The pole parameter's usable range (a number or an array): above 6 the pole is at the origin
     for all purposes, below -30 it is an integrator for all purposes (tau = 1e13 samples) but
-    still 1 - z > 0."""
-    return np.clip(r, R_MIN, R_MAX)
+    still 1 - z > 0. ``lo`` (a layout's ``r_min``) may bound it tighter: a general record cannot
+    tell a mode much slower than itself from an offset or a drift, so the fit is not let invent one."""
+    return np.clip(r, lo, R_MAX)
+
+
+def inside(r: Any, lo: float = R_MIN) -> Any:
+    """1 where the pole parameter is inside :func:`clamp`'s range, else 0: its derivative there."""
+    return ((r >= lo) & (r <= R_MAX)).astype(float)
 
 
 def balanced_residue(c: NDArray, b: NDArray) -> tuple[NDArray, NDArray]:
@@ -200,10 +208,10 @@ def modes(th: NDArray[np.float64], lay: Layout) -> Iterator[tuple[str, Any, NDAr
     p, q = lay.p, lay.q
     for kind, o in zip(lay.kinds, lay.offsets):
         if kind == "real":
-            z = math.exp(-math.exp(clamp(th[o])))
+            z = math.exp(-math.exp(clamp(th[o], lay.r_min)))
             yield kind, z, th[o + 1: o + 1 + p], th[o + 1 + p: o + 1 + p + q]
         else:
-            z = np.exp(complex(-math.exp(clamp(th[o])), th[o + 1]))
+            z = np.exp(complex(-math.exp(clamp(th[o], lay.r_min)), th[o + 1]))
             c = th[o + 2: o + 2 + p] + 1j * th[o + 2 + p: o + 2 + 2 * p]
             b = th[o + 2 + 2 * p: o + 2 + 2 * p + q] + 1j * th[o + 2 + 2 * p + q: o + 2 + 2 * p + 2 * q]
             yield kind, z, c, b

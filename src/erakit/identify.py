@@ -368,7 +368,7 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
         # state is estimated with its offsets
         problem = FitProblem(records, "raw" if general else fit_domain(est.h, records.tests), est_raw.h,
                              initial_states=general and not all(i.at_rest for i in records.tests),
-                             trend=opts.detrend == "linear")
+                             trend=opts.detrend == "linear", slowest_mode=opts.policy.slowest_mode if general else None)
         res, refinement, notes = _refined(problem, real, opts, general=general,
                                           search_delays=opts.dead_times and all_steps, closed=closed)
     model = refinement.model if refinement is not None else res.model
@@ -545,6 +545,10 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
     # the searches compare fits without their covariances: the chosen one is fitted once more
     # with it (a warm start, a few evaluations)
     final = problem.weighted(weights).fit(ref.model, budget=policy.fit_budget, covariance=True)
+    if problem.unresolved(final.model) and not problem.unresolved(ref.model):
+        # the polish ran a mode into the slowness bound (the likelihood is flat towards a drift there):
+        # the selected fit stays, with its covariance where it is
+        final = problem.weighted(weights).fit(ref.model, budget=1, covariance=True)
     return res, replace(final, model=final.model.replace(uncertainty=final.uncertainty())), []
 
 
@@ -584,7 +588,8 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     if o.detrend == "auto" and general and not chosen.trend:
         drifting = replace(chosen, trend=True)
         drift = drifting.weighted(ref.weights).fit(ref.model, budget=o.policy.fit_budget, covariance=True)
-        if drift.bic() < ref.bic():
+        # a drift that only pays with a mode as slow as itself (the two cancel) is not the record's
+        if drift.bic() < ref.bic() and not drifting.unresolved(drift.model):
             note = f": BIC {drift.bic():.1f} against {ref.bic():.1f} without the drift"
             ref, chosen = replace(drift, model=drift.model.replace(uncertainty=drift.uncertainty())), drifting
     if general and o.noise_model != "none" and chosen.domain == "raw":

@@ -86,6 +86,17 @@ def _balance(model: StateSpaceModel):
     """Hankel singular values and the square-root balancing projections (n x k each)."""
     Lp, Lq = _gramian_factors(model)
     U, s, Vt = np.linalg.svd(Lq.T @ Lp)
+    n = s.size
+    if n and s[-1] > _MINIMAL_TOL * s[0]:
+        # once more in this pass's balanced basis: the Gramians are nearly diagonal there, so the
+        # iteration's rounding is relative to each value, not to the largest (on an ill-conditioned
+        # realization the first pass is off by up to 1e-5 in its weak values, and a tight bound breaks)
+        root = np.sqrt(s)
+        T = Lp @ Vt.T / root
+        Ti = np.linalg.inv(T)
+        Lp2, Lq2 = _gramian_factors(model.replace(A=Ti @ model.A @ T, B=Ti @ model.B, C=model.C @ T))
+        U, s, Vt = np.linalg.svd(Lq2.T @ Lp2)
+        Lp, Lq = T @ Lp2, Ti.T @ Lq2
     return s, Lp, Lq, U, Vt
 
 

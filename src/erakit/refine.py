@@ -72,6 +72,13 @@ FIRST_PASS_BUDGET = 10
 HOMOGENEOUS = 2.0
 #: A feedthrough D entry is estimated where the first Markov parameter exceeds this many noise levels.
 FEEDTHROUGH_SIGMAS = 3.0
+#: With a drift estimated, a real mode slower than this many record lengths is the drift's twin:
+#: together they cancel within the record and the model is wild outside it.
+DRIFT_SLOWEST = 1.0
+#: The fits' bound on slowness, in units of the problem's ``slowest_mode``: a fit may pass through
+#: slower modes on its way to the optimum (and keeps its gain finite there); a candidate that ends
+#: beyond ``slowest_mode`` is refused by the searches.
+SLOWEST_BOUND = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -188,7 +195,7 @@ class Refinement:
         for kind, o, outs, ins in zip(lay.kinds, lay.offsets, lay.outs, lay.ins):
             if kind == "real" and outs.sum() == 1 and ins.sum() == 1:
                 out.append((int(np.argmax(outs)), int(np.argmax(ins)),
-                            dt / math.exp(float(clamp(self.parameters[o])))))
+                            dt / math.exp(float(clamp(self.parameters[o], lay.r_min)))))
         return out
 
     # ------------------------------------------------------------ uncertainty
@@ -224,7 +231,7 @@ class Refinement:
         lay, dt = self._layout, self.model.dt
         idx = [i for i, k in enumerate(lay.kinds) if k == "real"]
         # the same clamp as the model's own map (th > 6 is a pole at the origin, for all purposes)
-        tau, half = self._interval(lambda th: np.array([dt / math.exp(clamp(th[lay.offsets[i]]))
+        tau, half = self._interval(lambda th: np.array([dt / math.exp(clamp(th[lay.offsets[i]], lay.r_min))
                                                         for i in idx]))
         return tau, np.where(self._clamped(idx), np.inf, half)
 
@@ -232,7 +239,7 @@ class Refinement:
         """Modes whose pole parameter sits at the clamp (a pole at the origin or at z = 1): the
         map is flat there, so the delta method would give a zero-width interval; it is unknown."""
         r = np.array([self.parameters[self._layout.offsets[i]] for i in idx], dtype=float)
-        return (r >= R_MAX) | (r <= R_MIN)
+        return (r >= R_MAX) | (r <= self._layout.r_min)
 
     def frequency_interval(self) -> tuple[NDArray[np.float64], NDArray[np.float64],
                                            NDArray[np.float64], NDArray[np.float64]]:
@@ -244,7 +251,7 @@ class Refinement:
             out = []
             for i in idx:
                 o = lay.offsets[i]
-                s = complex(-math.exp(clamp(th[o])), th[o + 1]) / dt
+                s = complex(-math.exp(clamp(th[o], lay.r_min)), th[o + 1]) / dt
                 out.append((abs(s) / (2 * math.pi), -s.real / abs(s)))
             return np.array(out).reshape(-1, 2)
         val, half = self._interval(fz)
@@ -354,6 +361,12 @@ class FitProblem:
     trend : bool
         Estimate a linear drift of every record's outputs beside its offset (a plant that drifts
         while it is tested: the drift is not the model's).
+    slowest_mode : float, optional
+        General records: no real mode's time constant exceeds this many times the longest record
+        (a bound of the pole parameterization, so every fit keeps to it). A record cannot tell so
+        slow a mode from an offset or a drift: fitted freely, pairs of them cancel each other and
+        the drift, and the model is wild outside the record. None: no bound (step and impulse tests,
+        whose rest and held levels show every gain).
 
     Examples
     --------
@@ -375,6 +388,7 @@ class FitProblem:
     feedthrough: NDArray[np.bool_] | None = None
     initial_states: bool = False
     trend: bool = False
+    slowest_mode: float | None = None
 
     def __post_init__(self) -> None:
         check_choice(self.domain, "domain", ("raw", "differenced"))
@@ -443,15 +457,25 @@ class FitProblem:
         p, q = ref.model.n_outputs, ref.model.n_inputs
         return _grow(self, ref, n_candidates, [(a, j) for a in range(p) for j in range(q)])
 
-    def unresolved(self, model: StateSpaceModel, factor: float) -> list[float]:
-        """Time constants (s) of ``model`` slower than ``factor`` x the longest record, where the records
-        are general (none for step and impulse tests): so slow a mode cannot be told from an offset or a
-        drift of the record, and its gain is not determined."""
-        if not all(i.kind == "general" for i in self.records.tests):
+    @property
+    def r_min(self) -> float:
+        """The slowest pole parameter of this problem's fits (see ``slowest_mode`` and :func:`~erakit._modal.clamp`)."""
+        if self.slowest_mode is None:
+            return R_MIN
+        return max(R_MIN, -math.log(SLOWEST_BOUND * self.slowest_mode * self.records.longest))
+
+    def unresolved(self, model: StateSpaceModel) -> list[float]:
+        """Time constants (s) of ``model``'s real modes beyond ``slowest_mode`` record lengths (a model
+        not fitted here), or where a drift is estimated beyond one record length (the drift does what
+        so slow a mode would, and the two cancel): such a mode fits an offset or a drift, not dynamics
+        the record shows. None without ``slowest_mode``. (A mode at the bound itself integrates the
+        inputs over the record, which the record does show.)"""
+        if self.slowest_mode is None:
             return []
-        limit = factor * self.records.longest * model.dt
+        limit = (min(self.slowest_mode, DRIFT_SLOWEST) if self.trend else self.slowest_mode) * self.records.longest
         return [float(m.time_constant_s) for m in model.modes()
-                if m.kind == "real" and m.time_constant_s is not None and m.time_constant_s > limit]
+                if m.kind == "real" and m.time_constant_s is not None
+                and m.time_constant_s > limit * model.dt]
 
     def response_swing(self, model: StateSpaceModel) -> NDArray[np.float64]:
         """How far each channel (p, q) of ``model`` moves its output within the records: the step
@@ -507,7 +531,7 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
     """
     n_exp, p = len(problem.records), model.n_outputs
     lay, th_modal, fixed_modal = layout_from(model, problem.free_feedthrough(model), n_exp, problem.initial_states,
-                                             problem.trend)
+                                             problem.trend, problem.r_min)
     # offsets cancel in differences; drifts start flat; initial states at rest under the first inputs
     theta0 = np.concatenate([th_modal,
                              np.array([i.y0 for i in problem.records.tests]).ravel() if problem.domain == "raw" else [],
@@ -566,7 +590,7 @@ def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, g
     n_exp = len(recs)
     if isinstance(start, StateSpaceModel):
         # a model: its modal form; the gain follows the change of state basis
-        lay0, th, _ = layout_from(start, problem.free_feedthrough(start), n_exp)
+        lay0, th, _ = layout_from(start, problem.free_feedthrough(start), n_exp, r_min=problem.r_min)
         if gain is not None:
             gain = _basis_change(start, to_model(th, lay0, start)) @ np.asarray(gain, dtype=float)
         y0 = np.array([i.y0 for i in recs.tests]).ravel()

@@ -88,10 +88,13 @@ class SearchPolicy:
         (outputs x inputs): beyond, a transfer-function matrix is not a model anyone designs
         on, and it costs a pole per channel.
     slowest_mode : float
-        On general records, a candidate with a real mode slower than this many times the longest
-        record is no candidate: such a mode fits a drift or an offset, not dynamics the record shows
-        (a mode a few record lengths slow still shows as a curvature, and a nonlinear plant's slow
-        drift may be worth one: the real records here validate better with them).
+        On general records, no real mode may be slower than this many times the longest record (a
+        bound of the fits, :class:`~erakit.refine.FitProblem`). So slow a mode integrates the inputs
+        over the record and its initial state carries an offset, which the record can show (an
+        integrating process, a slow drift of a nonlinear plant: the real records here validate better
+        with one); the bound keeps its gain finite (without it the fit runs to z = 1 within rounding).
+        Where a drift is estimated, a candidate with a mode slower than one record length is no
+        candidate: the two cancel within the record and the model is wild outside it.
     poles_per_channel : int
         The channel search's default state budget: this many poles per channel, or the
         shared model's states plus one per channel where that is more (thermal and process
@@ -199,7 +202,7 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         if ref.cost > ref.initial_cost:
             failures.append(f"order {n}: the refinement ended above its start")
             continue
-        slow = problem.unresolved(ref.model, policy.slowest_mode)
+        slow = problem.unresolved(ref.model)
         if slow:
             failures.append(f"order {n}: a mode of {max(slow):.3g} s, slower than the record, fits a drift")
             continue
@@ -343,7 +346,7 @@ def grow_channels(problem: FitProblem, shared: Refinement, *, max_states: int,
                          failures, f"orders {new_orders.tolist()}", budget=policy.fit_budget)
         if trial is None:
             break
-        slow = problem.unresolved(trial.model, policy.slowest_mode)
+        slow = problem.unresolved(trial.model)
         if slow:
             failures.append(f"orders {new_orders.tolist()}: a mode of {max(slow):.3g} s, slower than the record, "
                             "fits a drift")
@@ -517,7 +520,7 @@ def _scan_innovations(problem: FitProblem, chosen: Refinement, realize: Callable
         oe = _try_fit(weighted, start, failures, f"order {n}", budget=3 * policy.race_budget)
         r = None if oe is None else _try_innovations(problem, oe, failures, f"order {n}", budget=6 * policy.race_budget)
         tried.append(("prediction error, order", n))
-        if r is None or problem.unresolved(r.model, policy.slowest_mode):
+        if r is None or problem.unresolved(r.model):
             continue
         bic = r.bic()
         if best is None or bic < best.bic():
