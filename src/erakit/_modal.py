@@ -29,8 +29,11 @@ from numpy.typing import NDArray
 
 from .models import StateSpaceModel, coupled_groups
 
-__all__ = ["Layout", "R_MAX", "R_MIN", "balanced_residue", "clamp", "dc_gain", "feedthrough", "fixed_entries", "inside", "layout_from",
-           "markov", "matrices", "modal_blocks", "modes", "to_model"]
+__all__ = ["Layout", "R_MAX", "R_MIN", "balanced_residue", "clamp", "dc_gain", "feedthrough", "fixed_entries", "inside",
+           "layout_from", "markov", "matrices", "modal_blocks", "modes", "to_model"]
+
+
+R_MIN, R_MAX = -30.0, 6.0   # the pole parameter's usable range (see clamp)
 
 
 @dataclass(frozen=True)
@@ -53,7 +56,7 @@ class Layout:
     ins: NDArray[np.bool_]      # (modes, q)
     initial_states: bool = False
     trend: bool = False          # a linear drift per record and output beside its offset
-    r_min: float = -30.0         # the slowest pole parameter (see clamp): records bound how slow a mode is seen
+    r_min: float = R_MIN         # the slowest pole parameter (see clamp): records bound how slow a mode is seen
 
     @property
     def n_trend(self) -> int:
@@ -109,7 +112,7 @@ def modal_blocks(model: StateSpaceModel):
 
 
 def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int, initial_states: bool = False,
-                trend: bool = False, r_min: float = -30.0) -> tuple[Layout, NDArray[np.float64], NDArray[np.bool_]]:
+                trend: bool = False, r_min: float = R_MIN) -> tuple[Layout, NDArray[np.float64], NDArray[np.bool_]]:
     """The layout of ``model`` (modes slowest first), its modal parameters and D entries, and which
     of those are fixed (outside a mode's channels, or the entry that fixes a mode's scale). A pole
     slower than ``r_min`` allows (see :func:`clamp`) starts at that bound."""
@@ -176,9 +179,6 @@ def fixed_entries(theta: NDArray[np.float64], lay: Layout) -> NDArray[np.bool_]:
             j = int(np.argmax(mag))
             fixed[jb + j] = fixed[jb + q + j] = True
     return fixed
-
-
-R_MIN, R_MAX = -30.0, 6.0   # the pole parameter's usable range (see clamp)
 
 
 def clamp(r: Any, lo: float = R_MIN) -> Any:
