@@ -362,11 +362,12 @@ class FitProblem:
         Estimate a linear drift of every record's outputs beside its offset (a plant that drifts
         while it is tested: the drift is not the model's).
     slowest_mode : float, optional
-        General records: no real mode's time constant exceeds this many times the longest record
-        (a bound of the pole parameterization, so every fit keeps to it). A record cannot tell so
-        slow a mode from an offset or a drift: fitted freely, pairs of them cancel each other and
-        the drift, and the model is wild outside the record. None: no bound (step and impulse tests,
-        whose rest and held levels show every gain).
+        General records: the slowest real mode, in lengths of the longest record, that
+        :meth:`unresolved` lets a search keep; the pole parameterization itself stops every fit at
+        ``SLOWEST_BOUND`` times that (room to pass through on the way, and a finite gain). A record
+        cannot tell a much slower mode from an offset or a drift: fitted freely, such modes cancel
+        each other and the drift, and the model is wild outside the record. None: no bound (step and
+        impulse tests, whose rest and held levels show every gain).
 
     Examples
     --------
