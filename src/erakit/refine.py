@@ -460,17 +460,16 @@ class FitProblem:
 
     @property
     def r_min(self) -> float:
-        """The slowest pole parameter of this problem's fits (see ``slowest_mode`` and :func:`~erakit._modal.clamp`)."""
+        """The slowest pole parameter of this problem's fits (``slowest_mode``, :func:`~erakit._modal.clamp`)."""
         if self.slowest_mode is None:
             return R_MIN
         return max(R_MIN, -math.log(SLOWEST_BOUND * self.slowest_mode * self.records.longest))
 
     def unresolved(self, model: StateSpaceModel) -> list[float]:
-        """Time constants (s) of ``model``'s real modes beyond ``slowest_mode`` record lengths (a model
-        not fitted here), or where a drift is estimated beyond one record length (the drift does what
-        so slow a mode would, and the two cancel): such a mode fits an offset or a drift, not dynamics
-        the record shows. None without ``slowest_mode``. (A mode at the bound itself integrates the
-        inputs over the record, which the record does show.)"""
+        """Time constants (s) of ``model``'s real modes beyond ``slowest_mode`` record lengths, or beyond
+        one record length where a drift is estimated (the drift does what so slow a mode would, and the
+        two cancel): such a mode fits an offset or a drift, not dynamics the record shows, and the
+        searches refuse the candidate. None without ``slowest_mode``."""
         if self.slowest_mode is None:
             return []
         limit = (min(self.slowest_mode, DRIFT_SLOWEST) if self.trend else self.slowest_mode) * self.records.longest

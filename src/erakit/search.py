@@ -88,13 +88,14 @@ class SearchPolicy:
         (outputs x inputs): beyond, a transfer-function matrix is not a model anyone designs
         on, and it costs a pole per channel.
     slowest_mode : float
-        On general records, no real mode may be slower than this many times the longest record (a
-        bound of the fits, :class:`~erakit.refine.FitProblem`). So slow a mode integrates the inputs
-        over the record and its initial state carries an offset, which the record can show (an
-        integrating process, a slow drift of a nonlinear plant: the real records here validate better
-        with one); the bound keeps its gain finite (without it the fit runs to z = 1 within rounding).
-        Where a drift is estimated, a candidate with a mode slower than one record length is no
-        candidate: the two cancel within the record and the model is wild outside it.
+        On general records, a candidate with a real mode slower than this many times the longest
+        record is no candidate (:meth:`~erakit.refine.FitProblem.unresolved`): such a mode fits a
+        drift or an offset, not dynamics the record shows (a mode a few record lengths slow still
+        integrates the inputs visibly, and a nonlinear plant's slow drift may be worth one: the real
+        records here validate better with them). The fits themselves stop at ``SLOWEST_BOUND`` times
+        this (:class:`~erakit.refine.FitProblem`), so a final polish cannot run a mode to z = 1. Where
+        a drift is estimated the limit is one record length: the two cancel within the record and the
+        model is wild outside it.
     poles_per_channel : int
         The channel search's default state budget: this many poles per channel, or the
         shared model's states plus one per channel where that is more (thermal and process
