@@ -314,3 +314,23 @@ def test_compare_bad_input(step_files, tmp_path, capsys):
     code, _, err = run(["compare", str(model), step_files[0], "-o", str(tmp_path / "x.csv"),
                         "--report", str(tmp_path / "x.csv")], capsys)
     assert code == 2 and "same file" in err and not (tmp_path / "x.csv").exists()
+
+
+def test_a_wide_model_s_figures_are_laid_out_without_the_constrained_layout():
+    # 30 panels: constrained layout took seconds per figure; fixed margins keep every panel and its
+    # title inside the figure and below the figure's title (and raise no layout warning)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from erakit.plots import figure_png, plot_response_grid
+
+    t = np.arange(50.0)
+    y = np.tile(1 - np.exp(-t / 10), (6, 5, 1)).transpose(2, 0, 1)
+    fig = plot_response_grid(t, [("model", y, "-")], [f"u{j}" for j in range(5)], [f"y{i}" for i in range(6)],
+                             title="wide")
+    assert figure_png(fig).startswith("data:image/png;base64,")
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    top = fig._suptitle.get_window_extent(renderer).y0
+    for ax in fig.axes:
+        box = ax.get_position()
+        assert 0 < box.x0 < box.x1 < 1 and 0 < box.y0 < box.y1 < 1
+        assert ax.title.get_window_extent(renderer).y1 <= top

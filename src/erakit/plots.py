@@ -38,6 +38,23 @@ def figure_png(fig: Any) -> str:
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
+def _panels(fig: Any, rows: int, cols: int) -> Any:
+    """``fig.subplots(rows, cols)`` sharing x; beyond ``MANY_PANELS`` panels with fixed margins instead of
+    the constrained layout, whose cost grows with the panels (seconds per figure for a 5 x 6 model). The
+    panels' titles are placed at ``y=1.0`` by their callers: matplotlib's automatic title placement
+    measures every axis again at each draw (a third of a 30-panel figure's time)."""
+    if rows * cols <= MANY_PANELS:
+        return fig.subplots(rows, cols, squeeze=False, sharex=True)
+    w, h = fig.get_size_inches()
+    fig.set_layout_engine("none")
+    margins = dict(left=0.75 / w, right=1 - 0.2 / w, bottom=0.55 / h, top=1 - 0.95 / h, wspace=0.45, hspace=0.45)
+    return fig.subplots(rows, cols, squeeze=False, sharex=True, gridspec_kw=margins)
+
+
+#: Panels beyond which a figure is laid out with fixed margins (see _panels).
+MANY_PANELS = 12
+
+
 def _label(name: str, units: Mapping[str, str] | None) -> str:
     u = (units or {}).get(name)
     return f"{name} [{u}]" if u else name
@@ -83,7 +100,7 @@ def plot_response_grid(t: NDArray[np.float64], curves: Sequence[tuple[str, NDArr
     p, q = len(outputs), len(inputs)
     if fig is None:
         fig = figure(3.6 * q + 0.6, 2.5 * p + 0.6)
-    axes = fig.subplots(p, q, squeeze=False, sharex=True)
+    axes = _panels(fig, p, q)
     for i in range(p):
         for j in range(q):
             ax = axes[i, j]
@@ -95,7 +112,7 @@ def plot_response_grid(t: NDArray[np.float64], curves: Sequence[tuple[str, NDArr
                     ax.fill_between(t, y[:, i, j] - hw, y[:, i, j] + hw, color=_COLORS[c % len(_COLORS)],
                                     alpha=0.2, lw=0)
             per = f"{(units or {}).get(outputs[i], '')}/{(units or {}).get(inputs[j], '')}".strip("/")
-            ax.set_title(f"{inputs[j]} -> {outputs[i]}", fontsize=9)
+            ax.set_title(f"{inputs[j]} -> {outputs[i]}", fontsize=9, y=1.0)
             ax.set_ylabel(f"{outputs[i]}" + (f" [{per}]" if per and per != "/" else ""), fontsize=8)
             ax.grid(True, alpha=0.3)
             ax.tick_params(labelsize=8)
@@ -116,13 +133,13 @@ def plot_experiment(t: NDArray[np.float64], u: NDArray[np.float64], y: NDArray[n
     cols = max(p, q)
     if fig is None:
         fig = figure(3.4 * cols + 0.6, 4.8)
-    axes = fig.subplots(2, cols, squeeze=False, sharex=True)
+    axes = _panels(fig, 2, cols)
     for j in range(cols):
         ax = axes[0, j]
         if j < q:
             ax.plot(t, u[:, j], color=_COLORS[2], lw=1.2)
             ax.set_ylabel(_label(inputs[j], units), fontsize=8)
-            ax.set_title(f"input {inputs[j]}", fontsize=9)
+            ax.set_title(f"input {inputs[j]}", fontsize=9, y=1.0)
         else:
             ax.set_visible(False)
         ax.grid(True, alpha=0.3)
@@ -136,7 +153,7 @@ def plot_experiment(t: NDArray[np.float64], u: NDArray[np.float64], y: NDArray[n
             ttl = f"output {outputs[i]}"
             if fits is not None:
                 ttl += f" (fit {fits[i]:.2f} %)"
-            ax.set_title(ttl, fontsize=9)
+            ax.set_title(ttl, fontsize=9, y=1.0)
             ax.set_ylabel(_label(outputs[i], units), fontsize=8)
             ax.set_xlabel("time [s]", fontsize=8)
             ax.legend(fontsize=7)
@@ -222,7 +239,7 @@ def plot_frequency_response(models: Sequence[tuple[str, Any]], *, frequency_hz: 
         frequency_hz = np.logspace(np.log10(nyq) - 4, np.log10(nyq) - 0.001, 300)
     if fig is None:
         fig = figure(3.6 * q + 0.6, 2.4 * p + 0.6)
-    axes = fig.subplots(p, q, squeeze=False, sharex=True)
+    axes = _panels(fig, p, q)
     for c, (label, m) in enumerate(models):
         G = m.frequency_response(frequency_hz)
         for i in range(p):
@@ -233,10 +250,10 @@ def plot_frequency_response(models: Sequence[tuple[str, Any]], *, frequency_hz: 
         for j in range(q):
             ax = axes[i, j]
             per = f"{(units or {}).get(first.outputs[i], '')}/{(units or {}).get(first.inputs[j], '')}"
-            ax.set_title(f"{first.inputs[j]} -> {first.outputs[i]}", fontsize=9)
+            ax.set_title(f"{first.inputs[j]} -> {first.outputs[i]}", fontsize=9, y=1.0)
             ax.set_ylabel("|G|" + (f" [{per}]" if per != "/" else ""), fontsize=8)
             ax.grid(True, which="both", alpha=0.3)
-            ax.tick_params(labelsize=8)
+            ax.tick_params(which="both", labelsize=7)     # a log axis under a decade labels its minor ticks
             if i == p - 1:
                 ax.set_xlabel("frequency [Hz]", fontsize=8)
     axes[0, 0].legend(fontsize=7)
@@ -255,7 +272,7 @@ def plot_closed_loop(results: Sequence[Any], *, units: Mapping[str, str] | None 
     p, q = first.y.shape[1], first.u.shape[1]
     if fig is None:
         fig = figure(7.5, 2.0 * (p + q) + 0.6)
-    axes = fig.subplots(p + q, 1, squeeze=False, sharex=True)[:, 0]
+    axes = _panels(fig, p + q, 1)[:, 0]
     for i in range(p):
         ax = axes[i]
         ax.plot(first.t, first.y_measured[:, i], color="#bbbbbb", lw=0.5, label="measured (first)")
