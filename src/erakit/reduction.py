@@ -93,10 +93,11 @@ def _balance(model: StateSpaceModel):
         # realization the first pass is off by up to 1e-5 in its weak values, and a tight bound breaks)
         root = np.sqrt(s)
         T = Lp @ Vt.T / root
-        Ti = np.linalg.inv(T)
-        Lp2, Lq2 = _gramian_factors(model.replace(A=Ti @ model.A @ T, B=Ti @ model.B, C=model.C @ T))
-        U, s, Vt = np.linalg.svd(Lq2.T @ Lp2)
-        Lp, Lq = T @ Lp2, Ti.T @ Lq2
+        if np.linalg.cond(T) < 1e10:     # a nearly non-minimal model: its first pass is as good as any
+            Ti = np.linalg.inv(T)
+            Lp2, Lq2 = _gramian_factors(model.replace(A=Ti @ model.A @ T, B=Ti @ model.B, C=model.C @ T))
+            U, s, Vt = np.linalg.svd(Lq2.T @ Lp2)
+            Lp, Lq = T @ Lp2, Ti.T @ Lq2
     return s, Lp, Lq, U, Vt
 
 
