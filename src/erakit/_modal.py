@@ -29,11 +29,11 @@ from numpy.typing import NDArray
 
 from .models import StateSpaceModel, coupled_groups
 
-__all__ = ["Layout", "R_MAX", "R_MIN", "balanced_residue", "clamp", "dc_gain", "feedthrough", "fixed_entries", "inside",
+__all__ = ["Layout", "R_MAX", "R_MIN", "balanced_residue", "dc_gain", "feedthrough", "fixed_entries",
            "layout_from", "markov", "matrices", "modal_blocks", "modes", "to_model"]
 
 
-R_MIN, R_MAX = -30.0, 6.0   # the pole parameter's usable range (see clamp)
+R_MIN, R_MAX = -30.0, 6.0   # the pole parameter's usable range (see Layout.clamp)
 
 
 @dataclass(frozen=True)
@@ -57,6 +57,17 @@ class Layout:
     initial_states: bool = False
     trend: bool = False          # a linear drift per record and output beside its offset
     r_min: float = R_MIN         # the slowest pole parameter (see clamp): records bound how slow a mode is seen
+
+    def clamp(self, r: Any) -> Any:
+        """The pole parameter's usable range (a number or an array): above ``R_MAX`` (6) the pole is at
+        the origin for all purposes, below ``R_MIN`` (-30) an integrator for all purposes (tau = 1e13
+        samples) but still 1 - z > 0. ``r_min`` may bound it tighter: a general record cannot tell a
+        mode much slower than itself from an offset or a drift, so the fit is not let invent one."""
+        return np.clip(r, self.r_min, R_MAX)
+
+    def inside(self, r: Any) -> Any:
+        """1 where the pole parameter is inside :meth:`clamp`'s range, else 0: its derivative there."""
+        return ((r >= self.r_min) & (r <= R_MAX)).astype(float)
 
     @property
     def n_trend(self) -> int:
@@ -115,7 +126,7 @@ def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int, i
                 trend: bool = False, r_min: float = R_MIN) -> tuple[Layout, NDArray[np.float64], NDArray[np.bool_]]:
     """The layout of ``model`` (modes slowest first), its modal parameters and D entries, and which
     of those are fixed (outside a mode's channels, or the entry that fixes a mode's scale). A pole
-    slower than ``r_min`` allows (see :func:`clamp`) starts at that bound."""
+    slower than ``r_min`` allows (see :meth:`Layout.clamp`) starts at that bound."""
     lam, Bm, Cm, out_mask, in_mask, group = modal_blocks(model)
     p, q = model.n_outputs, model.n_inputs
     order = np.argsort(-np.abs(lam), kind="stable")
@@ -181,19 +192,6 @@ def fixed_entries(theta: NDArray[np.float64], lay: Layout) -> NDArray[np.bool_]:
     return fixed
 
 
-def clamp(r: Any, lo: float = R_MIN) -> Any:
-    """The pole parameter's usable range (a number or an array): above 6 the pole is at the origin
-    for all purposes, below -30 it is an integrator for all purposes (tau = 1e13 samples) but
-    still 1 - z > 0. ``lo`` (a layout's ``r_min``) may bound it tighter: a general record cannot
-    tell a mode much slower than itself from an offset or a drift, so the fit is not let invent one."""
-    return np.clip(r, lo, R_MAX)
-
-
-def inside(r: Any, lo: float = R_MIN) -> Any:
-    """1 where the pole parameter is inside :func:`clamp`'s range, else 0: its derivative there."""
-    return ((r >= lo) & (r <= R_MAX)).astype(float)
-
-
 def balanced_residue(c: NDArray, b: NDArray) -> tuple[NDArray, NDArray]:
     """c and b scaled to equal largest magnitudes (their product, the residue, unchanged)."""
     mc, mb = np.abs(c).max(initial=0), np.abs(b).max(initial=0)
@@ -208,10 +206,10 @@ def modes(th: NDArray[np.float64], lay: Layout) -> Iterator[tuple[str, Any, NDAr
     p, q = lay.p, lay.q
     for kind, o in zip(lay.kinds, lay.offsets):
         if kind == "real":
-            z = math.exp(-math.exp(clamp(th[o], lay.r_min)))
+            z = math.exp(-math.exp(lay.clamp(th[o])))
             yield kind, z, th[o + 1: o + 1 + p], th[o + 1 + p: o + 1 + p + q]
         else:
-            z = np.exp(complex(-math.exp(clamp(th[o], lay.r_min)), th[o + 1]))
+            z = np.exp(complex(-math.exp(lay.clamp(th[o])), th[o + 1]))
             c = th[o + 2: o + 2 + p] + 1j * th[o + 2 + p: o + 2 + 2 * p]
             b = th[o + 2 + 2 * p: o + 2 + 2 * p + q] + 1j * th[o + 2 + 2 * p + q: o + 2 + 2 * p + 2 * q]
             yield kind, z, c, b

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import fft as sfft
 
-from ._modal import Layout, clamp, inside, modes
+from ._modal import Layout, modes
 from ._numerics import diff_noise_std, inverse_normal, least_squares_rows, levenberg_marquardt
 
 __all__ = ["Response", "Simulator", "alike", "linear_columns", "parameter_covariance", "pooled_weights", "project",
@@ -173,11 +173,11 @@ class Simulator:
         k = np.arange(n - 1)
         seqs = np.zeros((2 * ro.size + 4 * po.size, n))
         if ro.size:
-            zk = np.exp(-np.exp(clamp(th[ro], self.lay.r_min)))[:, None] ** k          # z^(k-1), k >= 1
+            zk = np.exp(-np.exp(self.lay.clamp(th[ro])))[:, None] ** k          # z^(k-1), k >= 1
             seqs[self.r_seq, 1:] = zk
             seqs[self.r_seq + 1, 2:] = k[1:] * zk[:, :-1]                            # (k-1) z^(k-2)
         if po.size:
-            zk = np.exp(-np.exp(clamp(th[po], self.lay.r_min)) + 1j * th[po + 1])[:, None] ** k
+            zk = np.exp(-np.exp(self.lay.clamp(th[po])) + 1j * th[po + 1])[:, None] ** k
             seqs[self.p_seq, 1:], seqs[self.p_seq + 1, 1:] = zk.real, zk.imag
             dz = k[1:] * zk[:, :-1]
             seqs[self.p_seq + 2, 2:], seqs[self.p_seq + 3, 2:] = dz.real, dz.imag
@@ -247,19 +247,19 @@ class Simulator:
         G = np.zeros((self.n_params if x0 else lay.n_modal, p, self.n_rows))
         ro, po = self.r_off, self.p_off
         if ro.size:
-            rate = -np.exp(clamp(th[ro], lay.r_min))
+            rate = -np.exp(lay.clamp(th[ro]))
             forced = np.einsum("rj,arjn->ran", br, X[:, self.r_seq + 1])
             if x0:
                 forced = forced + self._free(self.r_seq + 1, self._x0(th, self.r_x0, False))[:, None]
             # z' = rate z in the parameter; flat (zero) where the clamp holds it
-            G[ro] = (cr.T * (rate * np.exp(rate) * inside(th[ro], lay.r_min))[:, None])[:, :, None] * forced
+            G[ro] = (cr.T * (rate * np.exp(rate) * lay.inside(th[ro]))[:, None])[:, :, None] * forced
             if x0:
                 self._x0_columns(G, cr.T, self.r_seq, self.r_x0, None)
             jb = ro[:, None] + 1 + p + np.arange(q)
             if np.isin(jb, cols).any():  # single-channel modes have no free input-vector entry
                 G[jb] = cr.T[:, None, :, None] * X[:, self.r_seq].transpose(1, 2, 0, 3)
         if po.size:
-            rate = -np.exp(clamp(th[po], lay.r_min))
+            rate = -np.exp(lay.clamp(th[po]))
             zp = np.exp(rate + 1j * th[po + 1])
             Xp = X[:, self.p_seq + 2] + 1j * X[:, self.p_seq + 3]
             forced = np.einsum("rj,arjn->ran", bp, Xp)
@@ -268,7 +268,7 @@ class Simulator:
                 forced = forced + np.einsum("er,ern->rn", self._x0(th, self.p_x0, True), kz)[:, None]
                 self._x0_columns(G, cp.T, self.p_seq, self.p_x0, True)
             dp = (cp.T * zp[:, None])[:, :, None] * forced
-            G[po] = 2 * ((rate * inside(th[po], lay.r_min))[:, None, None] * dp).real
+            G[po] = 2 * ((rate * lay.inside(th[po]))[:, None, None] * dp).real
             G[po + 1] = -2 * dp.imag
             jb = po[:, None] + 2 + 2 * p + np.arange(q)
             if np.isin(np.concatenate([jb, jb + q]), cols).any():

@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import fft as sfft
 
-from ._modal import R_MAX, R_MIN, Layout, clamp, dc_gain, fixed_entries, layout_from, markov, to_model
+from ._modal import R_MAX, R_MIN, Layout, dc_gain, fixed_entries, layout_from, markov, to_model
 from ._numerics import diff_noise_std, inverse_normal, levenberg_marquardt
 from ._predictor import Predictor
 from ._simulator import (Simulator, alike, parameter_covariance, pooled_weights, project, record_rms, rest_states,
@@ -195,7 +195,7 @@ class Refinement:
         for kind, o, outs, ins in zip(lay.kinds, lay.offsets, lay.outs, lay.ins):
             if kind == "real" and outs.sum() == 1 and ins.sum() == 1:
                 out.append((int(np.argmax(outs)), int(np.argmax(ins)),
-                            dt / math.exp(float(clamp(self.parameters[o], lay.r_min)))))
+                            dt / math.exp(float(lay.clamp(self.parameters[o])))))
         return out
 
     # ------------------------------------------------------------ uncertainty
@@ -231,7 +231,7 @@ class Refinement:
         lay, dt = self._layout, self.model.dt
         idx = [i for i, k in enumerate(lay.kinds) if k == "real"]
         # the same clamp as the model's own map (th > 6 is a pole at the origin, for all purposes)
-        tau, half = self._interval(lambda th: np.array([dt / math.exp(clamp(th[lay.offsets[i]], lay.r_min))
+        tau, half = self._interval(lambda th: np.array([dt / math.exp(lay.clamp(th[lay.offsets[i]]))
                                                         for i in idx]))
         return tau, np.where(self._clamped(idx), np.inf, half)
 
@@ -251,7 +251,7 @@ class Refinement:
             out = []
             for i in idx:
                 o = lay.offsets[i]
-                s = complex(-math.exp(clamp(th[o], lay.r_min)), th[o + 1]) / dt
+                s = complex(-math.exp(lay.clamp(th[o])), th[o + 1]) / dt
                 out.append((abs(s) / (2 * math.pi), -s.real / abs(s)))
             return np.array(out).reshape(-1, 2)
         val, half = self._interval(fz)
@@ -460,7 +460,7 @@ class FitProblem:
 
     @property
     def r_min(self) -> float:
-        """The slowest pole parameter of this problem's fits (``slowest_mode``, :func:`~erakit._modal.clamp`)."""
+        """The slowest pole parameter of this problem's fits (``slowest_mode``, :meth:`~erakit._modal.Layout.clamp`)."""
         if self.slowest_mode is None:
             return R_MIN
         return max(R_MIN, -math.log(SLOWEST_BOUND * self.slowest_mode * self.records.longest))
