@@ -240,6 +240,9 @@ def test_options_are_one_object_checked_once():
                        ({"policy": {"race_budget": 3}}, "policy must be a SearchPolicy")):
         with pytest.raises(ParameterError, match=match):
             IdentifyOptions(**bad)
+    for bad in (0.0, -1.0, float("nan")):   # the fits' slowness bound is its logarithm
+        with pytest.raises(ParameterError, match="slowest_mode must be a finite number > 0"):
+            SearchPolicy(slowest_mode=bad)
     # the search policy is one of the options: a tighter scan span shows in the reason
     tight = identify(simulate_step_tests(noise="measurement", level=0.02, seed=0), structure="shared",
                      policy=SearchPolicy(scan_span=1))

@@ -414,3 +414,6 @@ def test_a_general_record_cannot_run_a_mode_out_to_an_integrator():
     drifting = FitProblem(records, "raw", initial_states=True, trend=True, slowest_mode=20.0)
     assert sorted(drifting.unresolved(bounded.model)) == beyond
     assert FitProblem(records, "raw").unresolved(free.model) == []     # no bound, nothing refused
+    from erakit.exceptions import ParameterError
+    with pytest.raises(ParameterError, match="slowest_mode must be a finite number > 0"):
+        FitProblem(records, "raw", slowest_mode=0.0)

@@ -46,7 +46,7 @@ from ._numerics import diff_noise_std, inverse_normal, levenberg_marquardt
 from ._predictor import Predictor
 from ._simulator import (Simulator, alike, parameter_covariance, pooled_weights, project, record_rms, rest_states,
                          row_weights, solve, start_states, weigh)
-from ._validation import check_choice
+from ._validation import check_choice, check_positive
 from .data import Experiment, Records, TestInfo
 from .exceptions import ParameterError, RealizationError
 from .markov import markov_noise_std, noise_domain, remove_dead_times
@@ -395,6 +395,8 @@ class FitProblem:
         check_choice(self.domain, "domain", ("raw", "differenced"))
         if self.initial_states and self.domain != "raw":
             raise ParameterError("initial states are estimated on the raw records; use domain='raw'")
+        if self.slowest_mode is not None:      # record lengths: zero or negative would bound nothing sensible
+            check_positive(self.slowest_mode, "slowest_mode")
 
     def weighted(self, weights: NDArray[np.float64] | None) -> FitProblem:
         """The same problem with fixed residual weights (None: estimated by each fit)."""

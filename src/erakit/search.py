@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._progress import stage
+from ._validation import check_positive
 from .era import EraResult
 from .exceptions import ErakitError
 from .models import StateSpaceModel
@@ -118,6 +119,10 @@ class SearchPolicy:
     max_channels: int = 16
     poles_per_channel: int = 3
     slowest_mode: float = 10.0
+
+    def __post_init__(self) -> None:
+        # the fits' bound is a logarithm of it: a record length multiple must be a positive number
+        check_positive(self.slowest_mode, "SearchPolicy slowest_mode")
 
 
 @dataclass(frozen=True, eq=False)
