@@ -105,7 +105,7 @@ def _simulator_case(raw, general):
     lay, th, _ = layout_from(m, np.array([[True, False], [False, False]]), 2)
     if raw:
         th = np.concatenate([th, [1.0, -2.0, 1.0, -2.0]])
-    return Simulator(lay, us, ys, 512, m.input_delay, m.output_delay, raw), th
+    return Simulator(lay, us, ys, m.input_delay, m.output_delay, raw), th
 
 
 @pytest.mark.parametrize("raw", [True, False])
@@ -192,7 +192,7 @@ def test_simulator_jacobian_of_a_channel_model(raw):
     lay, th, fixed = layout_from(m, np.zeros((2, 2), bool), 2)
     if raw:
         th = np.concatenate([th, [1.0, -2.0, 1.0, -2.0]])
-    sim = Simulator(lay, us, ys, 512, m.input_delay, m.output_delay, raw)
+    sim = Simulator(lay, us, ys, m.input_delay, m.output_delay, raw)
     assert np.abs(sim.residuals(th)).max() < 1e-10
     # output 0 is linear in its two modes' residues only (and its offsets), not in output 1's modes
     assert sim.lin_cols[0].size == 3 + (2 if raw else 0)
@@ -249,7 +249,7 @@ def test_simulator_jacobian_with_initial_states():
     rng = np.random.default_rng(4)
     th = np.concatenate([th, [1.0, -2.0, 1.0, -2.0], rng.standard_normal(lay.n_x0)])
     us = [r.T for r in (rng.standard_normal((2, 120)), rng.standard_normal((2, 100)))]
-    sim = Simulator(lay, us, [rng.standard_normal((u.shape[0], 2)) for u in us], 512, m.input_delay,
+    sim = Simulator(lay, us, [rng.standard_normal((u.shape[0], 2)) for u in us], m.input_delay,
                     m.output_delay, True)
     assert lay.n_x0 == 2 * 3 and sim.n_params == th.size
     _assert_jacobian(sim, th + 0.01)

@@ -324,6 +324,31 @@ def test_channels_compete_with_shared_modes_by_bic():
     assert forced.changed and "asked for" in forced.reason
 
 
+class ShrinkingProblem(ChannelProblem):
+    """Each pole explains half of what the one before it did: the BIC gains shrink round by round."""
+
+    def rms_params(self, orders):
+        return 1.0 + 10.0 * 0.5 ** orders.sum(axis=1), 2 * orders.sum(axis=1) + 1
+
+
+def test_channel_growth_stops_where_it_cannot_reach_the_shared_model():
+    free = grow_channels(ShrinkingProblem([[9, 9], [9, 9]]), shared_fit(), max_states=16)
+    assert len(free.tried) >= 4            # unscreened, it grows round after round to the budget
+    # a shared model far ahead of where the search ends: growth stops once its shrinking gains cannot
+    # close the gap, and no drop (one pole and one gain: at most 2 log N of BIC each) is tried
+    ahead = shared_fit(bic_gap=(free.bic - 1e5 - shared_fit().bic()) / 2)
+    problem = ShrinkingProblem([[9, 9], [9, 9]])
+    capped = grow_channels(problem, ahead, max_states=16, bar=ahead.bic())
+    assert 3 <= len(capped.tried) < len(free.tried)
+    assert capped.bic > ahead.bic()
+    assert not any(0 in np.array(f) for f in problem.fits)
+    assert not compete_channels(ShrinkingProblem([[9, 9], [9, 9]]), ahead).changed      # the verdict stands
+    # within reach of the search, nothing is screened: the same rounds as without a bar
+    near = shared_fit(bic_gap=(free.bic + 100.0 - shared_fit().bic()) / 2)
+    assert grow_channels(ShrinkingProblem([[9, 9], [9, 9]]), near, max_states=16, bar=near.bic()).tried == free.tried
+    assert compete_channels(ShrinkingProblem([[9, 9], [9, 9]]), near).changed
+
+
 class NoiseProblem:
     """Prediction-error fits whose rms is set by hand per order; output-error fits keep the start's rms."""
 

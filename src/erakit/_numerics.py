@@ -90,10 +90,13 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
     d = np.maximum(np.linalg.norm(J, axis=0), 1e-300)
     lam, nu = None, 2.0
     n_small = 0
+    fresh = True
     while nfev < max_nfev:
-        Js = J / d                       # scaled variables: unit-norm columns
-        A = Js.T @ Js
-        g = Js.T @ r
+        if fresh:                        # a rejected step keeps J, d and r: only the damping changes
+            Js = J / d                   # scaled variables: unit-norm columns
+            A = Js.T @ Js
+            g = Js.T @ r
+            fresh = False
         if lam is None:
             lam = 1e-3 * float(np.max(np.diag(A)))
         # LAPACK directly (Cholesky and its solve): these small systems run at every iteration, and the
@@ -119,6 +122,7 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
                 break
             J = jac(x)
             d = np.maximum(d, np.linalg.norm(J, axis=0))
+            fresh = True
             lam *= max(1 / 3, 1 - (2 * min(rho, 1.0) - 1) ** 3)  # rho >= 1 gives 1/3 (and never overflows)
             nu = 2.0
         elif tiny:

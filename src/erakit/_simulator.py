@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import fft as sfft
+from scipy import signal
 
 from ._modal import Layout, modes
 from ._numerics import diff_noise_std, inverse_normal, least_squares_rows, levenberg_marquardt
@@ -24,44 +24,74 @@ __all__ = ["Response", "Simulator", "alike", "linear_columns", "parameter_covari
 
 
 class Response:
-    """Zero-state responses of one record's input deviations to a batch of scalar sequences.
+    """Zero-state responses of one record's input deviations through the modes' filters.
 
-    Piecewise-constant inputs with few changes (step tests, staircases) are a sum of
-    shifted, scaled step responses: ``x[k] = sum_c S[k - k_c] du_c`` with ``S`` the cumulative
-    sequence, O(N) per change and exact. Anything else goes through one FFT convolution.
+    A mode's state responds to input j through ``1 / (q - z)`` and its pole derivative through
+    ``1 / (q - z)^2``, whose impulse responses are the sequences ``z^(k-1)`` and ``(k-1) z^(k-2)``.
+    Piecewise-constant inputs with few changes (step tests, staircases) are a sum of shifted,
+    scaled step responses: ``x[k] = sum_c S[k - k_c] du_c`` with ``S`` the cumulative sequence,
+    O(N) per change and exact. Anything else runs the first-order recursion of each mode
+    (``scipy.signal.lfilter``, the derivative the same filter applied twice): O(N) per mode, where
+    a convolution by FFT costs O(N log N) per sequence and input.
     """
 
-    # a change costs about one pass over the sequences; an FFT convolution about a dozen
+    # a change costs about one pass over the sequences; a recursion about one pass per mode
     MAX_CHANGES = 12
 
-    def __init__(self, du: NDArray[np.float64], n_fft: int):
+    def __init__(self, du: NDArray[np.float64]):
         self.N, self.q = du.shape
         jumps = np.diff(du, axis=0, prepend=np.zeros((1, self.q)))
         at = np.flatnonzero(np.any(jumps != 0, axis=1))
         self.changes = [(int(k), jumps[k]) for k in at] if at.size <= self.MAX_CHANGES else None
-        self.n_fft = n_fft
         self.moving = [j for j in range(self.q) if np.any(du[:, j])]
-        if self.changes is None:
-            self.Uf = sfft.rfft(du, n=n_fft, axis=0).T     # (q, F)
+        self.du = du[:, self.moving] if self.changes is None else None
 
-    def __call__(self, g: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Sequences g of shape (S, n >= N) -> each input's response, (S, q, N)."""
+    def __call__(self, g: NDArray[np.float64], zr: NDArray[np.float64], r_seq: NDArray[np.int64],
+                 zp: NDArray[np.complex128], p_seq: NDArray[np.int64], which: str = "values",
+                 rows: NDArray[np.int64] | None = None) -> NDArray[np.float64]:
+        """Each input's responses, (len(rows), q, N), to the sequences ``g`` (S, n >= N) that the real
+        poles ``zr`` (rows ``r_seq``, and ``r_seq + 1``: value and derivative) and the pairs' poles
+        ``zp`` (rows ``p_seq``, ``p_seq + 1``: real and imaginary part of the value; ``p_seq + 2``,
+        ``p_seq + 3``: of the derivative) generate; ``rows`` those of ``which`` ("values",
+        "derivatives" or "all"), ascending (:func:`sequence_rows`, which the caller may pass)."""
+        rows = sequence_rows(r_seq, p_seq, which) if rows is None else rows
         N = self.N
-        x = np.zeros((g.shape[0], self.q, N))
-        if not self.moving:
+        x = np.zeros((rows.size, self.q, N))
+        if not self.moving or not rows.size:
             return x
-        g = g[:, :N]
         if self.changes is not None:
-            S = np.cumsum(g, axis=1)
+            S = np.cumsum(g[rows, :N], axis=1)
             for k, jump in self.changes:
                 for j in self.moving:
                     if jump[j]:
                         x[:, j, k:] += jump[j] * S[:, : N - k]
             return x
-        Gf = sfft.rfft(g, n=self.n_fft, axis=1)
-        for j in self.moving:
-            x[:, j] = sfft.irfft(Gf * self.Uf[j], n=self.n_fft, axis=1)[:, :N]
+        mv, at = self.moving, {int(r): i for i, r in enumerate(rows)}
+        values, derivatives = which in ("values", "all"), which in ("derivatives", "all")
+        for i, z in zip(r_seq, zr):
+            f = signal.lfilter([0.0, 1.0], [1.0, -z], self.du, axis=0)           # through 1 / (q - z)
+            if values:
+                x[at[int(i)]][mv] = f.T
+            if derivatives:
+                x[at[int(i) + 1]][mv] = signal.lfilter([0.0, 1.0], [1.0, -z], f, axis=0).T
+        for i, z in zip(p_seq, zp):
+            f = signal.lfilter([0.0, 1.0], [1.0, -z], self.du.astype(complex), axis=0)
+            if values:
+                x[at[int(i)]][mv], x[at[int(i) + 1]][mv] = f.real.T, f.imag.T
+            if derivatives:
+                f = signal.lfilter([0.0, 1.0], [1.0, -z], f, axis=0)
+                x[at[int(i) + 2]][mv], x[at[int(i) + 3]][mv] = f.real.T, f.imag.T
         return x
+
+
+def sequence_rows(r_seq: NDArray[np.int64], p_seq: NDArray[np.int64], which: str) -> NDArray[np.int64]:
+    """The rows of the modes' sequences that hold their values (``which="values"``: a real mode's
+    first row, a pair's first two), their pole derivatives (the others) or "all", ascending."""
+    if which == "all":
+        return np.sort(np.concatenate([sequence_rows(r_seq, p_seq, w) for w in ("values", "derivatives")]))
+    d = 0 if which == "values" else 1
+    return np.sort(np.concatenate([np.asarray(r_seq, np.int64) + d, np.asarray(p_seq, np.int64) + 2 * d,
+                                   np.asarray(p_seq, np.int64) + 2 * d + 1]))
 
 
 class Simulator:
@@ -83,10 +113,10 @@ class Simulator:
     convolution), its pole derivative ``k z^(k-1)`` the derivative sequence one sample on.
     """
 
-    def __init__(self, lay: Layout, dus, ys, n_fft: int, din, dout, raw: bool):
+    def __init__(self, lay: Layout, dus, ys, din, dout, raw: bool):
         self.lay, self.raw = lay, raw
         p, q = lay.p, lay.q
-        self.responses = [Response(du, n_fft) for du in dus]
+        self.responses = [Response(du) for du in dus]
         sizes = [du.shape[0] for du in dus]
         self.n_seq = max(sizes) + 1
         start = np.cumsum([0] + sizes)
@@ -142,6 +172,9 @@ class Simulator:
         width = np.diff(pos)
         self.lin_rows = [np.concatenate([pos[m] + np.arange(width[m]) for m in range(len(lay.kinds))
                                          if lay.outs[m, a]] + [np.zeros(0, np.int64)]) for a in range(p)]
+        self.rows = {w: sequence_rows(self.r_seq, self.p_seq, w) for w in ("values", "derivatives", "all")}
+        # every record a step or staircase: its responses are cumulative sums, all rows in one pass
+        self.piecewise = all(resp.changes is not None for resp in self.responses)
         self._key: tuple | None = None
         self._cache = np.zeros(0)
 
@@ -162,27 +195,50 @@ class Simulator:
                 out[a, :, j, s0 + dj: s1] = x[:, j, s0: s1 - dj]
         return out
 
-    def _basis(self, th) -> NDArray[np.float64]:
+    def _basis(self, th, derivatives: bool = True) -> NDArray[np.float64]:
         """The responses of the modes' sequences as the outputs see them, (p or 1, S, q, rows) as
-        :meth:`seen` gives them; cached on the poles."""
+        :meth:`seen` gives them; cached on the poles. Without ``derivatives`` the rows of the pole
+        derivatives may be left zero (the residuals need only the values; a Jacobian at the same
+        poles fills them in)."""
         ro, po = self.r_off, self.p_off
         key = (th[ro].tobytes(), th[po].tobytes(), th[po + 1].tobytes())
-        if key == self._key:
-            return self._cache
-        n = self.n_seq
-        k = np.arange(n - 1)
-        seqs = np.zeros((2 * ro.size + 4 * po.size, n))
-        if ro.size:
-            zk = np.exp(-np.exp(self.lay.clamp(th[ro])))[:, None] ** k          # z^(k-1), k >= 1
-            seqs[self.r_seq, 1:] = zk
-            seqs[self.r_seq + 1, 2:] = k[1:] * zk[:, :-1]                            # (k-1) z^(k-2)
-        if po.size:
-            zk = np.exp(-np.exp(self.lay.clamp(th[po])) + 1j * th[po + 1])[:, None] ** k
-            seqs[self.p_seq, 1:], seqs[self.p_seq + 1, 1:] = zk.real, zk.imag
-            dz = k[1:] * zk[:, :-1]
-            seqs[self.p_seq + 2, 2:], seqs[self.p_seq + 3, 2:] = dz.real, dz.imag
-        self._key, self._cache, self._seqs = key, self.seen(self.stacked(seqs)), seqs
+        if key != self._key:
+            n = self.n_seq
+            k = np.arange(n - 1)
+            seqs = np.zeros((2 * ro.size + 4 * po.size, n))
+            zr, zp = np.zeros(0), np.zeros(0, complex)
+            if ro.size:
+                rate = -np.exp(self.lay.clamp(th[ro]))
+                zr = np.exp(rate)
+                zk = np.exp(rate[:, None] * k)                                      # z^(k-1), k >= 1
+                seqs[self.r_seq, 1:] = zk
+                seqs[self.r_seq + 1, 2:] = k[1:] * zk[:, :-1]                        # (k-1) z^(k-2)
+            if po.size:
+                log_z = -np.exp(self.lay.clamp(th[po])) + 1j * th[po + 1]
+                zp = np.exp(log_z)
+                zk = np.exp(log_z[:, None] * k)
+                seqs[self.p_seq, 1:], seqs[self.p_seq + 1, 1:] = zk.real, zk.imag
+                dz = k[1:] * zk[:, :-1]
+                seqs[self.p_seq + 2, 2:], seqs[self.p_seq + 3, 2:] = dz.real, dz.imag
+            # steps: one cumulative sum gives every row at once; recursions: the derivatives when asked
+            first = "all" if self.piecewise else "values"
+            values = self._responses(seqs, zr, zp, first)
+            if first == "all":
+                cache = values
+            else:
+                cache = np.zeros((values.shape[0], seqs.shape[0], *values.shape[2:]))
+                cache[:, self.rows["values"]] = values
+            self._key, self._cache, self._seqs, self._poles, self._derived = key, cache, seqs, (zr, zp), first == "all"
+        if derivatives and not self._derived:
+            self._cache[:, self.rows["derivatives"]] = self._responses(self._seqs, *self._poles, "derivatives")
+            self._derived = True
         return self._cache
+
+    def _responses(self, seqs, zr, zp, which: str) -> NDArray[np.float64]:
+        """Every record's responses of ``which`` rows (:class:`Response`), stacked in time and as the
+        outputs see them (:meth:`seen`)."""
+        return self.seen(np.concatenate([resp(seqs, zr, self.r_seq, zp, self.p_seq, which, self.rows[which])
+                                         for resp in self.responses], axis=-1))
 
     def _free(self, rows: NDArray[np.int64], x0: NDArray | None = None) -> NDArray:
         """Free responses ``seqs[rows]`` one sample on, from each record's first sample: with ``x0``
@@ -204,9 +260,14 @@ class Simulator:
         idx = self.x0_base + np.arange(len(self.responses))[:, None] * self.x0_width + off[None, :]
         return th[idx] + 1j * th[idx + 1] if pair else th[idx]
 
-    def stacked(self, seqs: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Every record's input responses to the sequences ``seqs`` (S, n_seq), stacked in time: (S, q, rows)."""
-        return np.concatenate([resp(seqs) for resp in self.responses], axis=-1)
+    def candidate_responses(self, z: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Every record's input responses through ``1 / (q - z)`` for real poles ``z`` (C,), stacked
+        in time and as the outputs see them: (p or 1, C, q, rows)."""
+        seqs = np.zeros((2 * z.size, self.n_seq))
+        seqs[0::2, 1:] = np.exp(np.outer(np.log(z), np.arange(self.n_seq - 1)))     # z^(k-1), k >= 1
+        rows = np.arange(z.size) * 2
+        return self.seen(np.concatenate([resp(seqs, z, rows, np.zeros(0, complex), np.zeros(0, np.int64))
+                                         for resp in self.responses], axis=-1))
 
     def _vectors(self, th):
         p, q = self.lay.p, self.lay.q
@@ -220,7 +281,7 @@ class Simulator:
     def linear(self, th) -> list[NDArray[np.float64]]:
         """Per output a, ``d model_a / d theta[lin_cols[a]]`` transposed: (len(lin_cols[a]), fitted rows)."""
         p = self.lay.p
-        X = self._basis(th)
+        X = self._basis(th, derivatives=False)
         _, br, _, bp = self._vectors(th)
         M = np.empty((X.shape[0], self.n_lin_modal, self.n_rows))
         x0 = self.lay.initial_states
@@ -244,7 +305,7 @@ class Simulator:
         X = self._basis(th)
         cr, br, cp, bp = self._vectors(th)
         x0 = lay.initial_states
-        G = np.zeros((self.n_params if x0 else lay.n_modal, p, self.n_rows))
+        G = _Rows(cols, self.n_params, (p, self.n_rows))
         ro, po = self.r_off, self.p_off
         if ro.size:
             rate = -np.exp(lay.clamp(th[ro]))
@@ -275,7 +336,7 @@ class Simulator:
                 cx = cp.T[:, None, :, None] * (X[:, self.p_seq] + 1j * X[:, self.p_seq + 1]).transpose(1, 2, 0, 3)
                 G[jb] = 2 * cx.real
                 G[jb + q] = -2 * cx.imag
-        return self.fitted(G[cols])
+        return self.fitted(G.rows)
 
     def _x0_columns(self, G, c, seq, off, pair) -> None:
         """``d model / d x0`` into ``G``: the mode's output vector ``c`` (modes, p) times its free response
@@ -306,6 +367,24 @@ class Simulator:
     def split(self, r: NDArray[np.float64]) -> list[NDArray[np.float64]]:
         """Stacked rows (last axis) -> one array per record."""
         return np.split(r, np.cumsum(self.sizes)[:-1], axis=-1)
+
+
+class _Rows:
+    """The rows ``cols`` of an array indexed by parameter (``rows[i]`` is parameter ``cols[i]``'s):
+    assignments to other parameters are dropped, so a Jacobian is built only where it is asked for."""
+
+    def __init__(self, cols: NDArray[np.int64], n_params: int, shape: tuple[int, ...]):
+        self.pos = np.full(n_params, -1, dtype=np.int64)
+        self.pos[cols] = np.arange(len(cols))
+        self.rows = np.zeros((len(cols), *shape))
+
+    def __setitem__(self, idx, value) -> None:
+        pos = self.pos[idx]
+        keep = pos >= 0
+        if keep.all():
+            self.rows[pos] = value
+        elif keep.any():
+            self.rows[pos[keep]] = np.broadcast_to(value, pos.shape + self.rows.shape[1:])[keep]
 
 
 def project(sim: Simulator, th: NDArray[np.float64], weights: NDArray[np.float64] | None = None):

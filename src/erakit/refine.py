@@ -39,7 +39,6 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import fft as sfft
 
 from ._modal import R_MAX, R_MIN, Layout, dc_gain, fixed_entries, layout_from, markov, to_model
 from ._numerics import diff_noise_std, inverse_normal, levenberg_marquardt
@@ -417,8 +416,7 @@ class FitProblem:
 
     def simulator(self, layout: Layout, model: StateSpaceModel, *, raw: bool | None = None) -> Simulator:
         """The records' simulator for ``layout`` at ``model``'s dead times (fitted domain by default)."""
-        n_fft = sfft.next_fast_len(2 * self.records.longest, real=True)
-        return Simulator(layout, self.records.input_deviations(), self.records.outputs(), n_fft, model.input_delay,
+        return Simulator(layout, self.records.input_deviations(), self.records.outputs(), model.input_delay,
                          model.output_delay, self.domain == "raw" if raw is None else raw)
 
     def fit(self, model: StateSpaceModel, *, budget: int = 100, covariance: bool = False) -> Refinement:
@@ -752,9 +750,7 @@ def _grow(problem: FitProblem, ref: Refinement, n_candidates: int, channels) -> 
     th, _, bases, r = project(sim, ref.parameters, W)
     longest = problem.records.longest * dt
     taus = np.geomspace(2 * dt, max(longest / 3, 4 * dt), n_candidates)
-    seqs = np.zeros((n_candidates, sim.n_seq))
-    seqs[:, 1:] = np.exp(-dt / taus)[:, None] ** np.arange(sim.n_seq - 1)     # z^(k-1), k >= 1
-    X = sim.fitted(sim.seen(sim.stacked(seqs)))
+    X = sim.fitted(sim.candidate_responses(np.exp(-dt / taus)))
     if W is not None:
         r = r * W
     sse = np.sum(r ** 2, axis=1)

@@ -97,6 +97,10 @@ class SearchPolicy:
         this (:class:`~erakit.refine.FitProblem`), so a final polish cannot run a mode to z = 1. Where
         a drift is estimated the limit is one record length: the two cancel within the record and the
         model is wild outside it.
+    reach_factor : float
+        The channel search stops once it trails the shared model by more than this many times
+        the BIC its shrinking gains per round still promise (:func:`grow_channels`): a search
+        that cannot win only costs time.
     poles_per_channel : int
         The channel search's default state budget: this many poles per channel, or the
         shared model's states plus one per channel where that is more (thermal and process
@@ -118,6 +122,7 @@ class SearchPolicy:
     fast_pole_samples: float = 2.0
     max_channels: int = 16
     poles_per_channel: int = 3
+    reach_factor: float = 4.0
     slowest_mode: float = 10.0
 
     def __post_init__(self) -> None:
@@ -310,7 +315,7 @@ class _Offer(NamedTuple):
     model: StateSpaceModel
 
 
-def grow_channels(problem: FitProblem, shared: Refinement, *, max_states: int,
+def grow_channels(problem: FitProblem, shared: Refinement, *, max_states: int, bar: float | None = None,
                   policy: SearchPolicy = SearchPolicy()) -> Selected:
     """The best transfer-function-matrix model (poles of its own per channel), grown by BIC.
 
@@ -323,6 +328,14 @@ def grow_channels(problem: FitProblem, shared: Refinement, *, max_states: int,
     choices are independent. Last, a channel whose single pole the data do not need is
     dropped. Every fit is weighed as the shared model's fit was (the outputs decouple, so
     the weights do not move the optimum; they keep the solver's tolerances comparable).
+
+    ``bar`` (optional): the BIC the channel model must beat to be of use (the shared model's, in
+    :func:`compete_channels`). Where it trails by more than it can still gain, the search stops
+    and returns the model it has (which then loses): growth stops when the gap exceeds
+    ``reach_factor`` times what its rounds' shrinking gains add up to as a geometric series, and
+    the drops are not tried when the gap exceeds what every drop could gain (a drop removes a
+    pole and a gain, and a nested model's cost at its optimum is never lower, so it gains at most
+    their ``2 log N`` of BIC).
     """
     p, q = shared.model.n_outputs, shared.model.n_inputs
     weighted = problem.weighted(shared.weights)
@@ -335,7 +348,9 @@ def grow_channels(problem: FitProblem, shared: Refinement, *, max_states: int,
         return Selected(None, float("inf"), tuple(tried), "no channel model could be fitted", tuple(failures),
                         changed=False)
     crit = best.bic_per_output()
-    while orders.sum() < max_states:
+    gains: list[float] = []
+    while orders.sum() < max_states and not (bar is not None and _out_of_reach(float(crit.sum()) - bar, gains,
+                                                                                policy.reach_factor)):
         offers: list[_Offer | None] = [None] * p
         for (a, j), g in weighted.extend_channels(best).items():
             gain = crit[a] - g.bic[a]
@@ -371,14 +386,27 @@ def grow_channels(problem: FitProblem, shared: Refinement, *, max_states: int,
             if trial is None:
                 return Selected(None, float("inf"), tuple(tried), "the channel model could not be fitted",
                                 tuple(failures), changed=False)
+        gains.append(float(crit.sum() - trial.bic_per_output().sum()))
         best = trial
         crit = best.bic_per_output()
-    best, crit, orders = _drop_uncoupled(problem, weighted, best, crit, orders, failures, policy)
+    droppable = int(np.sum(orders == 1))
+    if bar is None or float(crit.sum()) - bar <= droppable * 2 * np.log(best.n_residuals):
+        best, crit, orders = _drop_uncoupled(problem, weighted, best, crit, orders, failures, policy)
     # its own residual std as the weights from here on (the dead-time search and the final fit
     # weigh by them), not the shared model's
     own = best.record_rms if best.weights.ndim == 2 else np.tile(best.residual_rms, (len(best.record_rms), 1))
     return Selected(replace(best, noise_std=best.residual_rms, record_noise_std=own), float(crit.sum()), tuple(tried),
                     f"orders {orders.tolist()}", tuple(failures), channel_orders=orders)
+
+
+def _out_of_reach(gap: float, gains: list[float], factor: float) -> bool:
+    """Whether a search ``gap`` BIC behind its bar cannot close it: its gains per round are
+    shrinking (each pole explains less than the one before), and ``factor`` times the geometric
+    series they trace from the last gain on falls short of the gap."""
+    if gap <= 0 or len(gains) < 2 or not 0 < gains[-1] < gains[-2]:
+        return False
+    ratio = gains[-1] / gains[-2]
+    return gap > factor * gains[-1] * ratio / (1 - ratio)
 
 
 def _drop_uncoupled(problem: FitProblem, weighted: FitProblem, best: Refinement, crit: NDArray[np.float64],
@@ -414,7 +442,8 @@ def compete_channels(problem: FitProblem, shared: Refinement, *, forced: bool = 
     """
     p, q = shared.model.n_outputs, shared.model.n_inputs
     cap = max_states or max(policy.poles_per_channel * p * q, shared.model.n_states + p * q)
-    found = grow_channels(problem, shared, max_states=cap, policy=policy)
+    bar = None if forced else shared.bic()
+    found = grow_channels(problem, shared, max_states=cap, bar=bar, policy=policy)
     absorbed = absorbed_dead_times(found.refinement, policy=policy) if found.refinement is not None and recheck_delays else []
     failures = list(found.failures)
     if absorbed:
@@ -428,7 +457,7 @@ def compete_channels(problem: FitProblem, shared: Refinement, *, forced: bool = 
         again_shared = _try_fit(problem, shared.model.replace(input_delay_s=din * dt, output_delay_s=dout * dt),
                                 failures, "shared modes without the absorbed dead times", budget=policy.fit_budget)
         if again_shared is not None:
-            again = grow_channels(problem, again_shared, max_states=cap, policy=policy)
+            again = grow_channels(problem, again_shared, max_states=cap, bar=bar, policy=policy)
             failures += again.failures
             if again.refinement is not None and again.bic < found.bic:
                 found = again
