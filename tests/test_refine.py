@@ -417,3 +417,33 @@ def test_a_general_record_cannot_run_a_mode_out_to_an_integrator():
     from erakit.exceptions import ParameterError
     with pytest.raises(ParameterError, match="slowest_mode must be a finite number > 0"):
         FitProblem(records, "raw", slowest_mode=0.0)
+
+
+def test_a_pair_too_weak_for_era_is_grown_from_the_residual_spectrum():
+    # hammer tests where the 6.2 Hz mode's shape is scaled to 0.38 (a Cramer-Rao std of 5 % on its
+    # damping): ERA's noise floor hides it and growth by real modes cannot make a pair of it; the
+    # pair placed at the residuals' spectral peak bounds the BIC below the real growth and refines to
+    # the maximum-likelihood fit started from the truth (to 1e-6 of its BIC), and identify finds it
+    from erakit.benchmark import STRUCTURE_SHAPES, simulate_hammer_tests, structure_model
+    from erakit.data import Records
+    from erakit.refine import FitProblem
+
+    shapes = STRUCTURE_SHAPES.copy()
+    shapes[:, 2] *= 0.38
+    truth = structure_model(shapes=shapes)
+    tests = simulate_hammer_tests(noise_level=0.02, seed=0, model=truth)
+    three = identify(tests, order=6)
+    assert sorted(round(m.frequency_hz, 1) for m in three.model.modes()) == [1.7, 3.9, 8.8]
+    problem = FitProblem(Records.analyze(tests), three.refinement.domain)
+    pair = problem.extend_pair(three.refinement)
+    real = problem.extend(three.refinement)
+    assert pair.bic.sum() < min(real.bic.sum(), three.refinement.bic()) - 1000      # a real mode hardly pays
+    placed = [m for m in pair.model.modes() if abs(m.frequency_hz - 6.2) < 0.3]
+    assert len(placed) == 1 and abs(placed[0].frequency_hz - 6.2) < 0.02 * 6.2
+    grown = problem.fit(pair.model)
+    ml = problem.fit(truth)
+    assert grown.bic() == pytest.approx(ml.bic(), rel=1e-6)
+    found = identify(tests).model
+    z = [m.damping_ratio for m in found.modes() if m.kind == "complex" and abs(m.frequency_hz - 6.2) < 0.1]
+    z_ml = [m.damping_ratio for m in ml.model.modes() if m.kind == "complex" and abs(m.frequency_hz - 6.2) < 0.1]
+    assert len(z) == 1 and z[0] == pytest.approx(z_ml[0], rel=1e-3)

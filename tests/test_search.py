@@ -104,6 +104,9 @@ class OrderProblem:
         grown = diag_model(ref.model.n_states + 1, y0=[1.0, 1.0])
         return Growth(grown, ref.residual_rms, ref.n_params + 2, ref.bic_per_output())
 
+    def extend_pair(self, ref):
+        return None            # the residuals show no frequency: real growth only
+
 
 def test_scan_stops_when_bic_rises_and_keeps_the_best_order():
     problem = OrderProblem({3: -100.0, 4: -130.0, 5: -120.0, 6: -200.0})

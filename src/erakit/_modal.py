@@ -100,6 +100,13 @@ class Layout:
                       np.vstack([self.ins, ins]), self.initial_states, self.trend, self.r_min)
 
 
+    def with_pair(self, outs: NDArray[np.bool_], ins: NDArray[np.bool_]) -> Layout:
+        """This layout with one more complex pair after the others, connecting ``outs`` and ``ins``."""
+        return Layout(self.kinds + ("pair",), self.offsets + (self.n_modal,), self.n_modal + 2 + 2 * self.p + 2 * self.q,
+                      self.d_mask, self.p, self.q, self.n_exp, np.vstack([self.outs, outs]),
+                      np.vstack([self.ins, ins]), self.initial_states, self.trend, self.r_min)
+
+
 def modal_blocks(model: StateSpaceModel):
     """Eigenvalues, modal input rows, output columns and each mode's channel masks.
 

@@ -269,6 +269,17 @@ class Simulator:
         return self.seen(np.concatenate([resp(seqs, z, rows, np.zeros(0, complex), np.zeros(0, np.int64))
                                          for resp in self.responses], axis=-1))
 
+    def candidate_pair_responses(self, z: NDArray[np.complex128]) -> NDArray[np.float64]:
+        """Every record's input responses through ``1 / (q - z)`` for complex poles ``z`` (C,), their
+        real and imaginary parts, stacked in time and as the outputs see them: (p or 1, C, 2, q, rows)."""
+        seqs = np.zeros((4 * z.size, self.n_seq))
+        zk = np.exp(np.outer(np.log(z), np.arange(self.n_seq - 1)))                # z^(k-1), k >= 1
+        seqs[0::4, 1:], seqs[1::4, 1:] = zk.real, zk.imag
+        rows = np.arange(z.size) * 4
+        X = self.seen(np.concatenate([resp(seqs, np.zeros(0), np.zeros(0, np.int64), z, rows)
+                                      for resp in self.responses], axis=-1))
+        return X.reshape(X.shape[0], z.size, 2, *X.shape[2:])
+
     def _vectors(self, th):
         p, q = self.lay.p, self.lay.q
         ro, po = self.r_off, self.p_off

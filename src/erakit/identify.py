@@ -514,7 +514,11 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
     ERA) and notes for the warnings.
     """
     policy = o.policy
-    scan = scan_orders(problem, real.first, real.at, auto=o.order == "auto", climb=general, policy=policy)
+    # pairs grown where the residuals are free decays (impulse tests): under steps and operating
+    # inputs their spectral peaks carry the disturbances too (see scan_orders)
+    free_decays = all(i.kind == "impulse" for i in problem.records.tests)
+    scan = scan_orders(problem, real.first, real.at, auto=o.order == "auto", climb=general, pairs=free_decays,
+                       policy=policy)
     if scan.refinement is None:
         return real.first, None, [scan.reason]
     res, ref = scan.realization, scan.refinement

@@ -69,6 +69,10 @@ FIRST_PASS_BUDGET = 10
 #: variance per record costs efficiency where the levels are one; beyond it, each record is weighed
 #: by its own level (maximum likelihood with a variance per record and output).
 HOMOGENEOUS = 2.0
+#: Damping ratios of the candidate pairs of :meth:`FitProblem.extend_pair`: lightly damped
+#: structural modes to heavily damped process ones.
+PAIR_DAMPINGS = (0.005, 0.02, 0.05, 0.15, 0.4, 0.8)
+
 #: A feedthrough D entry is estimated where the first Markov parameter exceeds this many noise levels.
 FEEDTHROUGH_SIGMAS = 3.0
 #: With a drift estimated, a real mode slower than this many record lengths is the drift's twin:
@@ -453,6 +457,12 @@ class FitProblem:
         """``ref.model`` one real mode larger (see :func:`extend`)."""
         return _grow(self, ref, n_candidates, None)[None]
 
+    def extend_pair(self, ref: Refinement, *, n_frequencies: int = 3,
+                    dampings: Sequence[float] = PAIR_DAMPINGS) -> Growth | None:
+        """``ref.model`` one complex pair larger (see :func:`_grow_pair`); None where the residuals
+        show no frequency to place it at."""
+        return _grow_pair(self, ref, n_frequencies, np.asarray(dampings, dtype=float))
+
     def extend_channels(self, ref: Refinement, *, n_candidates: int = 6) -> dict[tuple[int, int], Growth]:
         """For every channel, ``ref.model`` with one more real pole there (see :func:`extend_channels`)."""
         p, q = ref.model.n_outputs, ref.model.n_inputs
@@ -731,6 +741,100 @@ def extend_channels(ref: Refinement, experiments: Sequence[Experiment], tests: S
     transfer-function-matrix model grows this way, :func:`~erakit.reduction.channel_model`).
     """
     return FitProblem(Records(experiments, tests), ref.domain).extend_channels(ref, n_candidates=n_candidates)
+
+
+def _grow_pair(problem: FitProblem, ref: Refinement, n_frequencies: int, dampings: NDArray[np.float64]) -> Growth | None:
+    """A starting model one complex pair larger than ``ref.model``.
+
+    A mode too weak for ERA to realize above the noise floor is still in the refined model's
+    residuals, and growing by real modes cannot make a pair of it (the modal parameterization
+    keeps each mode's kind). The candidates sit at the ``n_frequencies`` highest peaks of the
+    residuals' power spectrum (summed over records and outputs, in noise units), each with the
+    damping ratios ``dampings``; every one is judged as :func:`_grow` judges a real pole, with its
+    residue in each channel solved freely (the real and imaginary parts of its response to each
+    input: a structure's mode shapes change sign between inputs), and the best, its residues
+    reduced to the rank-one product of an output and an input vector, is returned with its BIC
+    bound (that of the channel-free fit: optimistic by the rank-one constraint).
+    """
+    m, lay = ref.model, ref._layout
+    p, q, dt = lay.p, lay.q, m.dt
+    sim = problem.simulator(lay, m)
+    W = row_weights(sim, ref.record_noise_std)
+    th, _, bases, r = project(sim, ref.parameters, W)
+    in_noise_units = r * W if W is not None else r / ref.noise_std[:, None]
+    freqs = _spectral_peaks(sim.split(in_noise_units), n_frequencies, problem.records.longest)
+    if not freqs.size:
+        return None
+    if W is not None:
+        r = r * W
+    sse = np.sum(r ** 2, axis=1)
+
+    def score(f: NDArray[np.float64], zeta: NDArray[np.float64]):
+        """Per output the residual reductions (p, C) and the coefficients (p, C, 2) of pairs at
+        frequencies ``f`` (cycles per sample) and damping ratios ``zeta``."""
+        w = 2 * np.pi * f
+        z = np.exp(-zeta * w + 1j * w * np.sqrt(1 - zeta ** 2))
+        X = sim.fitted(sim.candidate_pair_responses(z))                      # (P, C, 2, q, rows)
+        X = (X * np.array([2.0, -2.0])[:, None, None]).reshape(X.shape[0], z.size, 2 * q, -1)  # Re, Im of c b_j
+        red, coef = np.zeros((p, z.size)), np.zeros((p, z.size, 2 * q))
+        for a in range(p):
+            x = X[min(a, X.shape[0] - 1)]
+            x = x if W is None else x * W[a]
+            xt = x - (x @ bases[a].T) @ bases[a]
+            G = np.einsum("cin,cjn->cij", xt, xt)
+            v = xt @ r[a]
+            sol = np.zeros((z.size, 2 * q))
+            for i in range(z.size):
+                sol[i] = np.linalg.lstsq(G[i], v[i], rcond=1e-12)[0] if np.all(np.isfinite(G[i])) else 0.0
+            red[a], coef[a] = np.einsum("ci,ci->c", v, sol), sol
+        return red, coef, np.sum(red / (ref.noise_std[:, None] ** 2 if W is None else 1.0), axis=0)
+
+    f, zeta = np.repeat(freqs, dampings.size), np.tile(dampings, freqs.size)
+    red, coef, gain = score(f, zeta)
+    c = int(np.argmax(gain))
+    # a lightly damped pair's bound is sharp in its frequency and damping: two rounds of a local grid
+    # (a tenth of its bandwidth apart, and damping by factors of 1.5) settle them near the peak
+    for _ in range(2):
+        f_loc = f[c] * (1 + np.repeat([-1.0, 0.0, 1.0], 3) * 0.1 * zeta[c])
+        z_loc = np.minimum(zeta[c] * np.tile([1 / 1.5, 1.0, 1.5], 3), 0.95)
+        red_l, coef_l, gain_l = score(f_loc, z_loc)
+        k = int(np.argmax(gain_l))
+        if gain_l[k] > gain[c]:
+            f, zeta, red, coef, gain = f_loc, z_loc, red_l, coef_l, gain_l
+            c = k
+    w = 2 * np.pi * f / dt                                                     # rad/s
+    ones = np.ones(p, bool)
+    g = lay.with_pair(ones, np.ones(q, bool))
+    # the pair's residues c_a b_j, solved freely per channel, as the rank-one product of its output
+    # and input vectors (the largest singular pair)
+    M = coef[:, c, :q] + 1j * coef[:, c, q:]
+    U, sv, Vh = np.linalg.svd(M)
+    c_vec, b_vec = U[:, 0] * sv[0], Vh[0]
+    c_vec = np.where(c_vec == 0, 1e-12, c_vec)
+    th_g = np.concatenate([th[: lay.n_modal], [math.log(zeta[c] * w[c] * dt), w[c] * np.sqrt(1 - zeta[c] ** 2) * dt],
+                           c_vec.real, c_vec.imag, b_vec.real, b_vec.imag, th[lay.n_modal:]])
+    new_sse = sse - red[:, c]
+    n_fit = r.shape[1]
+    rms, k = np.sqrt(np.maximum(new_sse, 0) / n_fit), g.free_per_output()
+    if W is None:
+        bic = bic_per_output(rms, k, ref.n_residuals)
+    else:
+        bic = ref.bic_per_output() + n_fit * np.log(np.maximum(new_sse, 1e-300) / np.maximum(sse, 1e-300)) \
+            + (k - lay.free_per_output()) * np.log(ref.n_residuals)
+    return Growth(to_model(th_g, g, m), rms, k, bic)
+
+
+def _spectral_peaks(residuals: list[NDArray[np.float64]], n_peaks: int, longest: int) -> NDArray[np.float64]:
+    """The frequencies (cycles per sample) of the ``n_peaks`` highest local maxima of the records'
+    residual power spectra (each record's residuals (p, rows), zero-padded to four times the
+    longest record, summed over outputs and records); DC and Nyquist excluded."""
+    n_fft = 4 * max(longest, 8)
+    power = sum(np.sum(np.abs(np.fft.rfft(rr, n=n_fft, axis=1)) ** 2, axis=0) for rr in residuals)
+    inner = power[1:-1]
+    peaks = np.flatnonzero((inner > power[:-2]) & (inner >= power[2:])) + 1
+    peaks = peaks[peaks > 4]                       # below a record's own resolution: a drift, not a pair
+    top = peaks[np.argsort(power[peaks])[::-1][:n_peaks]]
+    return np.sort(top) / n_fft
 
 
 def _grow(problem: FitProblem, ref: Refinement, n_candidates: int, channels) -> dict:

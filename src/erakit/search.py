@@ -177,22 +177,33 @@ def _try_fit(problem: FitProblem, start: StateSpaceModel, failures: list[str], w
 
 
 def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], EraResult], *, auto: bool,
-                climb: bool = False, policy: SearchPolicy = SearchPolicy()) -> Selected:
+                climb: bool = False, pairs: bool = True, policy: SearchPolicy = SearchPolicy()) -> Selected:
     """Refine ERA's model; with an automatic order also the next orders, keeping the best BIC.
 
     Near the noise floor the singular values cannot tell a weak mode from noise; the
     likelihood can. Orders are tried upwards from ``start``'s (within the Hankel rank, at
     most ``scan_span`` more, or ``climb_span`` with ``climb``) until BIC has risen
     ``scan_patience`` (``climb_patience``) times in a row. Above the starting order two starts
-    compete, ERA's realization (``realize(n)``) and the best lower-order model grown by a
-    mode: each gets ``race_budget`` evaluations, and only the better is refined to
-    convergence. A fit that ends above its own start is not a candidate.
+    compete, ERA's realization (``realize(n)``) and a grown lower order: the best lower order
+    with one more real mode or the order below it with one more pair (placed at the residuals'
+    spectral peaks: a mode too weak for ERA's noise floor), whichever bounds the BIC lower. Each
+    gets ``race_budget`` evaluations, and only the better is refined to convergence. A rise does
+    not end the scan where a pair on the best order promises a lower BIC (it needs two states). A
+    fit that ends above its own start is not a candidate.
+
+    ``pairs=False`` grows by real modes only. The caller grows pairs on free decays (impulse
+    tests), whose residuals are the noise and the modes too weak for ERA; under steps and operating
+    inputs the residuals' spectral peaks are as often a coloured disturbance's, and a pair placed
+    on them buys likelihood that held-out data do not confirm (the shared real records validate
+    worse with them: heating system 64.8 % against 93.2 %, distillation column 74.2 % against
+    81.8 %).
     """
     n0 = start.order.order
     p, q = start.model.n_outputs, start.model.n_inputs
     span, patience = (policy.climb_span, policy.climb_patience) if climb else (policy.scan_span, policy.scan_patience)
     candidates = list(range(n0, min(start.rows * p, start.cols * q, n0 + span) + 1)) if auto else [n0]
     best: tuple[float, int, EraResult, Refinement] | None = None
+    fits: dict[int, Refinement] = {}
     failures: list[str] = []
     tried: list[int] = []
     rises = 0
@@ -205,11 +216,13 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         tried.append(n)
         # after the realization, whose ERA reports its own stage (Hankel products)
         stage(f"maximum-likelihood refinement, order {n}", "evaluations")
-        grown = problem.extend(best[3]).model.replace(provenance=r_n.model.provenance) \
-            if best is not None and best[1] == n - 1 else None
+        grown = _grown_start(problem, best, fits if pairs else {}, n)
+        if grown is not None:
+            grown = grown.replace(provenance=r_n.model.provenance)
         ref = _race(problem, [r_n.model] + ([grown] if grown is not None else []), failures, f"order {n}", policy)
         if ref is None:
             continue
+        fits[n] = ref
         if ref.cost > ref.initial_cost:
             failures.append(f"order {n}: the refinement ended above its start")
             continue
@@ -220,7 +233,7 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         bic = ref.bic()
         if best is not None and bic >= best[0]:
             rises += 1
-            if rises >= patience:
+            if rises >= patience and not (pairs and _pair_promised(problem, best, n)):
                 break  # BIC rose: higher orders only fit noise
             continue
         rises = 0
@@ -238,6 +251,35 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         ref = replace(ref, model=ref.model.replace(provenance={**ref.model.provenance, "order_rule": "bic",
                                                                "order_reason": reason}))
     return Selected(ref, bic, tuple(tried), reason, tuple(failures), r_n)
+
+
+def _grown_start(problem: FitProblem, best: tuple[float, int, EraResult, Refinement] | None,
+                 fits: dict[int, Refinement], n: int) -> StateSpaceModel | None:
+    """The grown start of order ``n``: the best lower order (``n - 1``) with one more real mode, or the
+    fit of order ``n - 2`` with one more pair (:meth:`~erakit.refine.FitProblem.extend_pair`), whichever
+    bounds the BIC lower; None where neither lower order was fitted."""
+    offers = []
+    if best is not None and best[1] == n - 1:
+        offers.append(problem.extend(best[3]))
+    if n - 2 in fits:
+        pair = problem.extend_pair(fits[n - 2])
+        if pair is not None:
+            offers.append(pair)
+    return min(offers, key=lambda g: float(np.sum(g.bic))).model if offers else None
+
+
+def _pair_promised(problem: FitProblem, best: tuple[float, int, EraResult, Refinement], n: int) -> bool:
+    """Whether the best order, one below ``n``, grown by a pair would lower BIC even counted with
+    every channel's residue free (the bound :meth:`~erakit.refine.FitProblem.extend_pair` computes):
+    then a rise at ``n`` (one real state more) does not end the scan, since the pair needs two."""
+    if best[1] != n - 1:
+        return False
+    pair = problem.extend_pair(best[3])
+    if pair is None:
+        return False
+    p, q = best[3].model.n_outputs, best[3].model.n_inputs
+    free = max(0, 2 * p * q - 2 * p - 2 * q) * np.log(best[3].n_residuals)
+    return float(np.sum(pair.bic)) + free < best[0]
 
 
 def _race(problem: FitProblem, starts: list[StateSpaceModel], failures: list[str], what: str,

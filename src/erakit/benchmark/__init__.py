@@ -19,11 +19,11 @@ from .plant import (
     simulate_staggered_test,
     simulate_step_tests,
 )
-from .structure import STRUCTURE_DAMPING, STRUCTURE_FREQUENCIES_HZ, simulate_hammer_tests, structure_model
+from .structure import STRUCTURE_DAMPING, STRUCTURE_FREQUENCIES_HZ, STRUCTURE_SHAPES, simulate_hammer_tests, structure_model
 
 __all__ = sorted([
     "COOLING_INPUTS", "COOLING_OPERATING_POINT", "COOLING_OUTPUTS", "COOLING_TIME_CONSTANTS_S",
-    "STRUCTURE_DAMPING", "STRUCTURE_FREQUENCIES_HZ", "cooling_entries", "cooling_plant", "simulate_closed_loop_test",
-    "simulate_hammer_tests", "simulate_impulse_tests", "simulate_random_binary_test", "simulate_staggered_test",
-    "simulate_step_tests", "structure_model",
+    "STRUCTURE_DAMPING", "STRUCTURE_FREQUENCIES_HZ", "STRUCTURE_SHAPES", "cooling_entries", "cooling_plant",
+    "simulate_closed_loop_test", "simulate_hammer_tests", "simulate_impulse_tests", "simulate_random_binary_test",
+    "simulate_staggered_test", "simulate_step_tests", "structure_model",
 ])

@@ -20,14 +20,14 @@ from .._validation import check_int, check_positive
 from ..data import Experiment
 from ..models import StateSpaceModel
 
-__all__ = ["STRUCTURE_DAMPING", "STRUCTURE_FREQUENCIES_HZ", "simulate_hammer_tests", "structure_model"]
+__all__ = ["STRUCTURE_DAMPING", "STRUCTURE_FREQUENCIES_HZ", "STRUCTURE_SHAPES", "simulate_hammer_tests", "structure_model"]
 
 STRUCTURE_FREQUENCIES_HZ = (1.7, 3.9, 6.2, 8.8)
 STRUCTURE_DAMPING = (0.010, 0.015, 0.020, 0.030)
-# mode shapes at the three sensor / actuator locations (columns = modes)
-_SHAPES = np.array([[1.00, 0.85, 0.55, 0.30],
-                    [0.75, -0.40, -0.95, -0.80],
-                    [0.45, -0.90, 0.50, 1.00]])
+#: Mode shapes at the three sensor / actuator locations (columns = modes).
+STRUCTURE_SHAPES = np.array([[1.00, 0.85, 0.55, 0.30],
+                             [0.75, -0.40, -0.95, -0.80],
+                             [0.45, -0.90, 0.50, 1.00]])
 
 
 def structure_model(*, dt: float = 0.02, frequencies_hz: Sequence[float] = STRUCTURE_FREQUENCIES_HZ,
@@ -36,7 +36,7 @@ def structure_model(*, dt: float = 0.02, frequencies_hz: Sequence[float] = STRUC
     dt = check_positive(dt, "dt", allow_zero=True)
     f = np.asarray(frequencies_hz, dtype=float)
     z = np.asarray(damping, dtype=float)
-    Phi = _SHAPES[:, : f.size] if shapes is None else np.asarray(shapes, dtype=float)
+    Phi = STRUCTURE_SHAPES[:, : f.size] if shapes is None else np.asarray(shapes, dtype=float)
     m = f.size
     s = Phi.shape[0]
     A = np.zeros((2 * m, 2 * m))
