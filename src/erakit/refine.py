@@ -813,15 +813,21 @@ def _grow_pair(problem: FitProblem, ref: Refinement, n_frequencies: int, damping
     c_vec = np.where(c_vec == 0, 1e-12, c_vec)
     th_g = np.concatenate([th[: lay.n_modal], [math.log(zeta[c] * w[c] * dt), w[c] * np.sqrt(1 - zeta[c] ** 2) * dt],
                            c_vec.real, c_vec.imag, b_vec.real, b_vec.imag, th[lay.n_modal:]])
-    new_sse = sse - red[:, c]
-    n_fit = r.shape[1]
+    return _growth(ref, th_g, g, W is not None, sse, sse - red[:, c], r.shape[1])
+
+
+def _growth(ref: Refinement, th_g: NDArray[np.float64], g: Layout, weighed: bool, sse: NDArray[np.float64],
+            new_sse: NDArray[np.float64], n_fit: int) -> Growth:
+    """The grown model ``th_g`` (layout ``g``) with its residual rms and BIC bound per output, from
+    the incumbent's squared residuals ``sse`` and the grown ones ``new_sse`` (weighted where the
+    records are ``weighed`` apart: then the incumbent's BIC moved by the change)."""
     rms, k = np.sqrt(np.maximum(new_sse, 0) / n_fit), g.free_per_output()
-    if W is None:
+    if not weighed:
         bic = bic_per_output(rms, k, ref.n_residuals)
     else:
         bic = ref.bic_per_output() + n_fit * np.log(np.maximum(new_sse, 1e-300) / np.maximum(sse, 1e-300)) \
-            + (k - lay.free_per_output()) * np.log(ref.n_residuals)
-    return Growth(to_model(th_g, g, m), rms, k, bic)
+            + (k - ref._layout.free_per_output()) * np.log(ref.n_residuals)
+    return Growth(to_model(th_g, g, ref.model), rms, k, bic)
 
 
 def _spectral_peaks(residuals: list[NDArray[np.float64]], n_peaks: int, longest: int) -> NDArray[np.float64]:
@@ -859,7 +865,6 @@ def _grow(problem: FitProblem, ref: Refinement, n_candidates: int, channels) -> 
         r = r * W
     sse = np.sum(r ** 2, axis=1)
     n_fit = r.shape[1]
-    ref_bic, ref_k = ref.bic_per_output(), lay.free_per_output()
 
     def offer(a: int, x: NDArray[np.float64]):
         """(reduction of output a's squared residual, coefficient) per candidate regressor row of x."""
@@ -876,13 +881,7 @@ def _grow(problem: FitProblem, ref: Refinement, n_candidates: int, channels) -> 
         g = lay.with_real_mode(outs, ins)
         th_g = np.concatenate([th[: lay.n_modal], [math.log(dt / taus[c_best])], c_vec, ins.astype(float),
                                th[lay.n_modal:]])
-        rms, k = np.sqrt(np.maximum(new_sse, 0) / n_fit), g.free_per_output()
-        if W is None:
-            bic = bic_per_output(rms, k, ref.n_residuals)
-        else:   # the incumbent's BIC, moved by the (weighted) residual change and the new parameters
-            bic = ref_bic + n_fit * np.log(np.maximum(new_sse, 1e-300) / np.maximum(sse, 1e-300)) \
-                + (k - ref_k) * np.log(ref.n_residuals)
-        return Growth(to_model(th_g, g, m), rms, k, bic)
+        return _growth(ref, th_g, g, W is not None, sse, new_sse, n_fit)
 
     if channels is None:
         red, coef = zip(*(offer(a, X[min(a, X.shape[0] - 1)].sum(axis=1)) for a in range(p)))
