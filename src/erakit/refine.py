@@ -72,6 +72,8 @@ HOMOGENEOUS = 2.0
 #: Damping ratios of the candidate pairs of :meth:`FitProblem.extend_pair`: lightly damped
 #: structural modes to heavily damped process ones.
 PAIR_DAMPINGS = (0.005, 0.02, 0.05, 0.15, 0.4, 0.8)
+#: Candidate pairs whose responses are held at once (each holds 2 x inputs x samples).
+PAIR_CHUNK = 3
 
 #: A feedthrough D entry is estimated where the first Markov parameter exceeds this many noise levels.
 FEEDTHROUGH_SIGMAS = 3.0
@@ -770,23 +772,25 @@ def _grow_pair(problem: FitProblem, ref: Refinement, n_frequencies: int, damping
     sse = np.sum(r ** 2, axis=1)
 
     def score(f: NDArray[np.float64], zeta: NDArray[np.float64]):
-        """Per output the residual reductions (p, C) and the coefficients (p, C, 2) of pairs at
-        frequencies ``f`` (cycles per sample) and damping ratios ``zeta``."""
+        """Per output the residual reductions (p, C) and the residues (p, C, 2q: real parts per input,
+        then imaginary parts) of pairs at frequencies ``f`` (cycles per sample) and damping ratios
+        ``zeta``, and their sum in noise units (C,)."""
         w = 2 * np.pi * f
         z = np.exp(-zeta * w + 1j * w * np.sqrt(1 - zeta ** 2))
-        X = sim.fitted(sim.candidate_pair_responses(z))                      # (P, C, 2, q, rows)
-        X = (X * np.array([2.0, -2.0])[:, None, None]).reshape(X.shape[0], z.size, 2 * q, -1)  # Re, Im of c b_j
         red, coef = np.zeros((p, z.size)), np.zeros((p, z.size, 2 * q))
-        for a in range(p):
-            x = X[min(a, X.shape[0] - 1)]
-            x = x if W is None else x * W[a]
-            xt = x - (x @ bases[a].T) @ bases[a]
-            G = np.einsum("cin,cjn->cij", xt, xt)
-            v = xt @ r[a]
-            sol = np.zeros((z.size, 2 * q))
-            for i in range(z.size):
-                sol[i] = np.linalg.lstsq(G[i], v[i], rcond=1e-12)[0] if np.all(np.isfinite(G[i])) else 0.0
-            red[a], coef[a] = np.einsum("ci,ci->c", v, sol), sol
+        for at in range(0, z.size, PAIR_CHUNK):       # a few candidates' responses at a time: memory
+            cut = slice(at, at + PAIR_CHUNK)
+            X = sim.fitted(sim.candidate_pair_responses(z[cut]))                  # (P, C, 2, q, rows)
+            X = (X * np.array([2.0, -2.0])[:, None, None]).reshape(X.shape[0], X.shape[1], 2 * q, -1)
+            for a in range(p):
+                x = X[min(a, X.shape[0] - 1)]
+                x = x if W is None else x * W[a]
+                xt = x - (x @ bases[a].T) @ bases[a]
+                G = np.einsum("cin,cjn->cij", xt, xt)
+                v = xt @ r[a]
+                sol = np.array([np.linalg.lstsq(Gi, vi, rcond=1e-12)[0] if np.all(np.isfinite(Gi))
+                                else np.zeros(2 * q) for Gi, vi in zip(G, v)])
+                red[a, cut], coef[a, cut] = np.einsum("ci,ci->c", v, sol), sol
         return red, coef, np.sum(red / (ref.noise_std[:, None] ** 2 if W is None else 1.0), axis=0)
 
     f, zeta = np.repeat(freqs, dampings.size), np.tile(dampings, freqs.size)
