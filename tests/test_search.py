@@ -152,6 +152,38 @@ def test_scan_records_failures_instead_of_swallowing_them():
     assert nothing.refinement is None and not nothing.changed and "no fit at order 3" in nothing.reason
 
 
+class PairProblem(OrderProblem):
+    """An OrderProblem whose residuals show a pair: growing any fit by one bounds BIC at ``pair_bic``
+    (the grown start is marked by y0 = 2)."""
+
+    def __init__(self, bics, pair_bic):
+        super().__init__(bics)
+        self.pair_bic, self.starts = pair_bic, []
+
+    def fit(self, model, **kw):
+        self.starts.append((model.n_states, float(model.y0[0])))
+        return super().fit(model, **kw)
+
+    def extend_pair(self, ref):
+        grown = diag_model(ref.model.n_states + 2, y0=[2.0, 2.0])
+        return Growth(grown, ref.residual_rms, ref.n_params + 4, np.array([self.pair_bic / 2] * 2))
+
+
+def test_scan_looks_past_a_rise_where_a_pair_promises_more():
+    # order 4 (one real state more) is a rise; the best order grown by a pair bounds BIC below it, so the
+    # scan goes on to order 5 and races the pair grown on order 3 there
+    problem = PairProblem({3: -100.0, 4: -90.0, 5: -200.0, 6: -190.0}, pair_bic=-150.0)
+    sel = scan_orders(problem, realization(3), realization, auto=True, policy=SearchPolicy(scan_span=3))
+    # order 6 rises too, and a pair on order 5 promises no more than it has (-150 > -200): the scan ends
+    assert sel.tried == (3, 4, 5, 6) and sel.refinement.model.n_states == 5
+    assert (5, 2.0) in problem.starts                    # the pair grown on order 3 raced at order 5
+    # no pair promised (a bound above the best), or pairs not grown: the rise ends the scan
+    assert scan_orders(PairProblem({3: -100.0, 4: -90.0, 5: -200.0}, pair_bic=-50.0), realization(3), realization,
+                       auto=True, policy=SearchPolicy(scan_span=3)).tried == (3, 4)
+    assert scan_orders(PairProblem({3: -100.0, 4: -90.0, 5: -200.0}, pair_bic=-150.0), realization(3), realization,
+                       auto=True, pairs=False, policy=SearchPolicy(scan_span=3)).tried == (3, 4)
+
+
 class DelayProblem:
     """Cost (at the incumbent's weights) from a bowl around the true dead times; records how it is asked."""
 

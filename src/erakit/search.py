@@ -222,7 +222,6 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         ref = _race(problem, [r_n.model] + ([grown] if grown is not None else []), failures, f"order {n}", policy)
         if ref is None:
             continue
-        fits[n] = ref
         if ref.cost > ref.initial_cost:
             failures.append(f"order {n}: the refinement ended above its start")
             continue
@@ -230,6 +229,7 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         if slow:
             failures.append(f"order {n}: a mode of {max(slow):.3g} s, slower than the record, fits a drift")
             continue
+        fits[n] = ref                         # a candidate: the order two above may grow it by a pair
         bic = ref.bic()
         if best is not None and bic >= best[0]:
             rises += 1
