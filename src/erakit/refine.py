@@ -799,7 +799,7 @@ def _grow_pair(problem: FitProblem, ref: Refinement, n_frequencies: int, damping
     # a lightly damped pair's bound is sharp in its frequency and damping: two rounds of a local grid
     # (a tenth of its bandwidth apart, and damping by factors of 1.5) settle them near the peak
     for _ in range(2):
-        f_loc = f[c] * (1 + np.repeat([-1.0, 0.0, 1.0], 3) * 0.1 * zeta[c])
+        f_loc = np.clip(f[c] * (1 + np.repeat([-1.0, 0.0, 1.0], 3) * 0.1 * zeta[c]), 1e-9, 0.499)   # below Nyquist
         z_loc = np.minimum(zeta[c] * np.tile([1 / 1.5, 1.0, 1.5], 3), 0.95)
         red_l, coef_l, gain_l = score(f_loc, z_loc)
         k = int(np.argmax(gain_l))
