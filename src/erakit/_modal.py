@@ -92,16 +92,11 @@ class Layout:
             k[int(np.argmax(o))] += w * (1 + int(o.sum()) + int(i.sum()) - 1 + (self.n_exp if self.initial_states else 0))
         return k.astype(np.int64)
 
-    def with_real_mode(self, outs: NDArray[np.bool_], ins: NDArray[np.bool_]) -> Layout:
-        """This layout with one more real mode after the others, connecting ``outs`` and ``ins``."""
-        return Layout(self.kinds + ("real",), self.offsets + (self.n_modal,), self.n_modal + 1 + self.p + self.q,
-                      self.d_mask, self.p, self.q, self.n_exp, np.vstack([self.outs, outs]),
-                      np.vstack([self.ins, ins]), self.initial_states, self.trend, self.r_min)
-
-
-    def with_pair(self, outs: NDArray[np.bool_], ins: NDArray[np.bool_]) -> Layout:
-        """This layout with one more complex pair after the others, connecting ``outs`` and ``ins``."""
-        return Layout(self.kinds + ("pair",), self.offsets + (self.n_modal,), self.n_modal + 2 + 2 * self.p + 2 * self.q,
+    def with_mode(self, kind: str, outs: NDArray[np.bool_], ins: NDArray[np.bool_]) -> Layout:
+        """This layout with one more mode of ``kind`` ("real" or "pair") after the others, connecting
+        ``outs`` and ``ins``."""
+        size = 1 + self.p + self.q if kind == "real" else 2 + 2 * self.p + 2 * self.q
+        return Layout(self.kinds + (kind,), self.offsets + (self.n_modal,), self.n_modal + size,
                       self.d_mask, self.p, self.q, self.n_exp, np.vstack([self.outs, outs]),
                       np.vstack([self.ins, ins]), self.initial_states, self.trend, self.r_min)
 

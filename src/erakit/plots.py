@@ -38,6 +38,10 @@ def figure_png(fig: Any) -> str:
     return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
+#: Panels beyond which a figure is laid out with fixed margins (see _panels).
+MANY_PANELS = 12
+
+
 def _panels(fig: Any, rows: int, cols: int) -> Any:
     """``fig.subplots(rows, cols)`` sharing x; beyond ``MANY_PANELS`` panels with fixed margins instead of
     the constrained layout, whose cost grows with the panels (seconds per figure for a 5 x 6 model). The
@@ -49,10 +53,6 @@ def _panels(fig: Any, rows: int, cols: int) -> Any:
     fig.set_layout_engine("none")
     margins = dict(left=0.75 / w, right=1 - 0.2 / w, bottom=0.55 / h, top=1 - 0.95 / h, wspace=0.45, hspace=0.45)
     return fig.subplots(rows, cols, squeeze=False, sharex=True, gridspec_kw=margins)
-
-
-#: Panels beyond which a figure is laid out with fixed margins (see _panels).
-MANY_PANELS = 12
 
 
 def _label(name: str, units: Mapping[str, str] | None) -> str:

@@ -758,18 +758,13 @@ def _grow_pair(problem: FitProblem, ref: Refinement, n_frequencies: int, damping
     reduced to the rank-one product of an output and an input vector, is returned with its BIC
     bound (that of the channel-free fit: optimistic by the rank-one constraint).
     """
-    m, lay = ref.model, ref._layout
-    p, q, dt = lay.p, lay.q, m.dt
-    sim = problem.simulator(lay, m)
-    W = row_weights(sim, ref.record_noise_std)
-    th, _, bases, r = project(sim, ref.parameters, W)
-    in_noise_units = r * W if W is not None else r / ref.noise_std[:, None]
+    lay = ref._layout
+    p, q, dt = lay.p, lay.q, ref.model.dt
+    sim, W, th, bases, r, sse = _incumbent(problem, ref)
+    in_noise_units = r if W is not None else r / ref.noise_std[:, None]
     freqs = _spectral_peaks(sim.split(in_noise_units), n_frequencies, problem.records.longest)
     if not freqs.size:
         return None
-    if W is not None:
-        r = r * W
-    sse = np.sum(r ** 2, axis=1)
 
     def score(f: NDArray[np.float64], zeta: NDArray[np.float64]):
         """Per output the residual reductions (p, C) and the residues (p, C, 2q: real parts per input,
@@ -808,7 +803,7 @@ def _grow_pair(problem: FitProblem, ref: Refinement, n_frequencies: int, damping
             c = k
     w = 2 * np.pi * f / dt                                                     # rad/s
     ones = np.ones(p, bool)
-    g = lay.with_pair(ones, np.ones(q, bool))
+    g = lay.with_mode("pair", ones, np.ones(q, bool))
     # the pair's residues c_a b_j, solved freely per channel, as the rank-one product of its output
     # and input vectors (the largest singular pair)
     M = coef[:, c, :q] + 1j * coef[:, c, q:]
@@ -818,6 +813,19 @@ def _grow_pair(problem: FitProblem, ref: Refinement, n_frequencies: int, damping
     th_g = np.concatenate([th[: lay.n_modal], [math.log(zeta[c] * w[c] * dt), w[c] * np.sqrt(1 - zeta[c] ** 2) * dt],
                            c_vec.real, c_vec.imag, b_vec.real, b_vec.imag, th[lay.n_modal:]])
     return _growth(ref, th_g, g, W is not None, sse, sse - red[:, c], r.shape[1])
+
+
+def _incumbent(problem: FitProblem, ref: Refinement):
+    """What a growth of ``ref`` is judged against: the records' simulator at its layout, the row
+    weights (None: one per output), its parameters with the linear ones solved, the bases of each
+    output's regressors, its residuals (weighted where the records are weighed apart: the projection
+    and the residual reductions are then in the weighted metric) and their sums of squares."""
+    sim = problem.simulator(ref._layout, ref.model)
+    W = row_weights(sim, ref.record_noise_std)
+    th, _, bases, r = project(sim, ref.parameters, W)
+    if W is not None:
+        r = r * W
+    return sim, W, th, bases, r, np.sum(r ** 2, axis=1)
 
 
 def _growth(ref: Refinement, th_g: NDArray[np.float64], g: Layout, weighed: bool, sse: NDArray[np.float64],
@@ -856,18 +864,12 @@ def _grow(problem: FitProblem, ref: Refinement, n_candidates: int, channels) -> 
     candidate pole and channel is scored from one simulation of the model and one batch of
     candidate responses.
     """
-    m, lay = ref.model, ref._layout
-    p, q, dt = lay.p, lay.q, m.dt
-    sim = problem.simulator(lay, m)
-    # records weighed apart: the projection and the residual reductions in the weighted metric
-    W = row_weights(sim, ref.record_noise_std)
-    th, _, bases, r = project(sim, ref.parameters, W)
+    lay = ref._layout
+    p, q, dt = lay.p, lay.q, ref.model.dt
+    sim, W, th, bases, r, sse = _incumbent(problem, ref)
     longest = problem.records.longest * dt
     taus = np.geomspace(2 * dt, max(longest / 3, 4 * dt), n_candidates)
     X = sim.fitted(sim.candidate_responses(np.exp(-dt / taus)))
-    if W is not None:
-        r = r * W
-    sse = np.sum(r ** 2, axis=1)
     n_fit = r.shape[1]
 
     def offer(a: int, x: NDArray[np.float64]):
@@ -882,7 +884,7 @@ def _grow(problem: FitProblem, ref: Refinement, n_candidates: int, channels) -> 
         # the new mode's structure is read back from its zeros: a coefficient that came out exactly
         # zero must not drop its output (the refinement solves the coefficients afresh anyway)
         c_vec = np.where(outs & (c_vec == 0), 1e-12, c_vec)
-        g = lay.with_real_mode(outs, ins)
+        g = lay.with_mode("real", outs, ins)
         th_g = np.concatenate([th[: lay.n_modal], [math.log(dt / taus[c_best])], c_vec, ins.astype(float),
                                th[lay.n_modal:]])
         return _growth(ref, th_g, g, W is not None, sse, new_sse, n_fit)

@@ -36,7 +36,7 @@ from .era import EraResult
 from .exceptions import ErakitError
 from .models import StateSpaceModel
 from .reduction import channel_model
-from .refine import FitProblem, Refinement
+from .refine import FitProblem, Growth, Refinement
 
 __all__ = ["SearchPolicy", "Selected", "absorbed_dead_times", "compete_channels", "fit_noise_model", "grow_channels",
            "scan_orders", "walk_dead_times"]
@@ -204,6 +204,14 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
     candidates = list(range(n0, min(start.rows * p, start.cols * q, n0 + span) + 1)) if auto else [n0]
     best: tuple[float, int, EraResult, Refinement] | None = None
     fits: dict[int, Refinement] = {}
+    pair_offers: dict[int, Growth | None] = {}
+
+    def pair_on(order: int) -> Growth | None:
+        """The fit of ``order`` grown by a pair (asked for by the rise test and the next order's start)."""
+        if order not in pair_offers:
+            pair_offers[order] = problem.extend_pair(fits[order])
+        return pair_offers[order]
+
     failures: list[str] = []
     tried: list[int] = []
     rises = 0
@@ -216,7 +224,7 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         tried.append(n)
         # after the realization, whose ERA reports its own stage (Hankel products)
         stage(f"maximum-likelihood refinement, order {n}", "evaluations")
-        grown = _grown_start(problem, best, fits if pairs else {}, n)
+        grown = _grown_start(problem, best, pair_on if pairs and n - 2 in fits else None, n)
         if grown is not None:
             grown = grown.replace(provenance=r_n.model.provenance)
         ref = _race(problem, [r_n.model] + ([grown] if grown is not None else []), failures, f"order {n}", policy)
@@ -233,7 +241,7 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         bic = ref.bic()
         if best is not None and bic >= best[0]:
             rises += 1
-            if rises >= patience and not (pairs and _pair_promised(problem, best, n)):
+            if rises >= patience and not (pairs and _pair_promised(best, pair_on, n)):
                 break  # BIC rose: higher orders only fit noise
             continue
         rises = 0
@@ -254,27 +262,29 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
 
 
 def _grown_start(problem: FitProblem, best: tuple[float, int, EraResult, Refinement] | None,
-                 fits: dict[int, Refinement], n: int) -> StateSpaceModel | None:
+                 pair_on: Callable[[int], Growth | None] | None, n: int) -> StateSpaceModel | None:
     """The grown start of order ``n``: the best lower order (``n - 1``) with one more real mode, or the
-    fit of order ``n - 2`` with one more pair (:meth:`~erakit.refine.FitProblem.extend_pair`), whichever
-    bounds the BIC lower; None where neither lower order was fitted."""
+    fit of order ``n - 2`` with one more pair (``pair_on(n - 2)``, where given:
+    :meth:`~erakit.refine.FitProblem.extend_pair`), whichever bounds the BIC lower; None where
+    neither is there."""
     offers = []
     if best is not None and best[1] == n - 1:
         offers.append(problem.extend(best[3]))
-    if n - 2 in fits:
-        pair = problem.extend_pair(fits[n - 2])
-        if pair is not None:
-            offers.append(pair)
+    pair = pair_on(n - 2) if pair_on is not None else None
+    if pair is not None:
+        offers.append(pair)
     return min(offers, key=lambda g: float(np.sum(g.bic))).model if offers else None
 
 
-def _pair_promised(problem: FitProblem, best: tuple[float, int, EraResult, Refinement], n: int) -> bool:
-    """Whether the best order, one below ``n``, grown by a pair would lower BIC even counted with
-    every channel's residue free (the bound :meth:`~erakit.refine.FitProblem.extend_pair` computes):
-    then a rise at ``n`` (one real state more) does not end the scan, since the pair needs two."""
+def _pair_promised(best: tuple[float, int, EraResult, Refinement], pair_on: Callable[[int], Growth | None],
+                   n: int) -> bool:
+    """Whether the best order, one below ``n``, grown by a pair (``pair_on``) would lower BIC even
+    counted with every channel's residue free (the bound
+    :meth:`~erakit.refine.FitProblem.extend_pair` computes): then a rise at ``n`` (one real state
+    more) does not end the scan, since the pair needs two."""
     if best[1] != n - 1:
         return False
-    pair = problem.extend_pair(best[3])
+    pair = pair_on(best[1])
     if pair is None:
         return False
     p, q = best[3].model.n_outputs, best[3].model.n_inputs
