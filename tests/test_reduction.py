@@ -5,7 +5,7 @@ Bounds are checked with a relative slack of 1e-7 (the n-1 case attains 2 sigma_n
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from erakit import ModelError, StateSpaceModel
@@ -69,6 +69,7 @@ def test_balanced_bounds_hold_on_random_models(seed, n, p, q, discrete, method, 
 
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 10_000), n=st.integers(1, 7), discrete=st.booleans())
+@example(seed=1210, n=4, discrete=True)   # the bilinear map's rounding put the norm 1.7e-9 below the grid
 def test_hinf_norm_matches_a_dense_grid_and_is_never_below_it(seed, n, discrete):
     G = random_stable(seed, n, 2, 2, discrete)
     hn = hinf_norm(G)

@@ -211,6 +211,9 @@ def hinf_norm(model: StateSpaceModel, *, tol: float = 1e-10) -> HinfNorm:
     M = np.linalg.inv(A + np.eye(n))
     g, w = _hinf_continuous(M @ (A - np.eye(n)), np.sqrt(2) * M @ B, np.sqrt(2) * C @ M, D - C @ M @ B, tol)
     wd = 2 * np.arctan(w) / model.dt if np.isfinite(w) else np.pi / model.dt
+    # the value at the peak from the model's own matrices: the bilinear map's rounding (the inverse of
+    # A + I) is not the model's, and at a sharp resonance it moves the mapped value by a few 1e-9
+    g = max(g, _sigma_max(A, B, C, D, np.exp(1j * wd * model.dt)))
     return HinfNorm(g, wd / (2 * np.pi))
 
 
