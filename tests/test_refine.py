@@ -447,3 +447,52 @@ def test_a_pair_too_weak_for_era_is_grown_from_the_residual_spectrum():
     z = [m.damping_ratio for m in found.modes() if m.kind == "complex" and abs(m.frequency_hz - 6.2) < 0.1]
     z_ml = [m.damping_ratio for m in ml.model.modes() if m.kind == "complex" and abs(m.frequency_hz - 6.2) < 0.1]
     assert len(z) == 1 and z[0] == pytest.approx(z_ml[0], rel=1e-3)
+
+
+def test_a_settled_step_tail_is_one_row_and_the_fit_is_unchanged():
+    """Long step records: the tail after every mode has decayed enters as one scaled row plus a constant.
+    At the same parameters the compressed simulator gives the whole records' cost and Gauss-Newton matrix
+    (to 1e-9 relative: the modes have decayed to SETTLE_TOL there, squared), and a fit whose slowest mode
+    slows past the window it started with is redone on a longer one, ending where the whole records'
+    optimum is."""
+    from erakit._modal import layout_from
+    from erakit._simulator import Simulator, settled_tails
+    from erakit.data import Records
+    from erakit.refine import FitProblem
+
+    truth = StateSpaceModel([[0.9, 0], [0, 0.97]], [[0.2, 0.1], [0.05, 0.2]], [[1.0, 0.5], [0.3, 1.0]],
+                            np.zeros((2, 2)), dt=1.0, output_delay_s=[0.0, 2.0])
+    rng = np.random.default_rng(3)
+    n = 6000
+    exps = []
+    for j in range(2):
+        u = np.zeros((n, 2))
+        u[100:, j] = 1.0
+        y = truth.simulate(u) + [5.0, -1.0] + 0.01 * rng.standard_normal((n, 2))
+        exps.append(Experiment(np.arange(n) * 1.0, u + [2.0, 3.0], y))
+    records = Records.analyze(exps)
+    dus, ys = records.input_deviations(), records.outputs()
+    lay, th, _ = layout_from(truth, np.zeros((2, 2), bool), 2)
+    th = np.concatenate([th + 0.01, [5.0, -1.0, 5.0, -1.0]])
+    whole = Simulator(lay, dus, ys, truth.input_delay, truth.output_delay, True)
+    window = 2 * int(np.ceil(np.log(1e6) * -1 / np.log(0.97)))
+    c_du, c_y, tails = settled_tails(dus, ys, 2, window)
+    assert tails is not None and all(m > 4000 for m, _ in tails)
+    short = Simulator(lay, c_du, c_y, truth.input_delay, truth.output_delay, True, tails, window)
+    assert short.n_full == whole.n_full and short.Y.shape[1] < whole.Y.shape[1] / 5
+    assert short.settled(th)
+    cost = np.sum(whole.residuals(th) ** 2)
+    assert np.sum(short.residuals(th) ** 2) + short.tail_cost(np.ones((2, 2))) == pytest.approx(cost, rel=1e-9)
+    Jw, Js = whole.jacobian(th), short.jacobian(th)
+    Gw = np.einsum("arp,arq->pq", Jw, Jw)
+    assert np.einsum("arp,arq->pq", Js, Js) == pytest.approx(Gw, rel=1e-9, abs=1e-9 * np.abs(Gw).max())
+
+    # a start whose slow mode is three times too fast: its window is too short for the fitted mode
+    start = truth.replace(A=np.diag([0.9, 0.97 ** 3]))
+    problem = FitProblem(records, "raw")
+    assert problem.simulator(lay, start, settle=-np.log(0.97 ** 3) / 2).window < 2 * window / 3
+    fit = problem.fit(start)
+    exact = problem.fit(truth)
+    assert fit.n_residuals == 4 * n
+    assert fit.cost == pytest.approx(exact.cost, rel=1e-6)
+    assert np.sort(fit.model.poles().real) == pytest.approx(np.sort(exact.model.poles().real), abs=1e-5)

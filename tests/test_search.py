@@ -140,6 +140,20 @@ def test_scan_races_two_starts_and_refines_only_the_better():
     assert sel.refinement.model.n_states == 4
 
 
+def test_scan_after_a_rise_refines_only_a_screening_fit_that_can_win():
+    # order 5 rises; order 6's single start is screened on the race budget and, still above order 4's
+    # BIC there, counts as the second rise without being converged
+    problem = OrderProblem({3: -100.0, 4: -130.0, 5: -120.0, 6: -125.0})
+    sel = scan_orders(problem, realization(3), realization, auto=True, policy=SearchPolicy(scan_patience=2))
+    assert sel.tried == (3, 4, 5, 6) and sel.refinement.model.n_states == 4
+    assert [c for c in problem.calls if c[0] == 6] == [(6, False, 10)]
+    # one that is below the best already is refined to convergence and wins
+    problem = OrderProblem({3: -100.0, 4: -130.0, 5: -120.0, 6: -140.0})
+    sel = scan_orders(problem, realization(3), realization, auto=True, policy=SearchPolicy(scan_patience=2))
+    assert [c for c in problem.calls if c[0] == 6] == [(6, False, 10), (6, False, 100)]
+    assert sel.refinement.model.n_states == 6
+
+
 def test_scan_records_failures_instead_of_swallowing_them():
     problem = OrderProblem({3: -100.0, 4: -130.0, 5: -140.0, 6: -150.0}, fail=[4], worse_than_start=[5],
                            unresolved=[6])

@@ -10,6 +10,8 @@ The rest are the fit's pieces on the simulator's rows: the weights of records an
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -19,8 +21,11 @@ from scipy import signal
 from ._modal import Layout, modes
 from ._numerics import diff_noise_std, inverse_normal, least_squares_rows, levenberg_marquardt
 
-__all__ = ["Response", "Simulator", "alike", "linear_columns", "parameter_covariance", "pooled_weights", "project",
-           "record_rms", "rest_states", "row_weights", "solve", "start_states", "weigh"]
+__all__ = ["Response", "SETTLE_TOL", "Simulator", "alike", "linear_columns", "parameter_covariance", "pooled_weights",
+           "project", "record_rms", "rest_states", "row_weights", "settled_tails", "solve", "start_states", "weigh"]
+
+# a record's tail counts as settled once every mode has decayed to this fraction of its amplitude
+SETTLE_TOL = 1e-6
 
 
 class Response:
@@ -111,13 +116,33 @@ class Simulator:
     With initial states (raw records), a mode's state in record e also has the free part
     ``x0 z^k`` from the record's first sample: the sequence ``z^(k-1)`` one sample on (no
     convolution), its pole derivative ``k z^(k-1)`` the derivative sequence one sample on.
+
+    ``tails`` (raw records, :func:`settled_tails`): per record the multiplicity ``m`` of its last row
+    and the outputs' sum of squares about their mean over the samples that row stands for. Where
+    the model is constant over a settled tail, the tail's squared residuals are
+    ``sum (y_k - mean)^2 + m (mean - model)^2``: one row, scaled by ``sqrt(m)`` in the data and in
+    every regressor (:meth:`fitted`), plus a constant (:meth:`tail_cost`), exactly, while every mode
+    decays within ``window`` samples (:meth:`settled`).
     """
 
-    def __init__(self, lay: Layout, dus, ys, din, dout, raw: bool):
-        self.lay, self.raw = lay, raw
+    def __init__(self, lay: Layout, dus, ys, din, dout, raw: bool,
+                 tails: Sequence[tuple[int, NDArray[np.float64]]] | None = None, window: int | None = None):
+        self.lay, self.raw, self.window = lay, raw, window if tails is not None else None
         p, q = lay.p, lay.q
         self.responses = [Response(du) for du in dus]
         sizes = [du.shape[0] for du in dus]
+        if tails is not None and not raw:
+            raise ValueError("settled tails are compressed in the raw records only")
+        mult = [1 if tails is None else int(tails[e][0]) for e in range(len(dus))]
+        self.tail_ss = np.array([np.zeros(p) if tails is None else np.asarray(tails[e][1], float)
+                                 for e in range(len(dus))]).reshape(len(dus), p)
+        # the rows each record stands for (its last one may stand for a settled tail)
+        self.full_sizes = [n - 1 + m for n, m in zip(sizes, mult)]
+        self.n_full = int(sum(self.full_sizes))
+        self.row_scale = None
+        if any(m > 1 for m in mult):
+            self.row_scale = np.ones(int(sum(sizes)))
+            self.row_scale[np.cumsum(sizes) - 1] = np.sqrt(mult)
         self.n_seq = max(sizes) + 1
         start = np.cumsum([0] + sizes)
         self.n_rows = int(start[-1])
@@ -143,6 +168,8 @@ class Simulator:
         self.keep = None if raw else np.setdiff1d(np.arange(self.n_rows - 1), start[1:-1] - 1)
         self.Y = self.fitted(np.concatenate(ys, axis=0).T)              # (p, fitted rows)
         self.sizes = [n if raw else n - 1 for n in sizes]
+        if not raw:
+            self.full_sizes, self.n_full = self.sizes, int(sum(self.sizes))
         self.lin_cols = linear_columns(lay, len(dus) if raw else 0)
         self.lin = np.zeros(self.n_params, bool)
         for cols in self.lin_cols:
@@ -179,8 +206,25 @@ class Simulator:
         self._cache = np.zeros(0)
 
     def fitted(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Stacked raw rows (last axis) -> the fitted rows."""
+        """Stacked raw rows (last axis) -> the fitted rows (a settled tail's row scaled by its sqrt(m))."""
+        if self.row_scale is not None:
+            return x * self.row_scale
         return x if self.keep is None else np.diff(x, axis=-1)[..., self.keep]
+
+    def tail_cost(self, scale: NDArray[np.float64]) -> float:
+        """The settled tails' sum of squares about their means, weighted by ``scale`` (n_exp, p): the
+        constant the compressed rows leave out of a weighted cost."""
+        return float(np.sum(self.tail_ss / np.asarray(scale, float) ** 2))
+
+    def slowest_rate(self, th: NDArray[np.float64]) -> float:
+        """The slowest mode's decay per sample, ``-log|z|`` (inf without modes)."""
+        off = np.concatenate([self.r_off, self.p_off])
+        return float(np.min(np.exp(self.lay.clamp(th[off])))) if off.size else math.inf
+
+    def settled(self, th: NDArray[np.float64]) -> bool:
+        """Whether every mode at ``th`` decays to ``SETTLE_TOL`` within the window the tails were
+        compressed with (always, where none was)."""
+        return self.window is None or self.slowest_rate(th) * self.window >= math.log(1 / SETTLE_TOL)
 
     def seen(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         """Responses (S, q, rows) -> (p, S, q, rows) as each output sees them (dead times applied);
@@ -463,6 +507,37 @@ def start_states(sim: Simulator, theta: NDArray[np.float64], steps: int = 3) -> 
     return theta
 
 
+def settled_tails(dus: Sequence[NDArray[np.float64]], ys: Sequence[NDArray[np.float64]], delay: int, window: int,
+                  min_tail: int = 50) -> tuple[list, list, list[tuple[int, NDArray[np.float64]]] | None]:
+    """Records whose tail has settled, that tail as one row (:class:`Simulator`'s ``tails``).
+
+    A record whose input last changes at sample c (a step or staircase test: at most
+    ``Response.MAX_CHANGES`` changes) holds a model that is constant from ``c + delay + window``
+    on, once every mode decays within ``window`` samples (dead times of at most ``delay``): its
+    samples from there count as one row at their mean, with their number and their sum of squares
+    about the mean. A long step record then costs its transient, not its length. Records with
+    fewer than ``min_tail`` such samples, or more changes, are kept whole. Returns the inputs, the
+    outputs and the tails (None where no record was compressed).
+    """
+    out_du, out_y, tails = [], [], []
+    for du, y in zip(dus, ys):
+        n = du.shape[0]
+        jumps = np.flatnonzero(np.any(np.diff(du, axis=0, prepend=np.zeros((1, du.shape[1]))) != 0, axis=1))
+        h = (int(jumps[-1]) if jumps.size else 0) + delay + window
+        if jumps.size > Response.MAX_CHANGES or n - h < min_tail:
+            out_du.append(du)
+            out_y.append(y)
+            tails.append((1, np.zeros(y.shape[1])))
+            continue
+        mean = y[h:].mean(axis=0)
+        head = y[: h + 1].copy()
+        head[h] = mean
+        out_du.append(du[: h + 1])
+        out_y.append(head)
+        tails.append((n - h, np.sum((y[h:] - mean) ** 2, axis=0)))
+    return out_du, out_y, tails if any(m > 1 for m, _ in tails) else None
+
+
 def alike(per_record: NDArray[np.float64], factor: float) -> NDArray[np.bool_]:
     """Per output, whether the records' noise levels (n_exp, p) are alike (within ``factor``)."""
     lo, hi = per_record.min(axis=0), per_record.max(axis=0)
@@ -470,8 +545,11 @@ def alike(per_record: NDArray[np.float64], factor: float) -> NDArray[np.bool_]:
 
 
 def record_rms(sim: Simulator, R: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Residual rms per output (p,) and per record and output (n_exp, p)."""
-    return np.sqrt(np.mean(R ** 2, axis=1)), np.array([np.sqrt(np.mean(r ** 2, axis=1)) for r in sim.split(R)])
+    """Residual rms per output (p,) and per record and output (n_exp, p), over every row a record
+    stands for (its settled tail included)."""
+    ss = np.array([np.sum(r ** 2, axis=1) for r in sim.split(R)]) + sim.tail_ss
+    n = np.asarray(sim.full_sizes, dtype=float)[:, None]
+    return np.sqrt((np.sum(R ** 2, axis=1) + sim.tail_ss.sum(axis=0)) / sim.n_full), np.sqrt(ss / n)
 
 
 def pooled_weights(pooled: NDArray[np.bool_], rms: NDArray[np.float64], rec_rms: NDArray[np.float64]) -> NDArray[np.float64]:

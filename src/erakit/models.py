@@ -412,10 +412,19 @@ class StateSpaceModel:
         if n == 0:
             return h
         h[0] = self.D
-        X = self.B.copy()
-        for k in range(1, n):
-            h[k] = self.C @ X
-            X = self.A @ X
+        # blocks of m: h[k0 + i] = (C A^k0) (A^i B), one product per block instead of one per sample
+        m = min(64, n)
+        X = np.zeros((m, self.n_states, q))
+        if self.n_states:
+            X[0] = self.B
+            for i in range(1, m):
+                X[i] = self.A @ X[i - 1]
+        Am = np.linalg.matrix_power(self.A, m)
+        M = self.C.copy()
+        for k0 in range(1, n, m):
+            cnt = min(m, n - k0)
+            h[k0: k0 + cnt] = np.einsum("an,inq->iaq", M, X[:cnt])
+            M = M @ Am
         return self.delay_sequence(h)
 
     def delay_sequence(self, h: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -43,8 +43,8 @@ from numpy.typing import NDArray
 from ._modal import R_MAX, R_MIN, Layout, dc_gain, fixed_entries, layout_from, markov, to_model
 from ._numerics import diff_noise_std, inverse_normal, levenberg_marquardt
 from ._predictor import Predictor
-from ._simulator import (Simulator, alike, parameter_covariance, pooled_weights, project, record_rms, rest_states,
-                         row_weights, solve, start_states, weigh)
+from ._simulator import (SETTLE_TOL, Simulator, alike, parameter_covariance, pooled_weights, project, record_rms,
+                         rest_states, row_weights, settled_tails, solve, start_states, weigh)
 from ._validation import check_choice, check_positive
 from .data import Experiment, Records, TestInfo
 from .exceptions import ParameterError, RealizationError
@@ -84,6 +84,8 @@ DRIFT_SLOWEST = 1.0
 #: slower modes on its way to the optimum (and keeps its gain finite there); a candidate that ends
 #: beyond ``slowest_mode`` is refused by the searches.
 SLOWEST_BOUND = 10.0
+# how much slower than its start's slowest mode a fit's may get on a step record's settled-tail window
+SETTLE_MARGIN = 2.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -420,10 +422,23 @@ class FitProblem:
         h = remove_dead_times(self.markov, model.input_delay, model.output_delay)
         return np.abs(h[0]) > FEEDTHROUGH_SIGMAS * markov_noise_std(h) + 1e-12 * np.abs(h).max()
 
-    def simulator(self, layout: Layout, model: StateSpaceModel, *, raw: bool | None = None) -> Simulator:
-        """The records' simulator for ``layout`` at ``model``'s dead times (fitted domain by default)."""
-        return Simulator(layout, self.records.input_deviations(), self.records.outputs(), model.input_delay,
-                         model.output_delay, self.domain == "raw" if raw is None else raw)
+    def simulator(self, layout: Layout, model: StateSpaceModel, *, raw: bool | None = None,
+                  settle: float | None = None) -> Simulator:
+        """The records' simulator for ``layout`` at ``model``'s dead times (fitted domain by default).
+
+        ``settle``: the slowest decay per sample (``-log|z|``) a fit from here may reach. Raw step
+        records without a drift then enter with their tails as one row each, from where every such
+        mode has decayed to ``SETTLE_TOL`` (:func:`~erakit._simulator.settled_tails`: exact, and a
+        long record costs its transient, not its length).
+        """
+        raw = self.domain == "raw" if raw is None else raw
+        dus, ys, tails, window = self.records.input_deviations(), self.records.outputs(), None, None
+        if settle is not None and raw and not self.trend and settle > 0:
+            window = int(min(math.ceil(math.log(1 / SETTLE_TOL) / settle), 2 ** 40)) if math.isfinite(settle) else 1
+            delay = int(np.max(model.input_delay, initial=0) + np.max(model.output_delay, initial=0))
+            dus, ys, tails = settled_tails(dus, ys, delay, window)
+            window = window if tails is not None else None
+        return Simulator(layout, dus, ys, model.input_delay, model.output_delay, raw, tails, window)
 
     def fit(self, model: StateSpaceModel, *, budget: int = 100, covariance: bool = False) -> Refinement:
         """Refine ``model`` to the minimum weighted simulation error (at most ``budget`` evaluations).
@@ -549,7 +564,9 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
                              np.array([i.y0 for i in problem.records.tests]).ravel() if problem.domain == "raw" else [],
                              np.zeros(lay.n_trend),
                              rest_states(th_modal, lay, problem.records.input_deviations()) if lay.initial_states else []])
-    sim = problem.simulator(lay, model)
+    # a long step record's settled tail is one row while the fit's modes decay within it: the window
+    # allows the slowest mode to slow by SETTLE_MARGIN; beyond, the fit is redone on a longer window
+    sim = problem.simulator(lay, model, settle=_decay_rate(model) / SETTLE_MARGIN)
     if lay.initial_states:
         theta0 = start_states(sim, theta0)
     free = np.ones(theta0.size, bool)
@@ -557,26 +574,35 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
     nonlin = np.flatnonzero(free & ~sim.lin)
     fixed_scale = problem.weights is not None
     if fixed_scale:
-        scale = np.broadcast_to(np.asarray(problem.weights, dtype=float), (n_exp, p)).copy()
-        pooled = np.all(scale == scale[0], axis=0)
+        scale0 = np.broadcast_to(np.asarray(problem.weights, dtype=float), (n_exp, p)).copy()
+        pooled = np.all(scale0 == scale0[0], axis=0)
     else:
         # first-pass weights: each output's noise std from its sample-to-sample changes (robust,
         # the steps themselves are outliers to the median); equal where that shows no noise
-        est = diff_noise_std(sim.Y, axis=1)
-        per_record = np.array([diff_noise_std(y, axis=1) for y in sim.split(sim.Y)])
+        heads = [y if sim.row_scale is None else y[:, :-1] for y in sim.split(sim.Y)]   # not a tail's row
+        est = diff_noise_std(np.concatenate(heads, axis=1), axis=1)
+        per_record = np.array([diff_noise_std(y, axis=1) for y in heads])
         pooled = alike(per_record, HOMOGENEOUS)
-        scale = np.where(pooled, np.where(est > 0, est, 1.0), np.where(per_record > 0, per_record, 1.0))
-    ftol = min(1e-5, (FTOL_UNITS if covariance else FTOL_UNITS_SCREENING) / sim.Y.size)
-    theta, n_eval = theta0, 0
-    for first in ([False] if fixed_scale else [True, False]):
-        # the first pass (weights from the records' noise) only needs to find the basin; the
-        # second, weighted by its residuals (ML for unknown variances), converges
-        theta, R, nfev, converged = solve(sim, theta, nonlin, scale,
-                                           min(FIRST_PASS_BUDGET, budget) if first else budget, ftol, XTOL)
-        n_eval += nfev
-        rms, rec_rms = record_rms(sim, R)
-        if first:
-            scale = pooled_weights(pooled, rms, rec_rms)
+        scale0 = np.where(pooled, np.where(est > 0, est, 1.0), np.where(per_record > 0, per_record, 1.0))
+    theta, n_eval, redo = theta0, 0, 0
+    while True:
+        ftol = min(1e-5, (FTOL_UNITS if covariance else FTOL_UNITS_SCREENING) / sim.Y.size)
+        scale = scale0
+        for first in ([False] if fixed_scale else [True, False]):
+            # the first pass (weights from the records' noise) only needs to find the basin; the
+            # second, weighted by its residuals (ML for unknown variances), converges
+            theta, R, nfev, converged = solve(sim, theta, nonlin, scale,
+                                               min(FIRST_PASS_BUDGET, budget) if first else budget, ftol, XTOL)
+            n_eval += nfev
+            rms, rec_rms = record_rms(sim, R)
+            if first:
+                scale = pooled_weights(pooled, rms, rec_rms)
+        if sim.settled(theta):
+            break
+        # a mode slowed past the window: on from here with a window for it (the whole records after
+        # a few such rounds)
+        redo += 1
+        sim = problem.simulator(lay, model, settle=sim.slowest_rate(theta) / SETTLE_MARGIN if redo < 3 else None)
     noise_std = scale[0] if fixed_scale and pooled.all() else np.where(rms > 0, rms, 1.0)
     final_scale = scale if fixed_scale else pooled_weights(pooled, rms, rec_rms)
     W = row_weights(sim, scale)
@@ -587,9 +613,18 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
     prov = {**model.provenance,
             "refinement": f"output-error ({problem.domain} records, variable projection), {n_eval} evaluations"}
     refined = to_model(theta, lay, model, y0=y0s.mean(axis=0), provenance=prov)
-    return Refinement(refined, float(r0 @ r0), float(r_final @ r_final), problem.domain, noise_std, cov, y0s,
-                      n_eval, int(r_final.size), rms, converged, final_scale, rec_rms, theta, lay,
-                      tuple(sim.sizes), null, cov_sqrt)
+    tail = sim.tail_cost(scale)                     # the settled tails' part of both costs
+    return Refinement(refined, float(r0 @ r0) + tail, float(r_final @ r_final) + tail, problem.domain, noise_std,
+                      cov, y0s, n_eval, p * sim.n_full, rms, converged, final_scale, rec_rms, theta, lay,
+                      tuple(sim.full_sizes), null, cov_sqrt)
+
+
+def _decay_rate(model: StateSpaceModel) -> float:
+    """The slowest mode's decay per sample, ``-log|z|`` (inf without modes, 0 for a pole on or outside
+    the unit circle)."""
+    if not model.n_states:
+        return math.inf
+    return float(max(-math.log(max(float(np.max(np.abs(np.linalg.eigvals(model.A)))), 1e-300)), 0.0))
 
 
 def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, gain: NDArray[np.float64] | None,

@@ -187,9 +187,11 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
     compete, ERA's realization (``realize(n)``) and a grown lower order: the best lower order
     with one more real mode or the order below it with one more pair (placed at the residuals'
     spectral peaks: a mode too weak for ERA's noise floor), whichever bounds the BIC lower. Each
-    gets ``race_budget`` evaluations, and only the better is refined to convergence. A rise does
-    not end the scan where a pair on the best order promises a lower BIC (it needs two states). A
-    fit that ends above its own start is not a candidate.
+    gets ``race_budget`` evaluations, and only the better is refined to convergence; after a rise,
+    only where its screening fit is already below the best BIC (else it counts as a rise: converging
+    a fit that cannot win is the scan's dearest step). A rise does not end the scan where a pair on
+    the best order promises a lower BIC (it needs two states). A fit that ends above its own start is
+    not a candidate.
 
     ``pairs=False`` grows by real modes only. The caller grows pairs on free decays (impulse
     tests), whose residuals are the noise and the modes too weak for ERA; under steps and operating
@@ -227,8 +229,15 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         grown = _grown_start(problem, best, pair_on if pairs and n - 2 in fits else None, n)
         if grown is not None:
             grown = grown.replace(provenance=r_n.model.provenance)
-        ref = _race(problem, [r_n.model] + ([grown] if grown is not None else []), failures, f"order {n}", policy)
+        # after a rise, an order whose screening fit is still above the best BIC is not refined further
+        bar = best[0] if best is not None and rises else None
+        ref = _race(problem, [r_n.model] + ([grown] if grown is not None else []), failures, f"order {n}", policy, bar)
         if ref is None:
+            continue
+        if not ref.converged and bar is not None and ref.bic() >= bar:
+            rises += 1
+            if rises >= patience and not (pairs and _pair_promised(best, pair_on, n)):
+                break
             continue
         if ref.cost > ref.initial_cost:
             failures.append(f"order {n}: the refinement ended above its start")
@@ -293,16 +302,19 @@ def _pair_promised(best: tuple[float, int, EraResult, Refinement], pair_on: Call
 
 
 def _race(problem: FitProblem, starts: list[StateSpaceModel], failures: list[str], what: str,
-          policy: SearchPolicy) -> Refinement | None:
-    """The better of the starts' fits (by the product of the residual stds), refined to convergence."""
+          policy: SearchPolicy, bar: float | None = None) -> Refinement | None:
+    """The better of the starts' fits (by the product of the residual stds), refined to convergence;
+    with ``bar`` (a BIC), even a single start is screened on the race budget first, and a screening
+    fit still at or above ``bar`` is returned unconverged (it cannot be chosen, and converging it
+    costs the most of any fit in the scan)."""
     ref = None
     for start in starts:
         # two starts race on a budget; only the better one is refined to the end
         trial = _try_fit(problem, start, failures, what,
-                         budget=policy.race_budget if len(starts) > 1 else policy.fit_budget)
+                         budget=policy.race_budget if len(starts) > 1 or bar is not None else policy.fit_budget)
         if trial is not None and (ref is None or np.sum(np.log(trial.noise_std)) < np.sum(np.log(ref.noise_std))):
             ref = trial
-    if ref is not None and not ref.converged:
+    if ref is not None and not ref.converged and (bar is None or ref.bic() < bar):
         ref = _try_fit(problem, ref.model, failures, what, budget=policy.fit_budget)
     return ref
 
