@@ -157,6 +157,8 @@ def test_identify_with_validation_and_report_sections(tmp_path, capsys):
     assert set(obj["uncertainty"]["time_constant_channels"]) == {
         "valve -> superheat", "speed -> superheat", "valve -> power", "speed -> power"}
     assert "<th>channel</th>" in page and "<td>valve -&gt; power</td>" in page
+    # a refined model's modes have no ERA indicators: no empty columns for them, and a note why
+    assert "<th>EMAC</th>" not in page and "belong to its realization" in page
     shared = tmp_path / "shared.json"
     code, stdout, err = run(["identify", *fit, *IO, "-o", str(shared), "--structure", "shared"], capsys)
     assert code == 0, err

@@ -273,3 +273,15 @@ def test_delays_realized_as_states_are_bounded(rng):
     assert m.replace(output_delay_s=[1000.0]).with_delays_as_states().n_states == 1002
     with pytest.raises(ModelError, match="would make 5002 states, above erakit's 2000"):
         m.replace(output_delay_s=[5000.0]).with_delays_as_states()
+
+
+def test_modal_table_shows_indicators_only_where_era_gave_them():
+    from erakit import identify
+    from erakit.benchmark import simulate_step_tests
+
+    tests = simulate_step_tests(noise="measurement", level=0.02)
+    era_only, refined = identify(tests, refine=False).model, identify(tests).model
+    assert "indicators" in str(era_only.modes()) and "EMAC=" in str(era_only.modes())
+    # the refinement's modes carry intervals, not ERA's indicators: no empty column (the report's
+    # modes table likewise: tests/test_cli.py)
+    assert "indicators" not in str(refined.modes()) and not any(m.indicators for m in refined.modes())

@@ -86,21 +86,26 @@ def test_measurement_noise_steps_take_the_deficit_path(plant_d):
     assert step_fit(ident.model, plant_d).min() > 90.0
 
 
-def _simulator_case(raw, general):
-    """Two records of a 2x2 model with a real mode, a pair, D and dead times (step or random inputs)."""
+def _simulator_case(raw, general, delays=True):
+    """Two records of a 2x2 model with a real mode, a pair, D and dead times (step or random inputs;
+    ``general="mixed"``: one of each)."""
     from erakit._modal import layout_from
     from erakit._simulator import Simulator
 
     A = np.array([[0.9, 0, 0], [0, 0.8, -0.3], [0, 0.3, 0.8]])
     B = np.array([[1.0, 0.5], [0.4, -0.2], [0.1, 0.3]])
     C = np.array([[1.0, 0.5, -0.3], [0.2, 1.0, 0.7]])
-    m = StateSpaceModel(A, B, C, [[0.1, 0], [0, 0]], dt=1.0, input_delay_s=[2.0, 0.0], output_delay_s=[0.0, 3.0])
+    m = StateSpaceModel(A, B, C, [[0.1, 0], [0, 0]], dt=1.0, input_delay_s=[2.0, 0.0] if delays else [0.0, 0.0],
+                        output_delay_s=[0.0, 3.0] if delays else [0.0, 0.0])
     rng = np.random.default_rng(1)
     n = 120
-    if general:
+    steps = [np.outer(np.arange(n) >= 10, [1.0, 0]), np.outer(np.arange(n - 20) >= 5, [0, 2.0])]
+    if general == "mixed":
+        us = [rng.standard_normal((n, 2)), steps[1]]
+    elif general:
         us = [rng.standard_normal((n, 2)), rng.standard_normal((n - 20, 2))]
     else:
-        us = [np.outer(np.arange(n) >= 10, [1.0, 0]), np.outer(np.arange(n - 20) >= 5, [0, 2.0])]
+        us = steps
     ys = [m.simulate(u, deviation=True) + [1.0, -2.0] for u in us]
     lay, th, _ = layout_from(m, np.array([[True, False], [False, False]]), 2)
     if raw:
@@ -109,9 +114,10 @@ def _simulator_case(raw, general):
 
 
 @pytest.mark.parametrize("raw", [True, False])
-@pytest.mark.parametrize("general", [True, False])
-def test_simulator_reproduces_the_model_and_its_jacobian(raw, general):
-    sim, th = _simulator_case(raw, general)
+@pytest.mark.parametrize("general", [True, False, "mixed"])
+@pytest.mark.parametrize("delays", [True, False])
+def test_simulator_reproduces_the_model_and_its_jacobian(raw, general, delays):
+    sim, th = _simulator_case(raw, general, delays)
     # the modal parameters of the true model (and its offsets): the records are reproduced exactly
     assert np.abs(sim.residuals(th)).max() < 1e-10
     _assert_jacobian(sim, th + 0.01)
@@ -314,14 +320,18 @@ def _closed_loop_truth():
 
 
 @pytest.mark.parametrize("path", ["modal", "direct"])
-def test_predictor_jacobian_matches_central_differences(path, monkeypatch):
+@pytest.mark.parametrize("modes", ["real", "with a pair"])
+def test_predictor_jacobian_matches_central_differences(path, modes, monkeypatch):
     import erakit._predictor as predictor
     from erakit._modal import layout_from
     from erakit._predictor import Predictor
     if path == "direct":   # the sample loop that ill-conditioned eigenvectors (repeated poles) fall back to
         monkeypatch.setattr(predictor, "MAX_CONDITION", 0.0)
     from erakit.benchmark import cooling_plant
-    lay, th, fixed = layout_from(cooling_plant(dt=2.0), np.zeros((2, 2), bool), 2, initial_states=True, trend=True)
+    plant = cooling_plant(dt=2.0) if modes == "real" else StateSpaceModel(
+        [[0.9, 0, 0], [0, 0.8, -0.3], [0, 0.3, 0.8]], [[1.0, 0.5], [0.4, -0.2], [0.1, 0.3]],
+        [[1.0, 0.5, -0.3], [0.2, 1.0, 0.7]], np.zeros((2, 2)), dt=2.0)
+    lay, th, fixed = layout_from(plant, np.zeros((2, 2), bool), 2, initial_states=True, trend=True)
     rng = np.random.default_rng(0)
     pr = Predictor(lay, [rng.standard_normal((200, 2)) for _ in range(2)],
                    [rng.standard_normal((200, 2)) for _ in range(2)], [1, 0], [0, 2], True)

@@ -223,11 +223,18 @@ class Predictor:
                           for i, shape in enumerate([(n, n), (n, self.lay.q), (p, n), (p, self.lay.q)]))
         J = np.zeros((p, sum(self.sizes), cols.size))
         starts = np.cumsum([0] + self.sizes)
+        # the gain's columns, in the modal basis: K_ia forces e_i err_a, so its output sensitivity is
+        # sum_m (C V)_bm Vi_mi phi_m(err_a), the n p columns from p recursions per mode
+        is_k = (cols >= self.i_k) & (cols < self.i_off) if m[0] == "modal" else np.zeros(cols.size, bool)
+        at_k, at_rest = np.flatnonzero(is_k), np.flatnonzero(~is_k)
+        rest = cols[at_rest]
         for e, ((x, err), v, tau) in enumerate(zip(pred, self.v, self.tau)):
             T = v.shape[0]
             rows = slice(starts[e], starts[e + 1])
-            for c0 in range(0, cols.size, CHUNK):
-                chunk = cols[c0: c0 + CHUNK]
+            if at_k.size:
+                J[:, rows, at_k] = self._gain_columns(m, C, err, cols[at_k] - self.i_k)
+            for c0 in range(0, rest.size, CHUNK):
+                chunk = rest[c0: c0 + CHUNK]
                 S = chunk.size
                 delta = np.zeros((S, p, T))
                 force = np.zeros((S, n, T))
@@ -256,5 +263,25 @@ class Predictor:
                         if f == e:
                             dx0[s_, i] = 1.0
                 force += K @ delta
-                J[:, rows, c0: c0 + S] = (delta - self._filter(m, force, dx0, C)).transpose(1, 2, 0)
+                J[:, rows, at_rest[c0: c0 + S]] = (delta - self._filter(m, force, dx0, C)).transpose(1, 2, 0)
+        return J
+
+    def _gain_columns(self, m, C, err, flat) -> NDArray[np.float64]:
+        """``d err / d K`` (p, T, len(flat)) for the gain entries ``flat`` (row-major in (n, p)) of a
+        record with prediction errors ``err`` (p, T), the predictor's recursion in modes ``m``."""
+        _, lam, V, Vi, w = m
+        phi = np.empty((lam.size, *err.shape), dtype=complex)        # (modes, p, T): err_a filtered
+        for i, l in enumerate(lam):
+            if l.imag == 0:
+                phi[i] = signal.lfilter([0.0, 1.0], [1.0, -l.real], err, axis=-1)
+            else:
+                phi[i] = signal.lfilter([0.0, 1.0], [1.0, -l], err.astype(complex), axis=-1)
+        p = err.shape[0]
+        state, out = np.divmod(flat, p)
+        P = ((C @ V) * w)[:, :, None] * Vi[None, :, state]              # (p, modes, columns)
+        J = np.empty((p, err.shape[1], flat.size))
+        for a in range(p):       # column c of output a's error: -Re sum_m P[b, m, c] phi[m, a, t]
+            sel = np.flatnonzero(out == a)
+            if sel.size:
+                J[:, :, sel] = -(P[:, :, sel].transpose(0, 2, 1) @ phi[:, a]).real.transpose(0, 2, 1)
         return J

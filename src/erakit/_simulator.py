@@ -49,19 +49,27 @@ class Response:
         at = np.flatnonzero(np.any(jumps != 0, axis=1))
         self.changes = [(int(k), jumps[k]) for k in at] if at.size <= self.MAX_CHANGES else None
         self.moving = [j for j in range(self.q) if np.any(du[:, j])]
-        self.du = du[:, self.moving] if self.changes is None else None
+        # the moving inputs as rows (each sequence contiguous, as the responses are laid out), and complex
+        # for the pairs' recursions: made once, not at every evaluation
+        self.du = np.ascontiguousarray(du[:, self.moving].T) if self.changes is None else None
+        self.du_complex = self.du.astype(complex) if self.du is not None else None
 
     def __call__(self, g: NDArray[np.float64], zr: NDArray[np.float64], r_seq: NDArray[np.int64],
                  zp: NDArray[np.complex128], p_seq: NDArray[np.int64], which: str = "values",
-                 rows: NDArray[np.int64] | None = None) -> NDArray[np.float64]:
+                 rows: NDArray[np.int64] | None = None, out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """Each input's responses, (len(rows), q, N), to the sequences ``g`` (S, n >= N) that the real
         poles ``zr`` (rows ``r_seq``, and ``r_seq + 1``: value and derivative) and the pairs' poles
         ``zp`` (rows ``p_seq``, ``p_seq + 1``: real and imaginary part of the value; ``p_seq + 2``,
         ``p_seq + 3``: of the derivative) generate; ``rows`` those of ``which`` ("values",
-        "derivatives" or "all"), ascending (:func:`sequence_rows`, which the caller may pass)."""
+        "derivatives" or "all"), ascending (:func:`sequence_rows`, which the caller may pass).
+        ``out`` (recursions only): an array (S, q, N) whose rows ``rows`` are written instead, in place
+        (its other rows untouched), and returned."""
         rows = sequence_rows(r_seq, p_seq, which) if rows is None else rows
         N = self.N
-        x = np.zeros((rows.size, self.q, N))
+        if out is not None and self.changes is None:
+            x, at = out, {int(r): int(r) for r in rows}
+        else:
+            x, at = np.zeros((rows.size, self.q, N)), {int(r): i for i, r in enumerate(rows)}
         if not self.moving or not rows.size:
             return x
         if self.changes is not None:
@@ -71,21 +79,21 @@ class Response:
                     if jump[j]:
                         x[:, j, k:] += jump[j] * S[:, : N - k]
             return x
-        mv, at = self.moving, {int(r): i for i, r in enumerate(rows)}
+        mv = self.moving
         values, derivatives = which in ("values", "all"), which in ("derivatives", "all")
         for i, z in zip(r_seq, zr):
-            f = signal.lfilter([0.0, 1.0], [1.0, -z], self.du, axis=0)           # through 1 / (q - z)
+            f = signal.lfilter([0.0, 1.0], [1.0, -z], self.du, axis=-1)          # through 1 / (q - z)
             if values:
-                x[at[int(i)]][mv] = f.T
+                x[at[int(i)]][mv] = f
             if derivatives:
-                x[at[int(i) + 1]][mv] = signal.lfilter([0.0, 1.0], [1.0, -z], f, axis=0).T
+                x[at[int(i) + 1]][mv] = signal.lfilter([0.0, 1.0], [1.0, -z], f, axis=-1)
         for i, z in zip(p_seq, zp):
-            f = signal.lfilter([0.0, 1.0], [1.0, -z], self.du.astype(complex), axis=0)
+            f = signal.lfilter([0.0, 1.0], [1.0, -z], self.du_complex, axis=-1)
             if values:
-                x[at[int(i)]][mv], x[at[int(i) + 1]][mv] = f.real.T, f.imag.T
+                x[at[int(i)]][mv], x[at[int(i) + 1]][mv] = f.real, f.imag
             if derivatives:
-                f = signal.lfilter([0.0, 1.0], [1.0, -z], f, axis=0)
-                x[at[int(i) + 2]][mv], x[at[int(i) + 3]][mv] = f.real.T, f.imag.T
+                f = signal.lfilter([0.0, 1.0], [1.0, -z], f, axis=-1)
+                x[at[int(i) + 2]][mv], x[at[int(i) + 3]][mv] = f.real, f.imag
         return x
 
 
@@ -266,17 +274,33 @@ class Simulator:
                 seqs[self.p_seq + 2, 2:], seqs[self.p_seq + 3, 2:] = dz.real, dz.imag
             # steps: one cumulative sum gives every row at once; recursions: the derivatives when asked
             first = "all" if self.piecewise else "values"
-            values = self._responses(seqs, zr, zp, first)
-            if first == "all":
-                cache = values
+            if first == "values" and self.shifts is None:
+                # every output sees the same: each record's recursions straight into the cache's rows
+                cache = np.zeros((1, seqs.shape[0], self.lay.q, self.n_rows))
+                self._record_responses(cache, seqs, zr, zp, "values")
             else:
-                cache = np.zeros((values.shape[0], seqs.shape[0], *values.shape[2:]))
-                cache[:, self.rows["values"]] = values
+                values = self._responses(seqs, zr, zp, first)
+                if first == "all":
+                    cache = values
+                else:
+                    cache = np.zeros((values.shape[0], seqs.shape[0], *values.shape[2:]))
+                    cache[:, self.rows["values"]] = values
             self._key, self._cache, self._seqs, self._poles, self._derived = key, cache, seqs, (zr, zp), first == "all"
         if derivatives and not self._derived:
-            self._cache[:, self.rows["derivatives"]] = self._responses(self._seqs, *self._poles, "derivatives")
+            if self.shifts is None:
+                self._record_responses(self._cache, self._seqs, *self._poles, "derivatives")
+            else:
+                self._cache[:, self.rows["derivatives"]] = self._responses(self._seqs, *self._poles, "derivatives")
             self._derived = True
         return self._cache
+
+    def _record_responses(self, cache, seqs, zr, zp, which: str) -> None:
+        """Every record's responses of ``which`` rows written into ``cache`` (1, S, q, rows) in place."""
+        for resp, s0, s1 in zip(self.responses, self.starts[:-1], self.starts[1:]):
+            view = cache[0, :, :, s0:s1]
+            got = resp(seqs, zr, self.r_seq, zp, self.p_seq, which, self.rows[which], out=view)
+            if got is not view:          # a step record among general ones: its cumulative sums, copied in
+                view[self.rows[which]] = got
 
     def _responses(self, seqs, zr, zp, which: str) -> NDArray[np.float64]:
         """Every record's responses of ``which`` rows (:class:`Response`), stacked in time and as the
@@ -611,14 +635,22 @@ def solve(sim: Simulator, theta: NDArray[np.float64], nonlin: NDArray[np.int64],
     def fun(x):
         return weigh(at(x)["r"], scale, W).ravel()
 
+    # d residual = -d model, in noise units, in place on the fresh derivative array (negation is exact:
+    # the same numbers as negated copies)
+    minus_w = -W[None] if W is not None else None
+
     def jac(x):
         proj = at(x)
-        Ja = -sim.nonlinear(proj["th"], nonlin)              # (n_nonlin, p, rows)
-        if W is not None:
-            Ja *= W[None]
+        Ja = sim.nonlinear(proj["th"], nonlin)               # (n_nonlin, p, rows), ours to overwrite
+        if minus_w is not None:
+            Ja *= minus_w
+        else:
+            np.negative(Ja, out=Ja)
         for a, Vt in enumerate(proj["bases"]):
             Ja[:, a] -= (Ja[:, a] @ Vt.T) @ Vt   # Kaufman's approximation of the projected Jacobian
-        return (Ja if W is not None else Ja / scale[0][:, None]).reshape(nonlin.size, -1).T
+        if minus_w is None:
+            Ja /= scale[0][:, None]
+        return Ja.reshape(nonlin.size, -1).T
 
     if not nonlin.size:
         proj = at(np.zeros(0))

@@ -24,16 +24,18 @@ __all__ = ["FEEDBACK_LAGS", "FEEDBACK_SHARE", "feedback_inputs", "identification
 
 
 def identification_warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate, records: Records,
-              resid: ResidualTests, fits: NDArray[np.float64]) -> list[str]:
+              resid: ResidualTests, fits: NDArray[np.float64],
+              feedback: list[tuple[int, float]] | None = None) -> list[str]:
     """Plain sentences on what in the data or the model deserves attention, each with what to do.
 
-    ``fits`` are the model's fits (%) on the records, per record and output.
+    ``fits`` are the model's fits (%) on the records, per record and output; ``feedback`` the records'
+    :func:`feedback_inputs` where the caller has them.
     """
     out = _model_warnings(model, res, est)
     for e, i in records:
         out += _record_warnings(model, e, i)
     out += _gain_warnings(model, records)
-    for j, share in feedback_inputs(records):
+    for j, share in feedback_inputs(records) if feedback is None else feedback:
         head = (f"{model.inputs[j]} follows the past outputs ({100 * share:.0f} % of its variance beyond what "
                 "its own past explains): the record looks taken with a loop closed")
         if str(model.provenance.get("refinement", "")).startswith("prediction-error"):

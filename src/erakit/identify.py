@@ -351,7 +351,8 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
     records = _recognise(experiments, opts.method)
     general = opts.method == "okid" or (opts.method == "auto" and any(i.kind == "general" for i in records.tests))
     # inputs that follow the past outputs: a loop was closed (the noise model's search is then wider)
-    closed = bool(feedback_inputs(records)) if general else False
+    feedback = feedback_inputs(records)
+    closed = bool(feedback) if general else False
     est, okid_est, records = _markov(records, general, opts.detrend)
     prov: dict[str, Any] = {"erakit_version": __version__, "markov": est.method,
                             "input_files": [e.source for e in records.experiments], **(provenance or {})}
@@ -378,7 +379,7 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
     resid = residual_tests(model, records.experiments, [(i.u0, i.y0) for i in records.tests],
                            domain=refinement.domain if refinement is not None else "raw")
     held = tuple(_validation(model, e) for e in validate)
-    warnings = tuple(identification_warnings(model, res, est_raw, records, resid, fits) + notes)
+    warnings = tuple(identification_warnings(model, res, est_raw, records, resid, fits, feedback) + notes)
     gain = _observer_gain(model, okid_est) if okid_est is not None and model.n_states else None
     return Identification(model, res, est, records.experiments, records.tests, fits, est.method, warnings,
                           refinement, resid, held, gain, opts)

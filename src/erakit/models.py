@@ -103,13 +103,16 @@ class ModalTable(tuple):
     """A tuple of :class:`Mode`, slowest first, with a text rendering."""
 
     def __str__(self) -> str:
-        lines = [f"{'#':>3}  {'kind':8} {'time constant [s]':>18} {'freq [Hz]':>10} {'damping':>8}  indicators"]
+        # ERA's accuracy indicators belong to its realization: a refined model's modes have none
+        has = any(m.indicators for m in self)
+        lines = [f"{'#':>3}  {'kind':8} {'time constant [s]':>18} {'freq [Hz]':>10} {'damping':>8}"
+                 + ("  indicators" if has else "")]
         for i, m in enumerate(self, 1):
             tau = "" if m.time_constant_s is None else f"{m.time_constant_s:.6g}"
             f = "" if m.frequency_hz is None else f"{m.frequency_hz:.6g}"
             z = "" if m.damping_ratio is None else f"{m.damping_ratio:.4f}"
             ind = " ".join(f"{k}={v:.3f}" for k, v in m.indicators.items())
-            lines.append(f"{i:>3}  {m.kind:8} {tau:>18} {f:>10} {z:>8}  {ind}")
+            lines.append(f"{i:>3}  {m.kind:8} {tau:>18} {f:>10} {z:>8}" + (f"  {ind}" if has else ""))
         return "\n".join(lines)
 
     def near_nyquist(self, dt: float) -> list[Mode]:

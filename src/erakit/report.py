@@ -30,6 +30,8 @@ SECTIONS = ("data", "singular-values", "stabilization", "modes", "dead-times", "
             "step-responses", "poles-zeros", "frequency-response", "interaction", "warnings", "provenance")
 #: Section ids of the control part (``erakit control --report`` and the demo).
 CONTROL_SECTIONS = ("control-summary", "closed-loop", "reduction", "controller")
+# ERA's modal accuracy indicators, as the modes table shows them
+_INDICATORS = ("EMAC", "EMACO", "MPC", "MSV", "CMI")
 
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:2em auto;
@@ -115,18 +117,26 @@ def _modes_table(model: StateSpaceModel, ident: Identification | None = None) ->
         zs = f"{z.real:.6f}" + (f" ± {abs(z.imag):.6f}j" if m.kind == "complex" else "")
         chan = (channels[k - 1] or "all") if len(channels) == len(model.modes()) else ""
         rows.append([k, m.kind, zs, tau, f, zeta, chan, "yes" if m.stable else "NO",
-                     *(f"{ind[key]:.3f}" if key in ind else "" for key in ("EMAC", "EMACO", "MPC", "MSV", "CMI"))])
-    note = ("<p class=\"note\">Real poles are first-order modes, described by their time constant; MPC is 1 by "
-            "construction for them and says nothing. Indicators (Juang &amp; Pappa) come from the ERA "
-            "realization; 1 = fully supported by the data.")
+                     *(f"{ind[key]:.3f}" if key in ind else "" for key in _INDICATORS)])
+    has = any(m.indicators for m in model.modes())
+    note = "<p class=\"note\">Real poles are first-order modes, described by their time constant. "
+    if has:
+        note += ("MPC is 1 by construction for real modes and says nothing. Indicators (Juang &amp; Pappa) come "
+                 "from the ERA realization; 1 = fully supported by the data.")
+    else:
+        # the indicators measure ERA's realization; the refinement moved the poles away from it
+        note += ("ERA's accuracy indicators (EMAC, MPC, ...) belong to its realization; these modes are the "
+                 "maximum-likelihood refinement's, and their intervals say how well the data support them.")
     if ci_tau is not None:
         note += " ± values are 95 % confidence half-widths (asymptotic, from the refinement's Jacobian)."
     if any(channels):
         note += (" Channel: the input and output a mode connects (each channel its own poles, chosen by BIC "
                  "over shared modes); 'all' for a mode shared by every channel.")
     note += "</p>"
-    return _table(["#", "kind", "pole z", "time constant [s]", "freq [Hz]", "damping", "channel", "stable",
-                   "EMAC", "EMACO", "MPC", "MSV", "CMI"], rows, left=2) + note
+    head = ["#", "kind", "pole z", "time constant [s]", "freq [Hz]", "damping", "channel", "stable"]
+    if not has:
+        rows = [r[: len(head)] for r in rows]
+    return _table(head + (list(_INDICATORS) if has else []), rows, left=2) + note
 
 
 def identification_report(ident: Identification, *, title: str = "erakit identification report",
