@@ -1,6 +1,6 @@
 """Real measured records (issue 15): erakit against subspace, ARX and python-control's ERA on DaISy.
 
-Run: python3 benchmarks/real_records.py [--records NAME ...]
+Run: python3 benchmarks/real_records.py [--records NAME ...] [--perturb K]
      (the anchors need the bench extra: pip install ".[bench]", i.e. nfoursid and python-control)
 
 Protocol (../shared/data/daisy/README.md): general records are identified on their first
@@ -20,6 +20,10 @@ gap gives and with the best order 1..12 by validation fit; least-squares ARX wit
 1..10 by validation fit; python-control's ERA on control.markov with the best order by validation
 fit. "best" columns choose with the validation data: they are an upper bound of what the method
 gives a user, not a method of their own.
+
+``--perturb K`` also identifies K copies of each record whose outputs are multiplied by
+1 + 1e-9 N(0, 1): data no sensor could tell apart. The spread of erakit's figures over them says how
+much of a figure is the record and how much the search's luck.
 """
 
 from __future__ import annotations
@@ -198,9 +202,31 @@ def run(meta):
     return out
 
 
+def perturbed(train, k: int, size: float = 1e-9):
+    """The training records with their outputs scaled by 1 + ``size`` x N(0, 1) (seed ``k``): a change
+    far below any sensor's resolution, which a robust identification does not notice."""
+    rng = np.random.default_rng(k)
+    return [ek.Experiment(e.time, e.u, e.y * (1 + size * rng.standard_normal(e.y.shape)), inputs=e.inputs,
+                          outputs=e.outputs, source=e.source) for e in train]
+
+
+def robustness(meta, copies: int) -> list[tuple[int, float, float]]:
+    """erakit (default) on ``copies`` perturbed copies of the record (:func:`perturbed`): per copy its
+    order, min-over-outputs validation fit and BIC."""
+    train, score, _ = load(meta)
+    out = []
+    for k in range(1, copies + 1):
+        ident = ek.identify(perturbed(train, k))
+        out.append((ident.model.n_states, float(np.min(score(ident.model))), ident.refinement.bic()))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--records", nargs="*", help="data set names (default: all in datasets.json)")
+    ap.add_argument("--perturb", type=int, default=0, metavar="K",
+                    help="also identify K copies of each record with its outputs perturbed by 1e-9 (relative): "
+                         "how far erakit's figure moves on data no sensor could tell apart")
     args = ap.parse_args()
     if not (DAISY / "datasets.json").exists():
         print(f"real_records: {DAISY} is absent (the DaISy records live in ../shared, not in the repo); skipped")
@@ -229,6 +255,14 @@ def main() -> None:
         print(f"{label:34s}" + "".join(f"{c:>26s}" for c in cells) + ("   erakit >= best anchor" if ok else
                                                                         f"   erakit below {anchor:.1f}"))
     print(f"erakit at least the best anchor (min over outputs) in at most 30 s on {wins} of {len(metas)} records")
+    if args.perturb:
+        print(f"\nerakit on {args.perturb} copies of each record, outputs perturbed by 1e-9 (relative): min-over-outputs "
+              "fit and BIC per copy")
+        for meta in metas:
+            rows = robustness(meta, args.perturb)
+            fits = [f for _, f, _ in rows]
+            print(f"{meta['name']:16s} fit median {np.median(fits):8.1f}  range {min(fits):8.1f} .. {max(fits):6.1f}   "
+                  + "  ".join(f"({n}, {f:.1f}, {b:.0f})" for n, f, b in rows))
 
 
 if __name__ == "__main__":

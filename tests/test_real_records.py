@@ -40,3 +40,20 @@ def test_step_tests_that_step_at_their_first_sample_are_accepted():
     s = ident.model.step_response(251)
     fits = [fit_percent(r.y - r.y[0], s[:, :, int(np.argmax(r.u[0]))]) for r in recs]
     assert np.min(fits) >= 50.0      # extrapolated to 251 samples; the best anchor gets 35 %
+
+
+def test_dryer_fits_do_not_fall_apart_on_data_no_sensor_could_tell_apart():
+    # outputs scaled by 1 + 1e-9 N(0, 1): the search may end elsewhere (the figures spread), but no copy
+    # may end with a drift that pays only with slow modes the record cannot determine (they cancel the
+    # drift and each other within the record: seed 2 validated at -1382 % that way, -1.1 % median)
+    m = _meta("dryer2")
+    e = ek.load_csv(DAISY / m["files"][0], inputs=m["inputs"], outputs=m["outputs"])
+    train, val = e.split(2 / 3)
+    rng = np.random.default_rng(2)
+    copy = ek.Experiment(train.time, train.u, train.y * (1 + 1e-9 * rng.standard_normal(train.y.shape)),
+                         inputs=train.inputs, outputs=train.outputs)
+    ident = ek.identify(copy)
+    assert compare(ident.model, val).fit.min() >= -37.0          # the best anchor: ARX, -38.4 %
+    tau, half = ident.refinement.time_constant_interval()
+    if "linear drift" in ident.model.provenance["operating_point"]:
+        assert np.all(np.isfinite(half[tau > train.n_samples * train.dt / 3]))

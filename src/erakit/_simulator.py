@@ -24,7 +24,7 @@ from ._numerics import diff_noise_std, inverse_normal, least_squares_rows, leven
 __all__ = ["Response", "SETTLE_TOL", "Simulator", "alike", "linear_columns", "parameter_covariance", "pooled_weights",
            "project", "record_rms", "rest_states", "row_weights", "settled_tails", "solve", "start_states", "weigh"]
 
-# a record's tail counts as settled once every mode has decayed to this fraction of its amplitude
+#: A record's tail counts as settled once every mode has decayed to this fraction of its amplitude.
 SETTLE_TOL = 1e-6
 
 

@@ -95,7 +95,9 @@ class IdentifyOptions:
         What of a record's level is not the model's: ``"constant"``, an offset per record and
         output (the operating point, always estimated with the model); ``"linear"``, also a drift
         per record and output (a plant that drifts while tested); ``"auto"`` (default): on general
-        records, the drift where it lowers BIC, else constant; the summary says which.
+        records, the drift where it lowers BIC without a mode as slow as the record or slow modes the
+        records leave undetermined (they would cancel the drift within the records and run wild
+        outside them), else constant; the summary says which.
     noise_model : {"auto", "none", "innovations"}
         What the noise is taken to be on general records. ``"none"``: white measurement noise (an
         output-error fit, maximum likelihood for that). ``"innovations"``: the innovations form
@@ -593,8 +595,10 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     if o.detrend == "auto" and general and not chosen.trend:
         drifting = replace(chosen, trend=True)
         drift = drifting.weighted(ref.weights).fit(ref.model, budget=o.policy.fit_budget, covariance=True)
-        # a drift that only pays with a mode as slow as itself (the two cancel) is not the record's
-        if drift.bic() < ref.bic() and not drifting.unresolved(drift.model):
+        # a drift that only pays with a mode as slow as itself (the two cancel), or with slow modes the
+        # records cannot determine (their intervals unbounded: they cancel each other and the drift,
+        # and the model is wild outside the records), is not the record's
+        if drift.bic() < ref.bic() and not drifting.unresolved(drift.model) and not _undetermined_slow(drift, drifting):
             note = f": BIC {drift.bic():.1f} against {ref.bic():.1f} without the drift"
             ref, chosen = replace(drift, model=drift.model.replace(uncertainty=drift.uncertainty())), drifting
     if general and o.noise_model != "none" and chosen.domain == "raw":
@@ -622,6 +626,14 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     text = f"{what} estimated with the model (detrend {o.detrend}{note})"
     return res, replace(ref, model=ref.model.replace(provenance={**ref.model.provenance, "operating_point": text})), \
         notes
+
+
+def _undetermined_slow(ref: Refinement, problem: FitProblem, share: float = 1 / 3) -> bool:
+    """Whether ``ref`` has a real mode slower than ``share`` of the longest record whose time constant the
+    records leave undetermined (an unbounded 95 % interval)."""
+    tau, half = ref.time_constant_interval()
+    slow = tau > share * problem.records.longest * ref.model.dt
+    return bool(np.any(slow & ~np.isfinite(half)))
 
 
 def _validation(model: StateSpaceModel, e: Experiment) -> tuple[Experiment, TestInfo, NDArray[np.float64]]:

@@ -84,7 +84,8 @@ DRIFT_SLOWEST = 1.0
 #: slower modes on its way to the optimum (and keeps its gain finite there); a candidate that ends
 #: beyond ``slowest_mode`` is refused by the searches.
 SLOWEST_BOUND = 10.0
-# how much slower than its start's slowest mode a fit's may get on a step record's settled-tail window
+#: How much slower than its start's slowest mode a fit's may get on a step record's settled-tail window
+#: before it is redone on a longer one.
 SETTLE_MARGIN = 2.0
 
 
