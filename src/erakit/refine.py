@@ -428,13 +428,16 @@ class FitProblem:
         """The records' simulator for ``layout`` at ``model``'s dead times (fitted domain by default).
 
         ``settle``: the slowest decay per sample (``-log|z|``) a fit from here may reach. Raw step
-        records without a drift then enter with their tails as one row each, from where every such
-        mode has decayed to ``SETTLE_TOL`` (:func:`~erakit._simulator.settled_tails`: exact, and a
-        long record costs its transient, not its length).
+        and impulse tests without a drift then enter with their tails as one row each, from where
+        every such mode has decayed to ``SETTLE_TOL`` (:func:`~erakit._simulator.settled_tails`: exact
+        there, and a long record costs its transient, not its length). Not general records: while a
+        fit's mode is slower than the window, the compressed cost is not the records' (the fit is
+        redone where it ends so), and the long order climb on operating records goes elsewhere by it.
         """
         raw = self.domain == "raw" if raw is None else raw
         dus, ys, tails, window = self.records.input_deviations(), self.records.outputs(), None, None
-        if settle is not None and raw and not self.trend and settle > 0:
+        tests = all(t.kind != "general" for t in self.records.tests)
+        if settle is not None and raw and not self.trend and settle > 0 and tests:
             window = int(min(math.ceil(math.log(1 / SETTLE_TOL) / settle), 2 ** 40)) if math.isfinite(settle) else 1
             delay = int(np.max(model.input_delay, initial=0) + np.max(model.output_delay, initial=0))
             dus, ys, tails = settled_tails(dus, ys, delay, window)
