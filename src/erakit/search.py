@@ -234,19 +234,16 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         ref = _race(problem, [r_n.model] + ([grown] if grown is not None else []), failures, f"order {n}", policy, bar)
         if ref is None:
             continue
-        if not ref.converged and bar is not None and ref.bic() >= bar:
-            rises += 1
-            if rises >= patience and not (pairs and _pair_promised(best, pair_on, n)):
-                break
-            continue
-        if ref.cost > ref.initial_cost:
-            failures.append(f"order {n}: the refinement ended above its start")
-            continue
-        slow = problem.unresolved(ref.model)
-        if slow:
-            failures.append(f"order {n}: a mode of {max(slow):.3g} s, slower than the record, fits a drift")
-            continue
-        fits[n] = ref                         # a candidate: the order two above may grow it by a pair
+        # a screening fit left above the best BIC counts as a rise, and is no candidate
+        if ref.converged or bar is None or ref.bic() < bar:
+            if ref.cost > ref.initial_cost:
+                failures.append(f"order {n}: the refinement ended above its start")
+                continue
+            slow = problem.unresolved(ref.model)
+            if slow:
+                failures.append(f"order {n}: a mode of {max(slow):.3g} s, slower than the record, fits a drift")
+                continue
+            fits[n] = ref                     # a candidate: the order two above may grow it by a pair
         bic = ref.bic()
         if best is not None and bic >= best[0]:
             rises += 1
