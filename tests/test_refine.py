@@ -504,6 +504,9 @@ def test_a_settled_step_tail_is_one_row_and_the_fit_is_unchanged():
     fit = problem.fit(start)
     exact = problem.fit(truth)
     assert fit.n_residuals == 4 * n
+    assert fit.cost == pytest.approx(exact.cost, rel=1e-6)
+    assert np.sort(fit.model.poles().real) == pytest.approx(np.sort(exact.model.poles().real), abs=1e-5)
+
     # operating records are kept whole: their long order climbs would go elsewhere on the compressed
     # cost while a mode is slower than the window
     u = np.zeros((n, 2))
@@ -513,5 +516,3 @@ def test_a_settled_step_tail_is_one_row_and_the_fit_is_unchanged():
     assert general.tests[0].kind == "general"
     one, _, _ = layout_from(truth, np.zeros((2, 2), bool), 1)
     assert FitProblem(general, "raw").simulator(one, truth, settle=1.0).window is None
-    assert fit.cost == pytest.approx(exact.cost, rel=1e-6)
-    assert np.sort(fit.model.poles().real) == pytest.approx(np.sort(exact.model.poles().real), abs=1e-5)
