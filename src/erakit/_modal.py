@@ -64,6 +64,11 @@ class Layout:
         mode much slower than itself from an offset or a drift, so the fit is not let invent one."""
         return np.clip(r, self.r_min, R_MAX)
 
+    def slowest_rate(self, theta: NDArray[np.float64]) -> float:
+        """The slowest mode's decay per sample at ``theta``, ``-log|z|`` (within :meth:`clamp`; inf without modes)."""
+        off = np.asarray(self.offsets, dtype=np.int64)
+        return float(np.min(np.exp(self.clamp(theta[off])))) if off.size else math.inf
+
     def inside(self, r: Any) -> Any:
         """1 where the pole parameter is inside :meth:`clamp`'s range, else 0: its derivative there."""
         return ((r >= self.r_min) & (r <= R_MAX)).astype(float)

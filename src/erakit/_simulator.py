@@ -21,8 +21,9 @@ from scipy import signal
 from ._modal import Layout, modes
 from ._numerics import diff_noise_std, inverse_normal, least_squares_rows, levenberg_marquardt
 
-__all__ = ["Response", "SETTLE_TOL", "Simulator", "alike", "linear_columns", "parameter_covariance", "pooled_weights",
-           "project", "record_rms", "rest_states", "row_weights", "settled_tails", "solve", "start_states", "weigh"]
+__all__ = ["Response", "SETTLE_TOL", "Simulator", "alike", "input_changes", "linear_columns", "parameter_covariance",
+           "pooled_weights", "project", "record_rms", "rest_states", "row_weights", "settled_tails", "solve",
+           "start_states", "weigh"]
 
 #: A record's tail counts as settled once every mode has decayed to this fraction of its amplitude.
 SETTLE_TOL = 1e-6
@@ -45,8 +46,7 @@ class Response:
 
     def __init__(self, du: NDArray[np.float64]):
         self.N, self.q = du.shape
-        jumps = np.diff(du, axis=0, prepend=np.zeros((1, self.q)))
-        at = np.flatnonzero(np.any(jumps != 0, axis=1))
+        at, jumps = input_changes(du)
         self.changes = [(int(k), jumps[k]) for k in at] if at.size <= self.MAX_CHANGES else None
         self.moving = [j for j in range(self.q) if np.any(du[:, j])]
         # the moving inputs as rows (each sequence contiguous, as the responses are laid out), and complex
@@ -95,6 +95,13 @@ class Response:
                 f = signal.lfilter([0.0, 1.0], [1.0, -z], f, axis=-1)
                 x[at[int(i) + 2]][mv], x[at[int(i) + 3]][mv] = f.real, f.imag
         return x
+
+
+def input_changes(du: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The samples where a record's input deviations ``du`` (N, q) change (from zero before the record),
+    and the changes (N, q)."""
+    jumps = np.diff(du, axis=0, prepend=np.zeros((1, du.shape[1])))
+    return np.flatnonzero(np.any(jumps != 0, axis=1)), jumps
 
 
 def sequence_rows(r_seq: NDArray[np.int64], p_seq: NDArray[np.int64], which: str) -> NDArray[np.int64]:
@@ -224,15 +231,10 @@ class Simulator:
         constant the compressed rows leave out of a weighted cost."""
         return float(np.sum(self.tail_ss / np.asarray(scale, float) ** 2))
 
-    def slowest_rate(self, th: NDArray[np.float64]) -> float:
-        """The slowest mode's decay per sample, ``-log|z|`` (inf without modes)."""
-        off = np.concatenate([self.r_off, self.p_off])
-        return float(np.min(np.exp(self.lay.clamp(th[off])))) if off.size else math.inf
-
     def settled(self, th: NDArray[np.float64]) -> bool:
         """Whether every mode at ``th`` decays to ``SETTLE_TOL`` within the window the tails were
         compressed with (always, where none was)."""
-        return self.window is None or self.slowest_rate(th) * self.window >= math.log(1 / SETTLE_TOL)
+        return self.window is None or self.lay.slowest_rate(th) * self.window >= math.log(1 / SETTLE_TOL)
 
     def seen(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         """Responses (S, q, rows) -> (p, S, q, rows) as each output sees them (dead times applied);
@@ -546,7 +548,7 @@ def settled_tails(dus: Sequence[NDArray[np.float64]], ys: Sequence[NDArray[np.fl
     out_du, out_y, tails = [], [], []
     for du, y in zip(dus, ys):
         n = du.shape[0]
-        jumps = np.flatnonzero(np.any(np.diff(du, axis=0, prepend=np.zeros((1, du.shape[1]))) != 0, axis=1))
+        jumps = input_changes(du)[0]
         h = (int(jumps[-1]) if jumps.size else 0) + delay + window
         if jumps.size > Response.MAX_CHANGES or n - h < min_tail:
             out_du.append(du)

@@ -441,7 +441,6 @@ class FitProblem:
             window = int(min(math.ceil(math.log(1 / SETTLE_TOL) / settle), 2 ** 40)) if math.isfinite(settle) else 1
             delay = int(np.max(model.input_delay, initial=0) + np.max(model.output_delay, initial=0))
             dus, ys, tails = settled_tails(dus, ys, delay, window)
-            window = window if tails is not None else None
         return Simulator(layout, dus, ys, model.input_delay, model.output_delay, raw, tails, window)
 
     def fit(self, model: StateSpaceModel, *, budget: int = 100, covariance: bool = False) -> Refinement:
@@ -570,7 +569,7 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
                              rest_states(th_modal, lay, problem.records.input_deviations()) if lay.initial_states else []])
     # a long step record's settled tail is one row while the fit's modes decay within it: the window
     # allows the slowest mode to slow by SETTLE_MARGIN; beyond, the fit is redone on a longer window
-    sim = problem.simulator(lay, model, settle=_decay_rate(model) / SETTLE_MARGIN)
+    sim = problem.simulator(lay, model, settle=lay.slowest_rate(th_modal) / SETTLE_MARGIN)
     if lay.initial_states:
         theta0 = start_states(sim, theta0)
     free = np.ones(theta0.size, bool)
@@ -606,7 +605,7 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
         # a mode slowed past the window: on from here with a window for it (the whole records after
         # a few such rounds)
         redo += 1
-        sim = problem.simulator(lay, model, settle=sim.slowest_rate(theta) / SETTLE_MARGIN if redo < 3 else None)
+        sim = problem.simulator(lay, model, settle=lay.slowest_rate(theta) / SETTLE_MARGIN if redo < 3 else None)
     noise_std = scale[0] if fixed_scale and pooled.all() else np.where(rms > 0, rms, 1.0)
     final_scale = scale if fixed_scale else pooled_weights(pooled, rms, rec_rms)
     W = row_weights(sim, scale)
@@ -621,14 +620,6 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
     return Refinement(refined, float(r0 @ r0) + tail, float(r_final @ r_final) + tail, problem.domain, noise_std,
                       cov, y0s, n_eval, p * sim.n_full, rms, converged, final_scale, rec_rms, theta, lay,
                       tuple(sim.full_sizes), null, cov_sqrt)
-
-
-def _decay_rate(model: StateSpaceModel) -> float:
-    """The slowest mode's decay per sample, ``-log|z|`` (inf without modes, 0 for a pole on or outside
-    the unit circle)."""
-    if not model.n_states:
-        return math.inf
-    return float(max(-math.log(max(float(np.max(np.abs(np.linalg.eigvals(model.A)))), 1e-300)), 0.0))
 
 
 def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, gain: NDArray[np.float64] | None,
