@@ -32,3 +32,21 @@ def test_an_input_a_controller_computes_is_flagged_and_an_open_loop_one_is_not(r
     assert feedback_inputs(Records.analyze([open_])) == []
     assert any("looks taken with a loop closed" in w for w in identify(closed).warnings)
     assert not any("loop closed" in w for w in identify(open_).warnings)
+
+
+def test_a_random_binary_input_held_for_many_samples_is_not_taken_for_feedback():
+    # an open-loop input held 10 samples at a time, through a plant with sensor dead times: the past
+    # outputs carry older inputs, which tell when the input switches next unless its own past is
+    # regressed on over more than its hold (with 10 input lags this record is flagged at 9-18 %)
+    from scipy.signal import lfilter
+
+    from erakit import StateSpaceModel
+    rng = np.random.default_rng(1)
+    A = np.diag(np.exp(-1.0 / np.array([20.0, 8.0, 35.0, 12.0])))
+    B = np.array([[1, 0], [1, 0], [0, 1], [0, 1]]) * 0.1
+    C = np.array([[1.0, -0.4, 0.6, 0.0], [0.3, 0.0, 0.0, 1.0]])
+    plant = StateSpaceModel(A, B, C, np.zeros((2, 2)), dt=1.0, output_delay_s=[3.0, 7.0])
+    u = np.repeat(rng.choice([-1.0, 1.0], size=(201, 2)), 10, axis=0)[:2000]
+    y = plant.simulate(u)
+    y += lfilter([1.0], [1, -0.85], rng.standard_normal(y.shape), axis=0) * 0.05 * y.std(axis=0)
+    assert feedback_inputs(Records.analyze([Experiment(np.arange(2000.0), u, y)])) == []

@@ -3,9 +3,11 @@
 import numpy as np
 import pytest
 
-from erakit import ExcitationError, Experiment, analyze_experiment, identify, markov_from_experiments, step_fit
+from erakit import (ExcitationError, Experiment, StateSpaceModel, analyze_experiment, identify, markov_from_experiments,
+                    step_fit)
 from erakit.benchmark import (cooling_plant, simulate_impulse_tests, simulate_random_binary_test,
                               simulate_staggered_test, simulate_step_tests)
+from erakit.data import Records
 from erakit.era import era_dc
 from erakit.markov import okid
 
@@ -91,3 +93,69 @@ def test_okid_keeps_a_feedthrough_only_where_the_regression_sees_one():
     e = simulate_random_binary_test(level=0.05, seed=1, dt=2.0, plant=plant)
     h0 = okid([e], [analyze_experiment(e)]).markov.h[0]
     assert h0[0, 0] == pytest.approx(0.8, abs=0.1) and h0[0, 1] == h0[1, 0] == h0[1, 1] == 0.0
+
+
+def _delayed_process(delays, seed=0, n=3000):
+    """A 2x2 process plant (real modes of 8..35 s, dt 1 s) with output and input dead times ``delays``
+    (outputs, inputs), random binary inputs held 10 samples, AR(1) noise at 5 % of each output's spread,
+    an offset of 5; the record split 2/3 : 1/3. Returns (training, validation, plant)."""
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(seed)
+    A = np.diag(np.exp(-1.0 / np.array([20.0, 8.0, 35.0, 12.0])))
+    B = np.array([[1, 0], [1, 0], [0, 1], [0, 1]]) * 0.1
+    C = np.array([[1.0, -0.4, 0.6, 0.0], [0.3, 0.0, 0.0, 1.0]])
+    plant = StateSpaceModel(A, B, C, np.zeros((2, 2)), dt=1.0, output_delay_s=delays[0], input_delay_s=delays[1])
+    u = np.repeat(rng.choice([-1.0, 1.0], size=(n // 10 + 1, 2)), 10, axis=0)[:n]
+    y = plant.simulate(u)
+    y = y + 5.0 + lfilter([1.0], [1, -0.85], rng.standard_normal((n, 2)), axis=0) * 0.05 * y.std(axis=0)
+    train, val = Experiment(np.arange(n) * 1.0, u, y).split(2 / 3)
+    return train, val, plant.replace(y0=[5.0, 5.0])
+
+
+def test_dead_times_of_a_general_record_from_okid_markov_parameters():
+    from erakit.markov import estimate_dead_times, okid
+
+    train, _, _ = _delayed_process(([3.0, 7.0], [0.0, 0.0]), seed=1)
+    recs = Records.analyze([train])
+    found = estimate_dead_times(okid(recs.experiments, recs.tests), recs.experiments)
+    # each channel's delay from its step response (the Markov parameters summed): within a sample
+    channel = found.output_delay[:, None] + found.input_delay[None, :]
+    assert np.all(np.abs(channel - np.array([[3, 3], [7, 7]])) <= 1), found
+    # staggered steps excite OKID weakly: Markov parameters within a few standard errors of zero, an
+    # inverse start on valve -> power; they date nothing (undated, seed 5 read a 16-sample dead time)
+    stag = simulate_staggered_test(level=0.02, seed=5)
+    recs = Records.analyze([stag])
+    found = estimate_dead_times(okid(recs.experiments, recs.tests), recs.experiments)
+    assert not found.output_delay.any() and not found.input_delay.any()
+    assert np.isnan(found.channel[1]).all()
+
+
+@pytest.mark.parametrize("delays", [([3.0, 7.0], [0.0, 0.0]), ([0.0, 0.0], [6.0, 2.0])])
+def test_a_general_record_with_dead_times_gets_them_not_states_for_them(delays):
+    # without dead times on general records, ERA and the fits spent 3-7 extra states on the delays
+    # (orders 7 and 11 against the plant's 4) and the step fit fell to 80 %
+    from erakit.validation import compare
+
+    train, val, plant = _delayed_process(delays, seed=0)
+    ident = identify(train, validate=[val])
+    m = ident.model
+    true_channel = np.add.outer(plant.output_delay, plant.input_delay)
+    assert np.all(np.abs(np.add.outer(m.output_delay, m.input_delay) - true_channel) <= 1)
+    assert m.n_states <= 6
+    assert "dead times (the model carries them" in ident.summary()
+    assert step_fit(m, plant, duration_s=150.0).min() > 85.0
+    # held out, with the initial state estimated: within a point of the true plant's own fit
+    assert np.all(ident.validation[0][2] >= compare(plant, val).fit - 1.0)
+
+
+def test_a_held_out_general_record_is_scored_from_its_estimated_initial_state():
+    # the validation part begins on a held input and looks at rest over those samples while the slow
+    # plant still moves: scored from rest there, this (good) model read -74 % and -120 %
+    from erakit.validation import compare
+
+    train, val, plant = _delayed_process(([3.0, 7.0], [0.0, 0.0]), seed=1)
+    assert analyze_experiment(val).at_rest             # what the held first samples suggest
+    ident = identify(train, validate=[val])
+    np.testing.assert_allclose(ident.validation[0][2], compare(ident.model, val).fit, atol=1e-9)
+    assert np.all(ident.validation[0][2] >= compare(plant, val).fit - 1.0)

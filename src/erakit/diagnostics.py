@@ -208,14 +208,19 @@ def feedback_inputs(records: Records) -> list[tuple[int, float]]:
     for j in range(q):
         rows, rows_y, target = [], [], []
         for e in records.experiments:
+            # the inputs' own past over their hold too: an open-loop excitation held for H samples at a
+            # time (a random binary signal's clock) is predictable from its past only over more than H
+            # samples, and the past outputs, which carry older inputs through the plant and its dead
+            # times, would otherwise seem to predict its switches
             ell = min(FEEDBACK_LAGS, e.n_samples // 20)
+            ell_u = min(FEEDBACK_LAGS + max(_hold(e.u) - 1, 0), e.n_samples // 20)
             if ell < 1:
                 continue
-            N = e.n_samples
+            N, k0 = e.n_samples, max(ell, ell_u)
             u, y = e.u - e.u.mean(axis=0), e.y - e.y.mean(axis=0)
-            rows.append(np.hstack([u[ell - i: N - i] for i in range(1, ell + 1)] + [np.ones((N - ell, 1))]))
-            rows_y.append(np.hstack([y[ell - i: N - i] for i in range(1, ell + 1)]))
-            target.append(u[ell:, j])
+            rows.append(np.hstack([u[k0 - i: N - i] for i in range(1, ell_u + 1)] + [np.ones((N - k0, 1))]))
+            rows_y.append(np.hstack([y[k0 - i: N - i] for i in range(1, ell + 1)]))
+            target.append(u[k0:, j])
         if not rows:
             continue
         X, Xy, z = np.vstack(rows), np.vstack(rows_y), np.concatenate(target)
@@ -229,6 +234,16 @@ def feedback_inputs(records: Records) -> list[tuple[int, float]]:
         if bic1 < bic0 and 1 - rss1 / rss0 >= FEEDBACK_SHARE:
             out.append((j, float(1 - rss1 / rss0)))
     return out
+
+
+def _hold(u: NDArray[np.float64]) -> int:
+    """The longest of the inputs' median hold (samples between changes) in a record (N, q)."""
+    holds = [0]
+    for x in u.T:
+        changes = np.flatnonzero(np.diff(x) != 0)
+        if changes.size > 1:
+            holds.append(int(np.median(np.diff(changes))))
+    return max(holds)
 
 
 def _rss(X: NDArray[np.float64], z: NDArray[np.float64]) -> float:

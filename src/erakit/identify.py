@@ -80,9 +80,10 @@ class IdentifyOptions:
         Refine the ERA model by maximum likelihood on noisy data (default); noise-free
         data skip it (ERA is exact).
     dead_times : bool
-        Estimate input and output dead times from step tests (default) and carry them in
-        the model instead of spending states on them; on noisy data each one is then
-        settled by likelihood among its neighbours.
+        Estimate input and output dead times (default: from step tests, or from OKID's
+        Markov parameters of general records) and carry them in the model instead of
+        spending states on them; on noisy data each one is then settled by likelihood
+        among its neighbours.
     structure : {"auto", "shared", "channels"}
         Which model class the refinement fits. ``"shared"``: every mode may drive every
         channel (ERA's realization, refined). ``"channels"``: every channel (output,
@@ -237,6 +238,10 @@ class Identification:
         lines.append(f"order {self.era.order.order}: {self.era.order.reason}")
         if "operating_point" in self.model.provenance:
             lines.append(f"operating point: {self.model.provenance['operating_point']}")
+        m = self.model
+        if m.output_delay.any() or m.input_delay.any():
+            said = [f"{n} {v:g} s" for n, v in zip((*m.outputs, *m.inputs), (*m.output_delay_s, *m.input_delay_s)) if v]
+            lines.append(f"dead times (the model carries them, no states spent): {', '.join(said)}")
         if self.model.noise_gain is not None:
             std = np.sqrt(np.diag(self.model.innovations_covariance))
             how = ("fitted with the plant by prediction error" if self.refinement is not None
@@ -361,9 +366,9 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
     all_steps = not general and all(i.kind == "step" for i in records.tests)
     est_raw = est
     din, dout = np.zeros(est.h.shape[2], dtype=np.int64), np.zeros(est.h.shape[1], dtype=np.int64)
-    if opts.dead_times and all_steps:
+    if opts.dead_times and (all_steps or okid_est is not None):
         stage("dead times")
-        est, din, dout = _dead_times(est, records)
+        est, din, dout = _dead_times(est, records, okid_est)
     real = Realizations.first_of(est, est_raw, records, okid_est, opts, prov, (din, dout))
     res, refinement, notes = real.first, None, []
     if opts.refine and not real.noise_free:
@@ -372,8 +377,10 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
         problem = FitProblem(records, "raw" if general else fit_domain(est.h, records.tests), est_raw.h,
                              initial_states=general and not all(i.at_rest for i in records.tests),
                              trend=opts.detrend == "linear", slowest_mode=opts.policy.slowest_mode if general else None)
-        res, refinement, notes = _refined(problem, real, opts, general=general,
-                                          search_delays=opts.dead_times and all_steps, closed=closed)
+        # general records: the dead times OKID's Markov parameters show are settled by likelihood (where
+        # they show none, the walk's fits are not spent)
+        walk = opts.dead_times and (all_steps or bool(din.any() or dout.any()))
+        res, refinement, notes = _refined(problem, real, opts, general=general, search_delays=walk, closed=closed)
     model = refinement.model if refinement is not None else res.model
     stage("fits and residual tests")
     fits = np.array([fit_percent(e.y, _record_simulation(model, e, i, refinement, k))
@@ -416,15 +423,16 @@ def _markov(records: Records, general: bool, detrend: str) -> tuple[MarkovEstima
     return markov_from_experiments(records.experiments, records.tests), None, records
 
 
-def _dead_times(est: MarkovEstimate, records: Records) -> tuple[MarkovEstimate, NDArray[np.int64],
-                                                                 NDArray[np.int64]]:
-    """The step tests' dead times, and the Markov parameters without them (ERA then spends no
-    states on them; the model carries them)."""
-    found = estimate_dead_times(est, records.experiments)
+def _dead_times(est: MarkovEstimate, records: Records, okid_est: OkidEstimate | None = None) -> tuple[
+        MarkovEstimate, NDArray[np.int64], NDArray[np.int64]]:
+    """The dead times of the step tests (or of OKID's Markov parameters ``okid_est`` of general records),
+    and the Markov parameters without them (ERA then spends no states on them; the model carries them)."""
+    found = estimate_dead_times(okid_est if okid_est is not None else est, records.experiments)
     din, dout = found.input_delay, found.output_delay
     if din.any() or dout.any():
         h = remove_dead_times(est.h, din, dout)
-        est = replace(est, h=h, noise_std=markov_noise_std(h))
+        # OKID's Markov parameters carry no sample noise (ERA sizes their Hankel matrix by extent)
+        est = replace(est, h=h, noise_std=est.noise_std if okid_est is not None else markov_noise_std(h))
     return est, din, dout
 
 
@@ -637,8 +645,8 @@ def _undetermined_slow(ref: Refinement, problem: FitProblem, share: float = 1 / 
 
 
 def _validation(model: StateSpaceModel, e: Experiment) -> tuple[Experiment, TestInfo, NDArray[np.float64]]:
-    """A held-out record, its test and the model's fit per output on it: from rest at its own operating
-    point where it starts at rest, else from its initial state estimated by least squares."""
+    """A held-out record, its test and the model's fit per output on it: a step or pulse test from rest
+    at its own operating point, any other record from its initial state estimated by least squares."""
     if e.inputs != model.inputs or e.outputs != model.outputs or abs(e.dt - model.dt) > 1e-6 * model.dt:
         raise DataError(f"validation record {e.source} must have the signals {list(model.inputs)} -> "
                         f"{list(model.outputs)} and dt={model.dt:g} s of the identification records")
@@ -647,9 +655,11 @@ def _validation(model: StateSpaceModel, e: Experiment) -> tuple[Experiment, Test
 
 
 def _held_out_simulation(model: StateSpaceModel, e: Experiment, vi: TestInfo) -> NDArray[np.float64]:
-    """The model's outputs on a held-out record: from rest at its own operating point where it starts
-    at rest, else from its initial state estimated by least squares."""
-    if not vi.at_rest:
+    """The model's outputs on a held-out record: a step or pulse test from rest at its own operating
+    point; a general record from its initial state estimated by least squares, also where it looks at
+    rest (inputs held for its first samples need not find a slow plant settled: a validation part cut
+    from a random binary record is scored from rest there otherwise, and far off)."""
+    if vi.kind == "general" or not vi.at_rest:
         return compare(model, e).simulated
     return model.simulate(e.u - vi.u0, deviation=True) + vi.y0
 

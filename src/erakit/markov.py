@@ -175,6 +175,10 @@ def step_deficit(est: MarkovEstimate, experiments: Sequence[Experiment]) -> NDAr
     return g / np.maximum(count, 1)[None, None, :]
 
 
+#: OKID's Markov parameters date a channel's dead time only where they rise this many standard errors.
+OKID_DATED = 10.0
+
+
 @dataclass(frozen=True)
 class DeadTimes:
     """Dead times estimated from step tests, in samples.
@@ -192,17 +196,19 @@ class DeadTimes:
     channel: NDArray[np.float64]
 
 
-def _fopdt_delay(s: NDArray[np.float64], max_delay: int) -> float:
+def _fopdt_delay(s: NDArray[np.float64], max_delay: int, noise: float | None = None) -> float:
     """Dead time of one step response by a first-order-plus-dead-time fit of its early rise.
 
     The grid is over the delay (whole samples) and the time constant; the gain is
     linear and solved in closed form. Only the rise (to about 2x the 63 % point) is
     fitted, so higher-order shapes later in the response do not bias the delay.
+    ``noise``: the error of a sample of ``s`` (by default from its sample-to-sample changes,
+    as on a measured step response).
     """
     L = s.size
     tail = max(5, L // 10)
     s_inf = s[-tail:].mean()
-    noise = float(diff_noise_std(s))
+    noise = float(diff_noise_std(s)) if noise is None else float(noise)
     if abs(s_inf) < 8 * noise / math.sqrt(tail) + 1e-300 or abs(s_inf) < 4 * noise:
         return float("nan")
     frac = s / s_inf
@@ -233,12 +239,14 @@ def _fopdt_delay(s: NDArray[np.float64], max_delay: int) -> float:
     return float(thetas[best[1]])
 
 
-def estimate_dead_times(est: MarkovEstimate, experiments: Sequence[Experiment], *,
+def estimate_dead_times(est: MarkovEstimate | OkidEstimate, experiments: Sequence[Experiment], *,
                         max_delay: int | None = None) -> DeadTimes:
-    """Input and output dead times from step tests.
+    """Input and output dead times from step tests, or from OKID's Markov parameters of general records.
 
     Each channel's delay ``d_ij`` comes from a first-order-plus-dead-time fit of
-    its step response's early rise. A sensor dead time delays every channel of
+    its step response's early rise: the measured one of a step test, or the sum of OKID's
+    Markov parameters (whose leading ones carry the regression's standard error,
+    ``OkidEstimate.leading_std``, as their noise). A sensor dead time delays every channel of
     its output, an actuator's every channel of its input, so the channel delays
     are split as ``output_delay_i = min_j d_ij`` and ``input_delay_j =
     min_i (d_ij - output_delay_i)`` (kept only from 2 samples on, below the
@@ -247,17 +255,32 @@ def estimate_dead_times(est: MarkovEstimate, experiments: Sequence[Experiment], 
 
     Parameters
     ----------
-    est : MarkovEstimate
-        Built from ``experiments`` (step tests only).
+    est : MarkovEstimate or OkidEstimate
+        Built from ``experiments``: step tests, or (OKID) any records.
     max_delay : int, optional
         Largest delay considered (default: a tenth of the record, at most 200).
     """
+    okid_est = est if isinstance(est, OkidEstimate) else None
+    est = est.markov if okid_est is not None else est
     L, p, q = est.h.shape
     max_delay = min(200, L // 10) if max_delay is None else int(max_delay)
     per = [[[] for _ in range(q)] for _ in range(p)]
-    for e, (_, info) in zip(experiments, est.tests):
+    if okid_est is not None:
+        s = np.cumsum(est.h, axis=0)          # the step responses the Markov parameters add up to
+        sig = okid_est.leading_std
+        peak = np.abs(est.h[1: max_delay + 1]).max(axis=0, initial=0.0)
+        for i in range(p):
+            for j in range(q):
+                # a channel whose Markov parameters stay within 10 standard errors of zero is too uncertain
+                # to date (weakly exciting records: a noisy or inverse start reads as a dead time); the
+                # regression's white-noise standard error understates the leading parameters' error where
+                # disturbances are coloured (a finite ARX is biased there): three times it is their noise
+                per[i][j].append(_fopdt_delay(s[:, i, j], max_delay, 3 * sig[i, j])
+                                 if peak[i, j] >= OKID_DATED * sig[i, j] else float("nan"))
+    for e, (_, info) in zip(experiments, est.tests if okid_est is None else ()):
         if info.kind != "step":
-            raise ExcitationError(f"{e.source}: dead times are estimated from step tests only")
+            raise ExcitationError(f"{e.source}: dead times are estimated from step tests, or from OKID's "
+                                  "Markov parameters (pass the OkidEstimate) of general records")
         j = info.moving_inputs[0]
         s = (e.y[info.start: info.start + L] - info.y0) / info.amplitude[j]
         for i in range(p):
@@ -308,6 +331,9 @@ class OkidEstimate:
     trend : bool
         The regression carries a linear drift per record (chosen by BIC where not given): the
         records drift beside what the inputs explain.
+    leading_std : ndarray, shape (p, q), or None
+        Standard error of the leading Markov parameters (the regression's coefficient of the
+        current input): the noise against which a dead time's zeros are told from a slow rise.
     """
 
     markov: MarkovEstimate
@@ -315,6 +341,7 @@ class OkidEstimate:
     observer_order: int
     residual_std: NDArray[np.float64]
     trend: bool = False
+    leading_std: NDArray[np.float64] | None = None
 
 
 def _okid_regression(exps, u0s, ell, trend=False):
@@ -467,7 +494,7 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
     y0 = y0s.mean(axis=0)
     tests = tuple((e.source, replace(i, y0=y0e)) for e, i, y0e in zip(exps, infos, y0s))
     est = MarkovEstimate(h, exps[0].dt, exps[0].inputs, exps[0].outputs, u0, y0, np.zeros((p, q)), "okid", tests)
-    return OkidEstimate(est, ho, ell, rstd, use_trend)
+    return OkidEstimate(est, ho, ell, rstd, use_trend, d_std)
 
 
 def _okid_fit(exps, u0s, ell, trend):
