@@ -594,7 +594,7 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     chosen = problem
     if general and not problem.initial_states and ref is not None:
         alt = replace(problem, initial_states=True)
-        a_res, a_ref, a_notes = _select(alt, real, o, general=True, search_delays=False)
+        a_res, a_ref, a_notes = _select(alt, real, o, general=True, search_delays=search_delays)
         if a_ref is not None and a_ref.bic() < ref.bic():
             res, ref, notes, chosen = a_res, a_ref, a_notes, alt
     if ref is None:
@@ -615,8 +615,10 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
         # was closed its order and channels are searched again by prediction error
         forced = o.noise_model == "innovations"
         plant = forced or closed
+        # ERA's realizations of other orders, at the dead times the likelihood settled (not the estimate's)
+        delays = dict(input_delay_s=ref.model.input_delay_s, output_delay_s=ref.model.output_delay_s)
         noise = fit_noise_model(chosen, ref, closed_loop=closed, forced=forced, policy=o.policy,
-                                realize=lambda n: real.at(n).model)
+                                realize=lambda n: real.at(n).model.replace(**delays))
         if noise.changed and not plant:
             # open loop: the output-error plant and its intervals, with its own noise model beside them
             ref = replace(ref, model=ref.model.replace(
