@@ -179,3 +179,32 @@ def test_a_dead_time_misread_from_okid_is_walked_back_also_with_the_initial_stat
     ident = identify(train)
     assert ident.model.output_delay.tolist() == [0] and ident.model.input_delay.tolist() == [0]
     assert step_fit(ident.model, plant, duration_s=200.0).min() > 99.0
+
+
+def test_a_drift_that_dominates_the_residuals_is_searched_with():
+    # a drift of 1.0 over the record (the outputs' spread is about 1.5) explains 81 % of the residual
+    # variance of the model the search chose without it; weighed on that model alone (order 2, whose
+    # slow modes went to the drift) the step fit was 58.6 %
+    train, _, plant = _delayed_process(([0.0, 0.0], [0.0, 0.0]), seed=0)
+    drifting = Experiment(train.time, train.u, train.y + np.linspace(0, 1.0, train.n_samples)[:, None])
+    ident = identify(drifting)
+    assert "the search redone with it" in ident.summary()
+    assert step_fit(ident.model, plant, duration_s=150.0).min() > 85.0
+
+
+def test_pulse_tests_with_a_sensor_dead_time_get_it_not_states_for_it():
+    # the dead times were estimated from step tests only: pulse tests spent 6 states on a 3-sample
+    # sensor delay (9 against the plant's 3, four of them near the Nyquist limit), step fit 91.4 %
+    rng = np.random.default_rng(7)
+    plant = StateSpaceModel(np.diag(np.exp(-1 / np.array([25, 60.0, 12.0]))), [[1, 0], [0, 1], [0.5, -0.5]],
+                            [[0.1, 0, 0.2], [0, 0.05, 0.1]], np.zeros((2, 2)), dt=1.0, output_delay_s=[3.0, 0.0])
+    tests = []
+    for j in range(2):
+        u = np.zeros((1200, 2))
+        u[100:103, j] = 5.0
+        tests.append(Experiment(np.arange(1200.0), u, plant.simulate(u) + 1 + 0.002 * rng.standard_normal((1200, 2))))
+    ident = identify(tests)
+    assert all(t.kind == "impulse" for t in ident.tests)
+    assert ident.model.output_delay.tolist() == [3, 0] and not ident.model.input_delay.any()
+    assert step_fit(ident.model, plant).min() > 95.0
+    assert not any("Nyquist" in w for w in ident.warnings)

@@ -82,7 +82,7 @@ def _add_identify_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--svd", default="auto", choices=SVD_METHODS, help="Hankel SVD engine (default auto)")
     p.add_argument("--max-order", type=int, help="largest order the automatic choice may take")
     p.add_argument("--no-refine", action="store_true", help="skip the maximum-likelihood refinement")
-    p.add_argument("--no-dead-times", action="store_true", help="do not estimate dead times (step tests and general records)")
+    p.add_argument("--no-dead-times", action="store_true", help="do not estimate dead times")
     p.add_argument("--structure", default="auto", choices=STRUCTURES,
                    help="modes shared by all channels, poles of their own per channel, or the better by BIC "
                         "(default auto)")

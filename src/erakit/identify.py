@@ -55,6 +55,12 @@ NOISE_MODELS: tuple[str, ...] = get_args(NoiseModel)
 #: OKID's regression residual below this fraction of the outputs' spread: the records are noise-free.
 OKID_EXACT = 1e-8
 
+#: ``detrend="auto"``: where the drift explains at least this share of the chosen fit's residual variance,
+#: the orders and structures are searched again with it (below, it is weighed on the chosen model alone:
+#: on measured records with coloured disturbances, searches with every freedom pick what the white-noise
+#: likelihood overrates).
+DRIFT_REDO = 0.1
+
 
 @dataclass(frozen=True)
 class IdentifyOptions:
@@ -80,8 +86,8 @@ class IdentifyOptions:
         Refine the ERA model by maximum likelihood on noisy data (default); noise-free
         data skip it (ERA is exact).
     dead_times : bool
-        Estimate input and output dead times (default: from step tests, or from OKID's
-        Markov parameters of general records) and carry them in the model instead of
+        Estimate input and output dead times (default: from step or pulse tests, or from
+        OKID's Markov parameters of general records) and carry them in the model instead of
         spending states on them; on noisy data each one is then settled by likelihood
         among its neighbours.
     structure : {"auto", "shared", "channels"}
@@ -366,7 +372,7 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
     all_steps = not general and all(i.kind == "step" for i in records.tests)
     est_raw = est
     din, dout = np.zeros(est.h.shape[2], dtype=np.int64), np.zeros(est.h.shape[1], dtype=np.int64)
-    if opts.dead_times and (all_steps or okid_est is not None):
+    if opts.dead_times:
         stage("dead times")
         est, din, dout = _dead_times(est, records, okid_est)
     real = Realizations.first_of(est, est_raw, records, okid_est, opts, prov, (din, dout))
@@ -377,8 +383,8 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
         problem = FitProblem(records, "raw" if general else fit_domain(est.h, records.tests), est_raw.h,
                              initial_states=general and not all(i.at_rest for i in records.tests),
                              trend=opts.detrend == "linear", slowest_mode=opts.policy.slowest_mode if general else None)
-        # general records: the dead times OKID's Markov parameters show are settled by likelihood (where
-        # they show none, the walk's fits are not spent)
+        # pulse tests and general records: the dead times their Markov parameters show are settled by
+        # likelihood (where they show none, the walk's fits are not spent)
         walk = opts.dead_times and (all_steps or bool(din.any() or dout.any()))
         res, refinement, notes = _refined(problem, real, opts, general=general, search_delays=walk, closed=closed)
     model = refinement.model if refinement is not None else res.model
@@ -425,8 +431,9 @@ def _markov(records: Records, general: bool, detrend: str) -> tuple[MarkovEstima
 
 def _dead_times(est: MarkovEstimate, records: Records, okid_est: OkidEstimate | None = None) -> tuple[
         MarkovEstimate, NDArray[np.int64], NDArray[np.int64]]:
-    """The dead times of the step tests (or of OKID's Markov parameters ``okid_est`` of general records),
-    and the Markov parameters without them (ERA then spends no states on them; the model carries them)."""
+    """The dead times of the step or pulse tests (or of OKID's Markov parameters ``okid_est`` of general
+    records), and the Markov parameters without them (ERA then spends no states on them; the model carries
+    them)."""
     found = estimate_dead_times(okid_est if okid_est is not None else est, records.experiments)
     din, dout = found.input_delay, found.output_delay
     if din.any() or dout.any():
@@ -582,7 +589,8 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     """The searches on ``problem`` (:func:`_select`); on general records at rest also with their initial
     states estimated (a nonlinear plant may be better linearized about where the fit puts it), the
     lower BIC kept; with ``detrend="auto"`` the chosen fit once more with a drift per record, kept where
-    BIC prefers it; on general records the noise model (:func:`~erakit.search.fit_noise_model`, the
+    BIC prefers it (and where it explains ``DRIFT_REDO`` of the residual variance, the search redone with
+    it); on general records the noise model (:func:`~erakit.search.fit_noise_model`, the
     plant refitted with it where ``closed`` or asked for). The model's provenance says what of the
     records' levels was estimated.
 
@@ -608,7 +616,18 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
         # and the model is wild outside the records), is not the record's
         if drift.bic() < ref.bic() and not drifting.unresolved(drift.model) and not _undetermined_slow(drift, drifting):
             note = f": BIC {drift.bic():.1f} against {ref.bic():.1f} without the drift"
+            # the share of the residual variance the drift explains (BIC per residual is log SSE)
+            share = 1 - np.exp(-(ref.bic() - drift.bic()) / ref.n_residuals)
             ref, chosen = replace(drift, model=drift.model.replace(uncertainty=drift.uncertainty())), drifting
+            if share >= DRIFT_REDO:
+                # the drift was the records' largest unexplained part, and the search spent modes on it:
+                # it is searched again with the drift, the lower BIC kept
+                d_res, d_ref, d_notes = _select(drifting, real, o, general=True, search_delays=search_delays)
+                if d_ref is not None and d_ref.bic() < ref.bic() and not drifting.unresolved(d_ref.model) \
+                        and not _undetermined_slow(d_ref, drifting):
+                    res, ref, notes = d_res, d_ref, d_notes
+                    note += f"; the search redone with it (the drift explains {100 * share:.0f} % of the residual " \
+                            f"variance): BIC {ref.bic():.1f}"
     if general and o.noise_model != "none" and chosen.domain == "raw":
         # open loop: the output-error plant (consistent, it simulates best) gains its own noise model;
         # closed loop or asked for: the plant is fitted with it by prediction error, and where the loop

@@ -175,8 +175,9 @@ def step_deficit(est: MarkovEstimate, experiments: Sequence[Experiment]) -> NDAr
     return g / np.maximum(count, 1)[None, None, :]
 
 
-#: OKID's Markov parameters date a channel's dead time only where they rise this many standard errors.
-OKID_DATED = 10.0
+#: Markov parameters (OKID's, or a pulse test's) date a channel's dead time only where they rise this many
+#: times their noise (for OKID: three standard errors).
+OKID_DATED = 10.0 / 3
 
 
 @dataclass(frozen=True)
@@ -241,12 +242,12 @@ def _fopdt_delay(s: NDArray[np.float64], max_delay: int, noise: float | None = N
 
 def estimate_dead_times(est: MarkovEstimate | OkidEstimate, experiments: Sequence[Experiment], *,
                         max_delay: int | None = None) -> DeadTimes:
-    """Input and output dead times from step tests, or from OKID's Markov parameters of general records.
+    """Input and output dead times from step or pulse tests, or from OKID's Markov parameters of general records.
 
     Each channel's delay ``d_ij`` comes from a first-order-plus-dead-time fit of
-    its step response's early rise: the measured one of a step test, or the sum of OKID's
-    Markov parameters (whose leading ones carry the regression's standard error,
-    ``OkidEstimate.leading_std``, as their noise). A sensor dead time delays every channel of
+    its step response's early rise: the measured one of step tests, else the sum of the
+    Markov parameters (a pulse test's, with their noise; OKID's, whose leading ones carry the
+    regression's standard error, ``OkidEstimate.leading_std``). A sensor dead time delays every channel of
     its output, an actuator's every channel of its input, so the channel delays
     are split as ``output_delay_i = min_j d_ij`` and ``input_delay_j =
     min_i (d_ij - output_delay_i)`` (kept only from 2 samples on, below the
@@ -256,7 +257,7 @@ def estimate_dead_times(est: MarkovEstimate | OkidEstimate, experiments: Sequenc
     Parameters
     ----------
     est : MarkovEstimate or OkidEstimate
-        Built from ``experiments``: step tests, or (OKID) any records.
+        Built from ``experiments``: step or pulse tests, or (OKID) any records.
     max_delay : int, optional
         Largest delay considered (default: a tenth of the record, at most 200).
     """
@@ -265,22 +266,21 @@ def estimate_dead_times(est: MarkovEstimate | OkidEstimate, experiments: Sequenc
     L, p, q = est.h.shape
     max_delay = min(200, L // 10) if max_delay is None else int(max_delay)
     per = [[[] for _ in range(q)] for _ in range(p)]
-    if okid_est is not None:
-        s = np.cumsum(est.h, axis=0)          # the step responses the Markov parameters add up to
-        sig = okid_est.leading_std
+    steps = okid_est is None and all(info.kind == "step" for _, info in est.tests)
+    if not steps:
+        # pulse tests and OKID: the step responses the Markov parameters add up to. The regression's
+        # white-noise standard error understates OKID's leading parameters' error where disturbances are
+        # coloured (a finite ARX is biased there): three times it is their noise
+        s = np.cumsum(est.h, axis=0)
+        sig = 3 * okid_est.leading_std if okid_est is not None else np.asarray(est.noise_std, dtype=float)
         peak = np.abs(est.h[1: max_delay + 1]).max(axis=0, initial=0.0)
         for i in range(p):
             for j in range(q):
-                # a channel whose Markov parameters stay within 10 standard errors of zero is too uncertain
-                # to date (weakly exciting records: a noisy or inverse start reads as a dead time); the
-                # regression's white-noise standard error understates the leading parameters' error where
-                # disturbances are coloured (a finite ARX is biased there): three times it is their noise
-                per[i][j].append(_fopdt_delay(s[:, i, j], max_delay, 3 * sig[i, j])
+                # a channel whose Markov parameters stay near zero is too uncertain to date (weakly exciting
+                # records: a noisy or inverse start reads as a dead time)
+                per[i][j].append(_fopdt_delay(s[:, i, j], max_delay, sig[i, j])
                                  if peak[i, j] >= OKID_DATED * sig[i, j] else float("nan"))
-    for e, (_, info) in zip(experiments, est.tests if okid_est is None else ()):
-        if info.kind != "step":
-            raise ExcitationError(f"{e.source}: dead times are estimated from step tests, or from OKID's "
-                                  "Markov parameters (pass the OkidEstimate) of general records")
+    for e, (_, info) in zip(experiments, est.tests if steps else ()):
         j = info.moving_inputs[0]
         s = (e.y[info.start: info.start + L] - info.y0) / info.amplitude[j]
         for i in range(p):
