@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from erakit import DataError, Experiment, ParameterError, identify, load_model, step_fit
+from erakit import DataError, Experiment, ParameterError, StateSpaceModel, identify, load_model, step_fit
 from erakit.benchmark import cooling_plant, simulate_step_tests
 from erakit.markov import estimate_dead_times, markov_from_experiments
 from erakit.validation import residual_tests
@@ -383,3 +383,38 @@ def test_a_pulse_too_weak_for_the_noise_is_warned_about_with_its_gain_interval()
     assert f"+- {unc['dc_gain_ci95'][1][1]:.2g}" in said[0]
     quiet = identify(simulate_impulse_tests(noise="measurement", level=0.005, seed=1))
     assert not any(w.startswith("the DC gain") for w in quiet.warnings)
+
+
+def _process_steps(rng, *, settling=False, drift=0.0, n=1200):
+    """Step tests (one per input, at t = 100 s, 2 % noise) of a 3-state 2x2 process plant; ``settling``:
+    the plant still relaxes from an earlier move when the record starts; ``drift``: a sensor drift over
+    each record."""
+    plant = StateSpaceModel(np.diag(np.exp(-1 / np.array([25, 60.0, 12.0]))), [[1, 0], [0, 1], [0.5, -0.5]],
+                            [[0.1, 0, 0.2], [0, 0.05, 0.1]], np.zeros((2, 2)), dt=1.0)
+    tests = []
+    for j in range(2):
+        u = np.zeros((n + 300, 2))
+        if settling:
+            u[:300, j] = -1.0
+        u[400:, j] = 1.0
+        y = plant.simulate(u)[300:] + 2.0 + 0.02 * np.abs(plant.dc_gain()).max(axis=1) * rng.standard_normal((n, 2))
+        tests.append(Experiment(np.arange(n) * 1.0, u[300:], y + np.linspace(0, drift, n)[:, None]))
+    return tests, plant
+
+
+@pytest.mark.parametrize("case", ["settling", "drift"])
+def test_step_tests_that_do_not_start_at_rest_or_drift_get_initial_states_or_a_drift(case):
+    # from rest, a model of these tests spends a slow mode on the unsettled start or the drift (settling:
+    # step fit -197 %; a drift of 0.2: -94 %, its slow mode known within a factor of 3 at best); the fits
+    # with each record's initial state and with a drift per record compete, the one without such a mode kept
+    tests, plant = _process_steps(np.random.default_rng(104), settling=case == "settling",
+                                  drift=0.2 if case == "drift" else 0.0)
+    ident = identify(tests)
+    said = ident.model.provenance["operating_point"]
+    assert ("initial state" in said) if case == "settling" else ("linear drift" in said)
+    # the weakest channel (valve -> power here, its gain a fifth of the other's) decides; 6 seeds of each
+    # case gave medians of 82 % (settling) and 92 % (drift)
+    assert step_fit(ident.model, plant).min() > (60.0 if case == "settling" else 80.0)
+    # tests from rest without a drift take neither (the benchmark's path)
+    clean, _ = _process_steps(np.random.default_rng(104))
+    assert "competed" not in identify(clean).model.provenance["operating_point"]

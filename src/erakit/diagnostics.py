@@ -159,7 +159,8 @@ def _record_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo) -> list
         for k, name in enumerate(e.outputs):
             if drift[k] > max(limit[k], 1e-12):
                 out.append(f"{e.source}: {name} drifts by {drift[k]:.3g} during the rest period: the plant was "
-                           "not at rest; wait longer before the step or detrend the record")
+                           "not at rest (the fit weighs an initial state or a drift per record for it, see the "
+                           "operating point); wait longer before the step next time")
     return out
 
 

@@ -22,7 +22,7 @@ from threadpoolctl import threadpool_limits
 from ._progress import stage
 from ._validation import check_choice, check_int
 from ._version import __version__
-from .data import Experiment, Records, TestInfo, analyze_experiment
+from .data import Experiment, Records, TestInfo, analyze_experiment, rest_drift
 from .diagnostics import feedback_inputs, identification_warnings
 from .era import EraResult, era, era_dc, era_step_deficit
 from .exceptions import DataError, ExcitationError, ParameterError
@@ -600,14 +600,34 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     """
     res, ref, notes = _select(problem, real, o, general=general, search_delays=search_delays)
     chosen = problem
+    alts = []
     if general and not problem.initial_states and ref is not None:
-        alt = replace(problem, initial_states=True)
-        a_res, a_ref, a_notes = _select(alt, real, o, general=True, search_delays=search_delays)
-        if a_ref is not None and a_ref.bic() < ref.bic():
+        alts.append(replace(problem, initial_states=True))
+    elif not general and ref is not None and (_rest_moves(problem.records) or _slower_than(ref.model, problem.records)):
+        # a step or pulse test whose rest period moves, or whose fit needs a mode slower than a third of the
+        # record (what a drift looks like to a model without one): the
+        # plant was still settling (its initial state) or a sensor drifts (a drift per record); each is
+        # searched, and BIC decides
+        raw = replace(problem, domain="raw")
+        alts += [replace(raw, initial_states=True)] + ([replace(raw, trend=True)] if o.detrend != "none" else [])
+    # on tests, a slow mode the records leave within a factor of 3 at best (a 95 % interval wider than half
+    # its time constant) is what a drift or an unsettled start looks like to a model without them: where an
+    # alternative explains the records without one, it is preferred; else BIC decides
+    spread = None if general else 0.5
+
+    def rank(r: Refinement, p: FitProblem) -> tuple[bool, float]:
+        return (spread is not None and _undetermined_slow(r, p, spread=spread)), r.bic()
+
+    for alt in alts:
+        a_res, a_ref, a_notes = _select(alt, real, o, general=general, search_delays=search_delays)
+        if a_ref is not None and rank(a_ref, alt) < rank(ref, chosen):
             res, ref, notes, chosen = a_res, a_ref, a_notes, alt
     if ref is None:
         return res, ref, notes
     note = ""
+    if not general and alts:
+        note = ("; a rest period moves or the fit from rest needs a mode slower than a third of the record: "
+                "fits with each record's initial state and with a drift per record competed")
     if o.detrend == "auto" and general and not chosen.trend:
         drifting = replace(chosen, trend=True)
         drift = drifting.weighted(ref.weights).fit(ref.model, budget=o.policy.fit_budget, covariance=True)
@@ -657,12 +677,32 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
         notes
 
 
-def _undetermined_slow(ref: Refinement, problem: FitProblem, share: float = 1 / 3) -> bool:
+def _slower_than(model: StateSpaceModel, records: Records, share: float = 1 / 3) -> bool:
+    """Whether ``model`` has a mode (real or a pair) whose time constant exceeds ``share`` of the longest
+    record."""
+    z = np.abs(model.poles())
+    return bool(z.size and np.any(z >= np.exp(-1.0 / (share * records.longest))))
+
+
+def _rest_moves(records: Records) -> bool:
+    """Whether a step or pulse test's outputs drift over its rest period beyond their noise (the test
+    the warnings make: :func:`~erakit.data.rest_drift`)."""
+    for e, i in records:
+        if i.kind in ("step", "impulse") and i.start >= 20:
+            drift, limit = rest_drift(e.y, i.start)
+            if np.any(drift > np.maximum(limit, 1e-12)):
+                return True
+    return False
+
+
+def _undetermined_slow(ref: Refinement, problem: FitProblem, share: float = 1 / 3, spread: float | None = None) -> bool:
     """Whether ``ref`` has a real mode slower than ``share`` of the longest record whose time constant the
-    records leave undetermined (an unbounded 95 % interval)."""
+    records leave undetermined: an unbounded 95 % interval, or with ``spread`` one wider than ``spread``
+    times the time constant."""
     tau, half = ref.time_constant_interval()
     slow = tau > share * problem.records.longest * ref.model.dt
-    return bool(np.any(slow & ~np.isfinite(half)))
+    loose = ~np.isfinite(half) if spread is None else ~(half < spread * tau)
+    return bool(np.any(slow & loose))
 
 
 def _validation(model: StateSpaceModel, e: Experiment) -> tuple[Experiment, TestInfo, NDArray[np.float64]]:
