@@ -155,6 +155,22 @@ def test_semicolons_with_decimal_commas(tests, clean_score, tmp_path):
         load_recording(paths[0], **IO, decimal=".")
 
 
+@pytest.mark.parametrize("form", ["%d.%m.%Y %H:%M:%S", "%Y/%m/%d %H:%M:%S"])
+def test_logger_timestamps_day_first_with_dots_or_year_first_with_slashes(tests, clean_score, tmp_path, form):
+    # a European logger's export: 01.03.2026 12:00:05, semicolons and decimal commas
+    import datetime
+
+    def stamps(e):
+        t0 = datetime.datetime(2026, 3, 1, 12, 0, 0)
+        return [(t0 + datetime.timedelta(seconds=float(v))).strftime(form) for v in e.time]
+    paths = _files(tmp_path, tests, **{e.source: {"stamps": stamps(e), "sep": ";", "decimal": ","} for e in tests})
+    exps, said = _segments(paths)
+    assert said == [] and [e.dt for e in exps] == [1.0, 1.0]
+    assert exps[0].notes == ("starts 2026-03-01 12:00:00",)
+    np.testing.assert_allclose(exps[0].time, tests[0].time)
+    assert abs(_score(exps) - clean_score) < 1e-6
+
+
 def test_parquet_and_dataframe_with_a_datetime_index(tests, clean_score, tmp_path):
     pd = pytest.importorskip("pandas")
     frames, paths = [], []
@@ -185,7 +201,10 @@ def test_parquet_and_dataframe_with_a_datetime_index(tests, clean_score, tmp_pat
     ("time,valve,speed,superheat,power\n0,40,55,8,1500\n1,40,55,8,1e400\n", "row 3, column 'power' is infinite"),
     ("time,valve,valve,speed,superheat,power\n0,40,40,55,8,1500\n", "names column 'valve' 2 times"),
     ("time,valve,speed,superheat,power\nnoon,40,55,8,1500\n1pm,40,55,8,1500\n",
-     "holds neither seconds nor ISO 8601 timestamps"),
+     "holds neither seconds nor timestamps erakit reads"),
+    # day or month first with slashes cannot be told apart: not guessed
+    ("time,valve,speed,superheat,power\n01/03/2026 12:00:00,40,55,8,1500\n01/03/2026 12:00:01,40,55,8,1500\n",
+     "holds neither seconds nor timestamps erakit reads .e.g. '01/03/2026 12:00:00'.*01.03.2026 12:00:05"),
     ("time,valve,speed,superheat,power\n2026-03-01T12:00:00+01:00,40,55,8,1500\n2026-03-01T12:00:01,40,55,8,1500\n",
      "some with a zone"),
     ("time,valve,speed,superheat,power\n,40,55,8,1500\n1,40,55,8,1500\n", "row 2 has no time"),

@@ -31,6 +31,10 @@ MAX_HEADER_BYTES = 2 ** 16
 MAX_ROW_BYTES = 2 ** 23
 #: Largest magnitude of a value: beyond it no sensor reads, and arithmetic on it overflows.
 MAX_VALUE = 1e150
+#: Timestamps read beside ISO 8601: the forms loggers write that cannot be misread (day first with dots,
+#: as European loggers write them; year first with slashes). Day or month first with slashes is ambiguous
+#: and is not guessed.
+TIMESTAMP_FORMATS = ("%d.%m.%Y %H:%M:%S", "%d.%m.%Y %H:%M", "%Y/%m/%d %H:%M:%S", "%Y/%m/%d %H:%M")
 #: Delimiters recognised in a header line, in order of preference on a tie.
 DELIMITERS = (",", ";", "\t")
 
@@ -222,7 +226,8 @@ def read_csv(path: str | os.PathLike[str], columns: Sequence[str], time: str, *,
             parse_options=pcsv.ParseOptions(delimiter=delimiter),
             convert_options=pcsv.ConvertOptions(include_columns=[keys[index[n]] for n in wanted],
                                                  column_types=types, decimal_point=decimal,
-                                                 strings_can_be_null=True),
+                                                 strings_can_be_null=True,
+                                                 timestamp_parsers=[pcsv.ISO8601, *TIMESTAMP_FORMATS]),
             # the system allocator gives the parse buffers back for the arrays that follow
             memory_pool=pa.system_memory_pool())
     except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError) as exc:
@@ -355,7 +360,7 @@ def _table(tcol: Any, label: str, cols: dict[str, Any], columns: Sequence[str], 
         sample = next((v for v in text if v is not None and not number(v)), "")
         mixed = " (some with a zone, some without?)" if re.search(r"\d[T ]\d.*([+-]\d\d:?\d\d|Z)$", str(sample)) \
             else ""
-        raise DataError(f"{source}: the time column {label} holds neither seconds nor ISO 8601 timestamps "
-                        f"(e.g. {str(sample)[:40]!r}){mixed}; write times as seconds or as "
-                        "2026-03-01 12:00:05 / 2026-03-01T12:00:05+01:00")
+        raise DataError(f"{source}: the time column {label} holds neither seconds nor timestamps erakit reads "
+                        f"(e.g. {str(sample)[:40]!r}){mixed}; write times as seconds, as ISO 8601 "
+                        "(2026-03-01 12:00:05 / 2026-03-01T12:00:05+01:00) or as 01.03.2026 12:00:05")
     return Table(np.asarray(seconds, dtype=float), stamps, values, tuple(columns), source, first_row, zone)

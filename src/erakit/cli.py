@@ -205,8 +205,8 @@ def _build() -> _Parser:
 
 def _add_reading_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--time", default="time",
-                   help="time column: seconds or ISO 8601 timestamps such as 2026-03-01 12:00:05[+01:00] "
-                        "(default 'time')")
+                   help="time column: seconds or timestamps such as 2026-03-01 12:00:05[+01:00] (ISO 8601), "
+                        "01.03.2026 12:00:05 or 2026/03/01 12:00:05 (default 'time')")
     p.add_argument("--delimiter", help="CSV delimiter (default: detected from the header: , ; or tab)")
     p.add_argument("--decimal", choices=[".", ","], help="decimal sign (default: detected; ',' with ';' files)")
 

@@ -221,7 +221,8 @@ def load_recording(source: str | os.PathLike[str] | Any, *, inputs: Sequence[str
     """Load a record as plant loggers write it: CSV, Parquet or a pandas DataFrame.
 
     The time is seconds or ISO 8601 timestamps (``2026-03-01 12:00:05``, with or without
-    a zone such as ``+01:00`` or ``Z``); the sample time is the typical interval. Rows
+    a zone such as ``+01:00`` or ``Z``), or ``01.03.2026 12:00:05`` or ``2026/03/01 12:00:05``
+    (forms that cannot mix up day and month); the sample time is the typical interval. Rows
     with an empty or NaN cell among the named columns, and intervals longer than
     ``GAP_FACTOR`` typical ones (missing rows), are gaps: they split the record into
     segments, identified as separate experiments of the same plant (each with its own
@@ -403,7 +404,7 @@ def load_csv(path: str | os.PathLike[str], *, inputs: Sequence[str], outputs: Se
         Column names of the inputs and outputs, in the order the model will use
         (``outputs`` may be empty, e.g. to simulate a model on recorded inputs).
     time : str
-        Name of the time column (seconds or ISO 8601 timestamps).
+        Name of the time column (seconds or timestamps, see :func:`load_recording`).
     delimiter, decimal : str, optional
         Override the detected delimiter and decimal sign.
 
