@@ -189,10 +189,14 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
     sections.append(("modes", "Modes", _modes_table(model, ident)))
     rows = [[n, "input", f"{d:g}", f"{d / model.dt:g}"] for n, d in zip(model.inputs, model.input_delay_s)]
     rows += [[n, "output", f"{d:g}", f"{d / model.dt:g}"] for n, d in zip(model.outputs, model.output_delay_s)]
+    kinds = {t.kind for t in ident.tests}
+    source = ("the step tests" if kinds == {"step"} else "OKID's Markov parameters of the records" if "general" in kinds
+              else "the tests' Markov parameters")
+    how = (f"Estimated from {source} (first-order-plus-dead-time fits of each channel's rise, split into sensor "
+           "and actuator delays, then settled by likelihood)" if ident.options.dead_times else
+           "Not estimated (dead times off)")
     sections.append(("dead-times", "Dead times", _table(["signal", "side", "dead time [s]", "samples"], rows, left=2) +
-                     "<p class=\"note\">Estimated from the step tests (first-order-plus-dead-time fits of each "
-                     "channel's rise, split into sensor and actuator delays, then settled by likelihood). The model "
-                     "carries them instead of spending states on them.</p>"))
+                     f"<p class=\"note\">{how}. The model carries them instead of spending states on them.</p>"))
     # model vs data
     mv = []
     for k, (e, t, fits) in enumerate(zip(ident.experiments, ident.tests, ident.fits)):
