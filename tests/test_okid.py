@@ -122,6 +122,10 @@ def test_dead_times_of_a_general_record_from_okid_markov_parameters():
     # each channel's delay from its step response (the Markov parameters summed): within a sample
     channel = found.output_delay[:, None] + found.input_delay[None, :]
     assert np.all(np.abs(channel - np.array([[3, 3], [7, 7]])) <= 1), found
+    # an estimate without the regression's standard errors (built by hand) dates nothing, and says so
+    from dataclasses import replace
+    bare = estimate_dead_times(replace(okid(recs.experiments, recs.tests), leading_std=None), recs.experiments)
+    assert not bare.output_delay.any() and np.isnan(bare.channel).all()
     # staggered steps excite OKID weakly: Markov parameters within a few standard errors of zero, an
     # inverse start on valve -> power; they date nothing (undated, seed 5 read a 16-sample dead time)
     stag = simulate_staggered_test(level=0.02, seed=5)

@@ -605,9 +605,8 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
         alts.append(replace(problem, initial_states=True))
     elif not general and ref is not None and (_rest_moves(problem.records) or _slower_than(ref.model, problem.records)):
         # a step or pulse test whose rest period moves, or whose fit needs a mode slower than a third of the
-        # record (what a drift looks like to a model without one): the
-        # plant was still settling (its initial state) or a sensor drifts (a drift per record); each is
-        # searched, and BIC decides
+        # record (what a drift looks like to a model without one): the plant was still settling (its initial
+        # state) or a sensor drifts (a drift per record); each is searched
         raw = replace(problem, domain="raw")
         alts += [replace(raw, initial_states=True)] + ([replace(raw, trend=True)] if o.detrend != "none" else [])
     # on tests, a slow mode the records leave within a factor of 3 at best (a 95 % interval wider than half

@@ -177,12 +177,12 @@ def step_deficit(est: MarkovEstimate, experiments: Sequence[Experiment]) -> NDAr
 
 #: Markov parameters (OKID's, or a pulse test's) date a channel's dead time only where they rise this many
 #: times their noise (for OKID: three standard errors).
-OKID_DATED = 10.0 / 3
+MARKOV_DATED = 10.0 / 3
 
 
 @dataclass(frozen=True)
 class DeadTimes:
-    """Dead times estimated from step tests, in samples.
+    """Dead times estimated from step or pulse tests or OKID's Markov parameters, in samples.
 
     Attributes
     ----------
@@ -272,14 +272,17 @@ def estimate_dead_times(est: MarkovEstimate | OkidEstimate, experiments: Sequenc
         # white-noise standard error understates OKID's leading parameters' error where disturbances are
         # coloured (a finite ARX is biased there): three times it is their noise
         s = np.cumsum(est.h, axis=0)
-        sig = 3 * okid_est.leading_std if okid_est is not None else np.asarray(est.noise_std, dtype=float)
+        if okid_est is None:
+            sig = np.asarray(est.noise_std, dtype=float)
+        else:   # an estimate without the standard errors (not from okid()) dates nothing
+            sig = 3 * okid_est.leading_std if okid_est.leading_std is not None else np.full((p, q), np.inf)
         peak = np.abs(est.h[1: max_delay + 1]).max(axis=0, initial=0.0)
         for i in range(p):
             for j in range(q):
                 # a channel whose Markov parameters stay near zero is too uncertain to date (weakly exciting
                 # records: a noisy or inverse start reads as a dead time)
                 per[i][j].append(_fopdt_delay(s[:, i, j], max_delay, sig[i, j])
-                                 if peak[i, j] >= OKID_DATED * sig[i, j] else float("nan"))
+                                 if peak[i, j] >= MARKOV_DATED * sig[i, j] else float("nan"))
     for e, (_, info) in zip(experiments, est.tests if steps else ()):
         j = info.moving_inputs[0]
         s = (e.y[info.start: info.start + L] - info.y0) / info.amplitude[j]
