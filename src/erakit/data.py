@@ -27,7 +27,7 @@ from ._validation import as_matrix, check_names, write_atomic
 from .exceptions import DataError, ExcitationError, ParameterError
 
 __all__ = ["Experiment", "Recording", "Records", "TestInfo", "analyze_experiment", "load_csv", "load_recording",
-           "load_recordings", "rest_drift", "TEST_KINDS"]
+           "load_recordings", "rest_drift", "rest_moving", "TEST_KINDS"]
 
 #: The kinds of test :func:`analyze_experiment` recognises.
 TEST_KINDS = ("step", "impulse", "general")
@@ -647,6 +647,19 @@ def rest_drift(y: NDArray[np.float64], start: int) -> tuple[NDArray[np.float64],
     t = np.arange(start) - (start - 1) / 2
     drift = np.abs((t @ (rest - rest.mean(axis=0))) / (t @ t)) * start
     return drift, 6 * diff_noise_std(y, axis=0) / np.sqrt(start / 12)
+
+
+#: A test's rest period is checked for a drift from this many samples on (fewer tell too little).
+REST_CHECKED = 20
+
+
+def rest_moving(y: NDArray[np.float64], start: int) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+    """Per output, whether it drifts over a test's rest period (its first ``start`` samples) beyond its
+    noise (:func:`rest_drift`; nothing is checked below ``REST_CHECKED`` samples), and the drift."""
+    if start < REST_CHECKED:
+        return np.zeros(y.shape[1], dtype=bool), np.zeros(y.shape[1])
+    drift, limit = rest_drift(y, start)
+    return drift > np.maximum(limit, 1e-12), drift
 
 
 def _at_rest(y: NDArray[np.float64], start: int) -> bool:

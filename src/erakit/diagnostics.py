@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ._numerics import diff_noise_std
-from .data import Experiment, Records, TestInfo, rest_drift
+from .data import Experiment, Records, TestInfo, rest_moving
 from .era import EraResult
 from .markov import MarkovEstimate
 from .models import StateSpaceModel
@@ -154,13 +154,12 @@ def _record_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo) -> list
                        "clipping; keep the test inside the sensor's and the plant's range")
     if i.kind == "step":
         out += _step_warnings(model, e, i, noise)
-    if rested and i.start >= 20:
-        drift, limit = rest_drift(y, i.start)
-        for k, name in enumerate(e.outputs):
-            if drift[k] > max(limit[k], 1e-12):
-                out.append(f"{e.source}: {name} drifts by {drift[k]:.3g} during the rest period: the plant was "
-                           "not at rest (the fit weighs an initial state or a drift per record for it, see the "
-                           "operating point); wait longer before the step next time")
+    if rested:
+        moving, drift = rest_moving(y, i.start)
+        for k in np.flatnonzero(moving):
+            out.append(f"{e.source}: {e.outputs[k]} drifts by {drift[k]:.3g} during the rest period: the plant "
+                       "was not at rest (the fit weighs an initial state or a drift per record for it, see the "
+                       "operating point); wait longer before the step next time")
     return out
 
 

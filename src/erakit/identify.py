@@ -22,7 +22,7 @@ from threadpoolctl import threadpool_limits
 from ._progress import stage
 from ._validation import check_choice, check_int
 from ._version import __version__
-from .data import Experiment, Records, TestInfo, analyze_experiment, rest_drift
+from .data import Experiment, Records, TestInfo, analyze_experiment, rest_moving
 from .diagnostics import feedback_inputs, identification_warnings
 from .era import EraResult, era, era_dc, era_step_deficit
 from .exceptions import DataError, ExcitationError, ParameterError
@@ -684,14 +684,9 @@ def _slower_than(model: StateSpaceModel, records: Records, share: float = 1 / 3)
 
 
 def _rest_moves(records: Records) -> bool:
-    """Whether a step or pulse test's outputs drift over its rest period beyond their noise (the test
-    the warnings make: :func:`~erakit.data.rest_drift`)."""
-    for e, i in records:
-        if i.kind in ("step", "impulse") and i.start >= 20:
-            drift, limit = rest_drift(e.y, i.start)
-            if np.any(drift > np.maximum(limit, 1e-12)):
-                return True
-    return False
+    """Whether a step or pulse test's outputs drift over its rest period beyond their noise (the check
+    the warnings make: :func:`~erakit.data.rest_moving`)."""
+    return any(i.kind in ("step", "impulse") and rest_moving(e.y, i.start)[0].any() for e, i in records)
 
 
 def _undetermined_slow(ref: Refinement, problem: FitProblem, share: float = 1 / 3, spread: float | None = None) -> bool:
