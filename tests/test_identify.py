@@ -418,3 +418,26 @@ def test_step_tests_that_do_not_start_at_rest_or_drift_get_initial_states_or_a_d
     # tests from rest without a drift take neither (the benchmark's path)
     clean, _ = _process_steps(np.random.default_rng(104))
     assert "competed" not in identify(clean).model.provenance["operating_point"]
+
+
+def test_step_tests_under_a_slow_disturbance_are_fitted_with_its_autoregression():
+    # AR(0.9) noise on both outputs (a room temperature wandering: 1.2 K and 7 W about the step
+    # responses of 11 K and 68-110 W). A white-noise fit weighs the disturbance as dynamics and its BIC
+    # counts every correlated sample: -280 % (a channel dropped). The autoregression, re-estimated on the
+    # whitened fit (Clarke's iteration), gives 59-62 % on 3 seeds; the truth, fitted with its noise
+    # model, about 65 %
+    from scipy.signal import lfilter
+    truth = cooling_plant(dt=1.0)
+    rng = np.random.default_rng(50)
+    tests = [Experiment(e.time, e.u, e.y + lfilter([1.0], [1, -0.9], rng.normal(size=e.y.shape), axis=0)
+                        * 0.3 * np.array([1.2, 7.0]), inputs=e.inputs, outputs=e.outputs)
+             for e in simulate_step_tests(noise="none")]
+    ident = identify(tests)
+    white = identify(tests, noise_model="none")
+    ar = ident.model.provenance["noise_autoregression"]
+    assert [len(c) for c in ar] == [2, 2] and all(abs(c[1] + 0.9) < 0.05 for c in ar)
+    assert "autoregression" in ident.summary() and "noise_autoregression" not in white.model.provenance
+    fit, fit_white = step_fit(ident.model, truth, duration_s=300.0).min(), step_fit(white.model, truth, duration_s=300.0).min()
+    assert fit > 50.0 and fit > fit_white + 50.0
+    # the residual tests see the innovations the fit took them for
+    assert ident.residuals.white.all() and not white.residuals.white.all()

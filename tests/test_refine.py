@@ -86,9 +86,9 @@ def test_measurement_noise_steps_take_the_deficit_path(plant_d):
     assert step_fit(ident.model, plant_d).min() > 90.0
 
 
-def _simulator_case(raw, general, delays=True):
+def _simulator_case(raw, general, delays=True, white=None):
     """Two records of a 2x2 model with a real mode, a pair, D and dead times (step or random inputs;
-    ``general="mixed"``: one of each)."""
+    ``general="mixed"``: one of each); ``white``: each output's whitening filter."""
     from erakit._modal import layout_from
     from erakit._simulator import Simulator
 
@@ -110,7 +110,7 @@ def _simulator_case(raw, general, delays=True):
     lay, th, _ = layout_from(m, np.array([[True, False], [False, False]]), 2)
     if raw:
         th = np.concatenate([th, [1.0, -2.0, 1.0, -2.0]])
-    return Simulator(lay, us, ys, m.input_delay, m.output_delay, raw), th
+    return Simulator(lay, us, ys, m.input_delay, m.output_delay, raw, white=white), th
 
 
 @pytest.mark.parametrize("raw", [True, False])
@@ -121,6 +121,63 @@ def test_simulator_reproduces_the_model_and_its_jacobian(raw, general, delays):
     # the modal parameters of the true model (and its offsets): the records are reproduced exactly
     assert np.abs(sim.residuals(th)).max() < 1e-10
     _assert_jacobian(sim, th + 0.01)
+
+
+def _exact_whitening(c, r):
+    """``r`` whitened by the inverse Cholesky factor of the full covariance of the autoregression ``c``
+    (autocovariances from its impulse response), independently of the simulator's filter-and-start."""
+    from scipy.linalg import cholesky, solve_triangular, toeplitz
+    from scipy.signal import lfilter
+    h = lfilter([1.0], c, np.r_[1.0, np.zeros(4999)])
+    gamma = np.array([h[: h.size - j] @ h[j:] for j in range(r.size)])
+    L = cholesky(toeplitz(gamma), lower=True)
+    return solve_triangular(L, r, lower=True), 2 * np.sum(np.log(np.diag(L)))
+
+
+@pytest.mark.parametrize("general", [True, False])
+def test_whitened_simulator_is_the_exact_likelihood_of_autoregressive_noise(general):
+    white = [np.array([1.0, -0.9]), np.array([1.0, -1.2, 0.5])]
+    plain, th = _simulator_case(True, general)
+    sim, _ = _simulator_case(True, general, white=white)
+    at = th + 0.01
+    # each output's residuals through the inverse Cholesky factor of its noise's covariance, record by
+    # record: the exact Gaussian likelihood's whitening (log det included)
+    parts = [[_exact_whitening(c, r[a]) for a, c in enumerate(white)] for r in plain.split(plain.residuals(at))]
+    expect = np.hstack([np.vstack([w for w, _ in rec]) for rec in parts])
+    assert np.abs(sim.residuals(at) - expect).max() < 1e-9
+    assert np.allclose(sim.white_log_det, np.sum([[ld for _, ld in rec] for rec in parts], axis=0), atol=1e-9)
+    assert np.abs(sim.residuals(th)).max() < 1e-10       # the true model stays exact
+    _assert_jacobian(sim, at)
+
+
+def test_noise_autoregression_finds_the_colour_and_leaves_white_noise_white():
+    from scipy.signal import lfilter
+
+    from erakit.refine import noise_autoregression
+    rng = np.random.default_rng(3)
+    # two records; output 0 an AR(2), output 1 white: the order and coefficients of output 0 within their
+    # sampling error (std about 1/sqrt(N) = 0.014), output 1 left white
+    recs = []
+    for n in (3000, 2000):
+        e = rng.standard_normal((2, n))
+        recs.append(np.vstack([lfilter([1.0], [1.0, -1.5, 0.7], e[0]), e[1]]))
+    filters, gain = noise_autoregression(recs)
+    assert filters[0].size == 3 and np.abs(filters[0] - [1.0, -1.5, 0.7]).max() < 0.05
+    assert filters[1].tolist() == [1.0] and gain[1] < 10.0 and gain[0] > 1000.0
+
+
+def test_unit_root_statistic_tells_a_random_walk_from_a_slow_autoregression():
+    from scipy.signal import lfilter
+
+    from erakit.refine import unit_root_t
+    rng = np.random.default_rng(5)
+    # two records of 1,500 samples per output: a random walk (the Dickey-Fuller t-value is then above its
+    # 1 % critical value -3.43 but for a few % of the draws: 5 of 200 seeds) and an AR(1) of 0.95 (-9 here)
+    walk = [np.cumsum(rng.standard_normal((1, 1500)), axis=1) for _ in range(2)]
+    ar = [lfilter([1.0], [1, -0.95], rng.standard_normal((1, 2500)), axis=1)[:, 1000:] for _ in range(2)]
+    assert unit_root_t(walk, [0])[0] > -3.43
+    assert unit_root_t(ar, [0])[0] < -5.0
+    assert unit_root_t(ar, [2])[0] < -4.0          # augmented by lagged differences it needs none of
 
 
 def _assert_jacobian(sim, at, skip=()):

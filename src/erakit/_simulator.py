@@ -16,12 +16,12 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import signal
+from scipy import linalg, signal
 
 from ._modal import Layout, modes
 from ._numerics import diff_noise_std, inverse_normal, least_squares_rows, levenberg_marquardt
 
-__all__ = ["Response", "SETTLE_TOL", "Simulator", "alike", "input_changes", "linear_columns", "parameter_covariance",
+__all__ = ["Response", "SETTLE_TOL", "Simulator", "alike", "ar_start", "input_changes", "linear_columns", "parameter_covariance",
            "pooled_weights", "project", "record_rms", "rest_states", "row_weights", "settled_tails", "solve",
            "start_states", "weigh"]
 
@@ -138,16 +138,30 @@ class Simulator:
     ``sum (y_k - mean)^2 + m (mean - model)^2``: one row, scaled by ``sqrt(m)`` in the data and in
     every regressor (:meth:`fitted`), plus a constant (:meth:`tail_cost`), exactly, while every mode
     decays within ``window`` samples (:meth:`settled`).
+
+    ``white`` (coloured noise): per output the coefficients ``[1, -a_1, .., -a_k]`` of a stationary
+    autoregression ``A_a(q) v_a = e_a`` of its noise. Every fitted row of output a, data and regressors
+    alike, is then whitened within each record (:meth:`whiten`): from row k on by the filter
+    ``A_a(q)``, the first k rows by the inverse Cholesky factor of their stationary covariance
+    (:func:`ar_start`). The residuals are then the innovations, and the least squares plus each
+    record's ``log det`` of that covariance (:attr:`white_log_det`) is the exact Gaussian likelihood of
+    an output-error plant with that noise. Not with compressed tails (a filtered tail is no longer
+    one row).
     """
 
     def __init__(self, lay: Layout, dus, ys, din, dout, raw: bool,
-                 tails: Sequence[tuple[int, NDArray[np.float64]]] | None = None, window: int | None = None):
+                 tails: Sequence[tuple[int, NDArray[np.float64]]] | None = None, window: int | None = None,
+                 white: Sequence[NDArray[np.float64]] | None = None):
         self.lay, self.raw, self.window = lay, raw, window if tails is not None else None
         p, q = lay.p, lay.q
         self.responses = [Response(du) for du in dus]
         sizes = [du.shape[0] for du in dus]
         if tails is not None and not raw:
             raise ValueError("settled tails are compressed in the raw records only")
+        if tails is not None and white is not None:
+            raise ValueError("settled tails are not compressed where the noise is whitened")
+        # only filters that do something (an empty autoregression leaves its output as it is)
+        self.white = None if white is None or all(len(c) <= 1 for c in white) else [np.asarray(c, float) for c in white]
         mult = [1 if tails is None else int(tails[e][0]) for e in range(len(dus))]
         self.tail_ss = np.array([np.zeros(p) if tails is None else np.asarray(tails[e][1], float)
                                  for e in range(len(dus))]).reshape(len(dus), p)
@@ -181,8 +195,15 @@ class Simulator:
                            for a in range(p)]
         # differencing within records: the difference across a record boundary is dropped
         self.keep = None if raw else np.setdiff1d(np.arange(self.n_rows - 1), start[1:-1] - 1)
-        self.Y = self.fitted(np.concatenate(ys, axis=0).T)              # (p, fitted rows)
         self.sizes = [n if raw else n - 1 for n in sizes]
+        # whitening: each record's fitted rows, its first k through their covariance's factor
+        self.fit_starts = np.cumsum([0] + self.sizes)
+        self._white_start = None if self.white is None else [ar_start(c) for c in self.white]
+        if self.white is not None and min(self.sizes) <= max(len(c) for c in self.white):
+            raise ValueError("a record is shorter than its whitening filter")
+        self.Y = self.fitted(np.concatenate(ys, axis=0).T)              # (p, fitted rows)
+        if self.white is not None:
+            self.Y = np.array([self.whiten(self.Y[a], a) for a in range(p)])
         if not raw:
             self.full_sizes, self.n_full = self.sizes, int(sum(self.sizes))
         self.lin_cols = linear_columns(lay, len(dus) if raw else 0)
@@ -199,7 +220,7 @@ class Simulator:
             if lay.trend:   # a drift per record: its time from the record's middle, in record lengths
                 cols += [np.concatenate([(np.arange(n) - (n - 1) / 2) / n if e == f else np.zeros(n)
                                          for f, n in enumerate(sizes)]) for e in range(len(dus))]
-            self.const.append(self.fitted(np.array(cols).reshape(-1, self.n_rows)))
+            self.const.append(self.whiten(self.fitted(np.array(cols).reshape(-1, self.n_rows)), a))
         real = [i for i, k in enumerate(lay.kinds) if k == "real"]
         pair = [i for i, k in enumerate(lay.kinds) if k == "pair"]
         seq = np.cumsum([0] + [2 if k == "real" else 4 for k in lay.kinds])[:-1]
@@ -225,6 +246,27 @@ class Simulator:
         if self.row_scale is not None:
             return x * self.row_scale
         return x if self.keep is None else np.diff(x, axis=-1)[..., self.keep]
+
+    def whiten(self, x: NDArray[np.float64], a: int) -> NDArray[np.float64]:
+        """Fitted rows (last axis) of output ``a``'s data or regressors whitened within each record
+        (unchanged without a filter)."""
+        if self.white is None or self.white[a].size <= 1:
+            return x
+        c, (start, _) = self.white[a], self._white_start[a]
+        k = c.size - 1
+        out = np.empty_like(x)
+        for s0, s1 in zip(self.fit_starts[:-1], self.fit_starts[1:]):
+            out[..., s0:s1] = signal.lfilter(c, [1.0], x[..., s0:s1], axis=-1)
+            out[..., s0: s0 + k] = x[..., s0: s0 + k] @ start.T
+        return out
+
+    @property
+    def white_log_det(self) -> NDArray[np.float64]:
+        """Per output, the records' sum of ``log det`` of their first rows' stationary covariance (in
+        units of the innovations' variance): the exact likelihood's term beside the whitened squares."""
+        if self.white is None:
+            return np.zeros(self.lay.p)
+        return np.array([ld for _, ld in self._white_start]) * len(self.responses)
 
     def tail_cost(self, scale: NDArray[np.float64]) -> float:
         """The settled tails' sum of squares about their means, weighted by ``scale`` (n_exp, p): the
@@ -378,7 +420,8 @@ class Simulator:
             M[:, self.p_pos] = 2 * w.real
             M[:, self.p_pos + 1] = -2 * w.imag
         M = self.fitted(M)
-        return [np.vstack([M[min(a, M.shape[0] - 1), self.lin_rows[a]], self.const[a]]) for a in range(p)]
+        return [np.vstack([self.whiten(M[min(a, M.shape[0] - 1), self.lin_rows[a]], a), self.const[a]])
+                for a in range(p)]
 
     def nonlinear(self, th, cols: NDArray[np.int64]) -> NDArray[np.float64]:
         """``d model / d theta[cols]`` for modal columns ``cols`` (poles, input vectors): (len(cols), p, rows)."""
@@ -417,7 +460,10 @@ class Simulator:
                 cx = cp.T[:, None, :, None] * (X[:, self.p_seq] + 1j * X[:, self.p_seq + 1]).transpose(1, 2, 0, 3)
                 G[jb] = 2 * cx.real
                 G[jb + q] = -2 * cx.imag
-        return self.fitted(G.rows)
+        out = self.fitted(G.rows)
+        if self.white is not None:
+            return np.stack([self.whiten(out[:, a], a) for a in range(p)], axis=1)
+        return out
 
     def _x0_columns(self, G, c, seq, off, pair) -> None:
         """``d model / d x0`` into ``G``: the mode's output vector ``c`` (modes, p) times its free response
@@ -448,6 +494,23 @@ class Simulator:
     def split(self, r: NDArray[np.float64]) -> list[NDArray[np.float64]]:
         """Stacked rows (last axis) -> one array per record."""
         return np.split(r, np.cumsum(self.sizes)[:-1], axis=-1)
+
+
+def ar_start(c: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+    """For the stationary autoregression ``[1, -a_1, .., -a_k]`` with unit innovations, the inverse
+    Cholesky factor of the covariance of k consecutive samples (whitens a record's first k rows,
+    which lack the history the filter needs) and its covariance's ``log det``."""
+    k = len(c) - 1
+    if k == 0:
+        return np.zeros((0, 0)), 0.0
+    F = np.zeros((k, k))
+    F[0] = -np.asarray(c[1:], float)
+    F[1:, :-1] = np.eye(k - 1)
+    E = np.zeros((k, k))
+    E[0, 0] = 1.0
+    P = linalg.solve_discrete_lyapunov(F, E)
+    L = np.linalg.cholesky((P + P.T) / 2)
+    return linalg.solve_triangular(L, np.eye(k), lower=True), float(2 * np.sum(np.log(np.diag(L))))
 
 
 class _Rows:

@@ -92,7 +92,8 @@ def _add_identify_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise-model", default="auto", choices=NOISE_MODELS,
                    help="general records: white measurement noise (none); the plant fitted with the "
                         "innovations form's noise model by prediction error (innovations); or that where a loop "
-                        "looks closed, else the output-error plant with its own noise gain, by BIC (default auto)")
+                        "looks closed, else the output-error plant with its own noise gain, by BIC; step and pulse "
+                        "tests: white noise (none), or by BIC an autoregression of each output's noise (default auto)")
 
 
 def _identify_options(args: argparse.Namespace) -> IdentifyOptions:

@@ -30,7 +30,7 @@ from .hankel import SvdCache
 from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, fit_domain, markov_from_experiments,
                      markov_noise_std, noise_domain, okid, remove_dead_times, step_deficit)
 from .models import StateSpaceModel
-from .refine import FitProblem, Refinement
+from .refine import AR_MAX_ORDER, AR_MIN_GAIN, FitProblem, Refinement, noise_autoregression, record_residuals, unit_root_t
 from .search import SearchPolicy, compete_channels, fit_noise_model, scan_orders, walk_dead_times
 from .validation import ResidualTests, compare, fit_percent, residual_tests
 
@@ -60,6 +60,18 @@ OKID_EXACT = 1e-8
 #: on measured records with coloured disturbances, searches with every freedom pick what the white-noise
 #: likelihood overrates).
 DRIFT_REDO = 0.1
+
+#: Coloured errors on step and pulse tests (:func:`_whitened`): rounds of re-estimating the noise
+#: autoregression on the whitened fit's residuals, and the change of its coefficients that ends them.
+WHITEN_ROUNDS = 3
+WHITEN_SETTLED = 0.01
+#: A change of the noise autoregression beyond this between rounds redoes the search with it, not just the fit.
+WHITEN_RESEARCH = 0.02
+#: A differenced fit stays where its errors on the raw records look a random walk on every output: the
+#: augmented Dickey-Fuller t-value (:func:`~erakit.refine.unit_root_t`) above its 1 % critical value, or
+#: an autoregression whose ``A(1) = 1 - sum a_i`` is within ``UNIT_ROOT_GAP`` of a random walk's 0.
+UNIT_ROOT_T = -3.43
+UNIT_ROOT_GAP = 0.01
 
 
 @dataclass(frozen=True)
@@ -115,7 +127,9 @@ class IdentifyOptions:
         biased there) and BIC prefers it; on open-loop records the
         output-error plant (consistent, it simulates best) with its own noise model beside it (the
         gain ``K`` fitted with the plant held) where that lowers BIC. Step and impulse tests keep the
-        output-error fit.
+        output-error plant; with ``"auto"``, where its errors are correlated (or the tests were fitted
+        differenced), with an autoregression of each output's noise where BIC prefers it (the model's
+        provenance then has ``noise_autoregression``).
     policy : SearchPolicy
         Budgets and margins of the model-selection searches (:mod:`erakit.search`).
 
@@ -255,6 +269,9 @@ class Identification:
                    "its gain K fitted by prediction error for the output-error plant")
             lines.append(f"noise model: innovations form x+ = A x + B u + K e, y = C x + D u + e, {how}; "
                          "innovations std " + ", ".join(f"{n} {v:.4g}" for n, v in zip(self.model.outputs, std)))
+        if "noise_autoregression" in self.model.provenance and self.refinement is not None:
+            lines.append(f"noise model: {self.model.provenance['noise_model']}; innovations std "
+                         + ", ".join(f"{n} {v:.4g}" for n, v in zip(self.model.outputs, self.refinement.noise_std)))
         lines.append(str(self.model.modes()))
         unc = self.model.uncertainty
         chans = unc.get("time_constant_channels") or []
@@ -392,7 +409,8 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
     fits = np.array([fit_percent(e.y, _record_simulation(model, e, i, refinement, k))
                      for k, (e, i) in enumerate(records)])
     resid = residual_tests(model, records.experiments, [(i.u0, i.y0) for i in records.tests],
-                           domain=refinement.domain if refinement is not None else "raw")
+                           domain=refinement.domain if refinement is not None else "raw",
+                           whitening=refinement.whitening if refinement is not None else None)
     held = tuple(_validation(model, e) for e in validate)
     warnings = tuple(identification_warnings(model, res, est_raw, records, resid, fits, feedback) + notes)
     gain = _observer_gain(model, okid_est) if okid_est is not None and model.n_states else None
@@ -623,6 +641,11 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
             res, ref, notes, chosen = a_res, a_ref, a_notes, alt
     if ref is None:
         return res, ref, notes
+    white_note = ""
+    if not general and o.noise_model != "none":
+        # after the records' own levels (an unsettled start, a drift): what they leave coloured is noise
+        res, ref, notes, chosen = _whitened(chosen, real, o, (res, ref, notes), search_delays)
+        white_note = notes.pop() if chosen.whitening is not None else ""
     note = ""
     if not general and alts:
         note = ("; a rest period moves or the fit from rest needs a mode slower than a third of the record: "
@@ -668,12 +691,79 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
             res = replace(res, order=replace(res.order, order=final.model.n_states, rule="bic", reason=reason))
             ref = replace(final, model=final.model.replace(uncertainty=final.uncertainty(), provenance={
                 **final.model.provenance, "order_rule": "bic", "order_reason": reason}))
+    if chosen.whitening is not None:
+        # the comparison with white noise, which _whitened left last among the notes
+        orders = [len(c) - 1 for c in chosen.whitening]
+        ref = replace(ref, model=ref.model.replace(provenance={
+            **ref.model.provenance, "noise_autoregression": [np.asarray(c).tolist() for c in chosen.whitening],
+            "noise_model": f"coloured: an autoregression per output (orders {orders}) whitens the output-error "
+                           f"plant's errors, fitted with it ({white_note})"}))
     what = "an offset and a linear drift per record and output" if chosen.trend else "an offset per record and output"
     if chosen.initial_states or ref.noise_gain is not None:
         what += ", and each record's initial state"
     text = f"{what} estimated with the model (detrend {o.detrend}{note})"
     return res, replace(ref, model=ref.model.replace(provenance={**ref.model.provenance, "operating_point": text})), \
         notes
+
+
+def _filter_change(a: Sequence[NDArray[np.float64]], b: Sequence[NDArray[np.float64]]) -> float:
+    """The largest change of a coefficient between two sets of whitening filters (missing ones count 0)."""
+    width = max(max(len(x) for x in a), max(len(x) for x in b))
+    pad = lambda f: np.array([np.pad(np.asarray(x, float), (0, width - len(x))) for x in f])  # noqa: E731
+    return float(np.abs(pad(a) - pad(b)).max())
+
+
+def _whitened(problem: FitProblem, real: Realizations, o: IdentifyOptions,
+              selected: tuple[EraResult, Refinement, list[str]], search_delays: bool
+              ) -> tuple[EraResult, Refinement, list[str], FitProblem]:
+    """Step and pulse tests whose errors are coloured (a slow disturbance, a drifting sensor: an
+    autoregression of them beats white noise by ``AR_MIN_GAIN`` in BIC), or fitted differenced (the
+    random walk differencing whitens may be an autoregression short of one): the searches redone on the raw
+    records with each output's noise autoregression (:func:`~erakit.refine.noise_autoregression` of
+    ``selected``'s residuals) whitening data and model, the autoregression re-estimated on the
+    whitened fit's residuals until it settles (generalized least squares, Clarke's iteration: at most
+    ``WHITEN_ROUNDS``), kept where its BIC, the coefficients counted, is lower by ``AR_MIN_GAIN``. A white-noise fit
+    of such records weighs the disturbance as dynamics, and its BIC counts every correlated sample
+    as new evidence; its intervals are too narrow by the same count."""
+    res, ref, notes = selected
+    # the errors as measured (a differenced fit's too: differencing assumed a random walk, and the
+    # likelihood decides against the autoregression they show)
+    errors = record_residuals(problem, ref)
+    # an autoregression a short record can carry (its first rows are whitened through their covariance)
+    longest_ar = min(AR_MAX_ORDER, min(e.shape[1] for e in errors) // 4)
+    filters = noise_autoregression(errors, max_order=longest_ar)[0] if longest_ar else [np.ones(1)]
+    if all(len(c) == 1 for c in filters):
+        return res, ref, notes, problem
+    if problem.domain == "differenced":
+        # a random walk on every output (not rejected, or an autoregression next to one: the two whiten
+        # alike, and their likelihoods tie): differencing whitened it
+        stationary = unit_root_t(errors, [max(len(c) - 2, 0) for c in filters]) < UNIT_ROOT_T
+        if not np.any(stationary & (np.array([abs(float(np.sum(c))) for c in filters]) >= UNIT_ROOT_GAP)):
+            return res, ref, notes, problem
+    white = replace(problem, domain="raw", whitening=filters, weights=None)
+    w_res, w_ref, w_notes = _select(white, real, o, general=False, search_delays=search_delays)
+    if w_ref is None:
+        return res, ref, notes, problem
+    for _ in range(WHITEN_ROUNDS):
+        again = noise_autoregression(record_residuals(white, w_ref), max_order=longest_ar)[0]
+        change = _filter_change(again, white.whitening)
+        if change <= WHITEN_SETTLED:
+            break
+        white = replace(white, whitening=again)
+        if change > WHITEN_RESEARCH:
+            # the first filter came from a fit whose slow errors looked like noise: the search is redone
+            # with the noise model its own whitened fit shows (else the structure keeps the first one's bias)
+            w_res, w_ref, w_notes = _select(white, real, o, general=False, search_delays=search_delays)
+            if w_ref is None:
+                return res, ref, notes, problem
+            continue
+        fit = white.fit(w_ref.model, budget=o.policy.fit_budget, covariance=True)
+        w_ref = replace(fit, model=fit.model.replace(uncertainty=fit.uncertainty()))
+    if all(len(c) == 1 for c in white.whitening) or w_ref.bic() > ref.bic() - AR_MIN_GAIN:
+        # its own errors white, or no strong evidence for it (a differenced fit's random walk and an
+        # autoregression next to one tie)
+        return res, ref, notes, problem
+    return w_res, w_ref, w_notes + [f"BIC {w_ref.bic():.1f} against {ref.bic():.1f} with white noise"], white
 
 
 def _slower_than(model: StateSpaceModel, records: Records, share: float = 1 / 3) -> bool:

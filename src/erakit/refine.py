@@ -43,7 +43,7 @@ from numpy.typing import NDArray
 from ._modal import R_MAX, R_MIN, Layout, dc_gain, fixed_entries, layout_from, markov, to_model
 from ._numerics import diff_noise_std, inverse_normal, levenberg_marquardt
 from ._predictor import Predictor
-from ._simulator import (SETTLE_TOL, Simulator, alike, parameter_covariance, pooled_weights, project, record_rms,
+from ._simulator import (SETTLE_TOL, Simulator, alike, ar_start, parameter_covariance, pooled_weights, project, record_rms,
                          rest_states, row_weights, settled_tails, solve, start_states, weigh)
 from ._validation import check_choice, check_positive
 from .data import Experiment, Records, TestInfo
@@ -51,11 +51,17 @@ from .exceptions import ParameterError, RealizationError
 from .markov import markov_noise_std, noise_domain, remove_dead_times
 from .models import StateSpaceModel
 
-__all__ = ["FitProblem", "Growth", "Refinement", "bic_per_output", "extend", "extend_channels", "refine"]
+__all__ = ["FitProblem", "Growth", "Refinement", "bic_per_output", "extend", "extend_channels", "noise_autoregression",
+           "record_residuals", "refine", "unit_root_t"]
 
 Domain = Literal["raw", "differenced"]
 
 Z95 = 1.959963984540054
+#: The longest autoregression :func:`noise_autoregression` tries for an output's noise.
+AR_MAX_ORDER = 8
+#: The BIC an output's autoregression must gain over white noise to be its noise model: strong
+#: evidence (a factor of e^5 in the likelihood), so white noise is not read as coloured by chance.
+AR_MIN_GAIN = 10.0
 #: A fit whose cost changes by less than this many units of the normalised cost (N residuals,
 #: each about 1) between accepted steps has converged: statistically, that is nothing.
 FTOL_UNITS = 0.1
@@ -130,6 +136,10 @@ class Refinement:
         residuals are simulation errors).
     innovations_covariance : ndarray, shape (p, p), or None
         The covariance of a prediction-error fit's one-step prediction errors.
+    whitening : tuple of ndarray, or None
+        The output-error fit's noise model, where its noise is coloured: per output the
+        whitening filter ``[1, -a_1, .., -a_k]`` of an autoregression (:attr:`FitProblem.whitening`);
+        the residuals, ``noise_std`` and the covariance are then the whitened ones (the innovations).
     """
 
     model: StateSpaceModel
@@ -152,6 +162,7 @@ class Refinement:
     _cov_sqrt: NDArray[np.float64] = field(repr=False)   # covariance = _cov_sqrt @ _cov_sqrt.T
     noise_gain: NDArray[np.float64] | None = None
     innovations_covariance: NDArray[np.float64] | None = None
+    whitening: tuple[NDArray[np.float64], ...] | None = None
 
     @property
     def criterion(self) -> str:
@@ -163,8 +174,11 @@ class Refinement:
     def parameters_per_output(self) -> NDArray[np.int64]:
         """Identifiable parameters that shape each output (a mode shared by several outputs is
         counted once, at the first of them, so the sum is the total); a prediction-error fit also
-        counts the n entries of its gain's column for each output."""
+        counts the n entries of its gain's column for each output, and a whitened fit the coefficients
+        of each output's autoregression."""
         k = self._layout.free_per_output()
+        if self.whitening is not None:
+            k = k + np.array([len(c) - 1 for c in self.whitening])
         return k if self.noise_gain is None else k + self.noise_gain.shape[0]
 
     @property
@@ -177,10 +191,14 @@ class Refinement:
         """Each output's share of the Bayesian information criterion (see :func:`bic_per_output`);
         with a variance per record, ``sum_e N_e log(SSE_e / N_e) + k log(N_total)``."""
         k = self.parameters_per_output()
+        # a whitened fit's exact likelihood also has each record's first rows' covariance (see Simulator)
+        start = 0.0 if self.whitening is None else \
+            np.array([ar_start(c)[1] for c in self.whitening]) * len(self._record_rows)
         if self.weights.ndim == 1:
-            return bic_per_output(self.residual_rms, k, self.n_residuals)
+            return bic_per_output(self.residual_rms, k, self.n_residuals) + start
         n_e = np.asarray(self._record_rows, dtype=float)[:, None]
-        return np.sum(n_e * np.log(np.maximum(self.record_rms ** 2, 1e-300)), axis=0) + k * np.log(self.n_residuals)
+        return np.sum(n_e * np.log(np.maximum(self.record_rms ** 2, 1e-300)), axis=0) + k * np.log(self.n_residuals) \
+            + start
 
     def bic(self) -> float:
         """BIC = sum over outputs of N log(SSE / N), plus k log(N_total) for k identifiable parameters."""
@@ -369,6 +387,13 @@ class FitProblem:
     trend : bool
         Estimate a linear drift of every record's outputs beside its offset (a plant that drifts
         while it is tested: the drift is not the model's).
+    whitening : sequence of ndarray, optional
+        Coloured noise: per output the coefficients ``[1, -a_1, .., -a_k]`` of the autoregression
+        ``A_a(q) v_a = e_a`` its noise follows (:func:`noise_autoregression`). Data and model are
+        filtered by ``A_a(q)`` within each record, so the weighted least squares is the likelihood of
+        the output-error plant with that noise model (a Box-Jenkins model with an all-pole noise part):
+        under slow disturbances a white-noise fit weighs the drift-like noise as if it were dynamics,
+        and its BIC counts each correlated sample as new evidence.
     slowest_mode : float, optional
         General records: the slowest real mode, in lengths of the longest record, that
         :meth:`unresolved` lets a search keep; the pole parameterization itself stops every fit at
@@ -398,11 +423,15 @@ class FitProblem:
     initial_states: bool = False
     trend: bool = False
     slowest_mode: float | None = None
+    whitening: tuple[NDArray[np.float64], ...] | None = None
 
     def __post_init__(self) -> None:
         check_choice(self.domain, "domain", ("raw", "differenced"))
         if self.initial_states and self.domain != "raw":
             raise ParameterError("initial states are estimated on the raw records; use domain='raw'")
+        if self.whitening is not None and (self.domain != "raw" or len(self.whitening) != self.records.tests[0].y0.size):
+            raise ParameterError("a whitening filter per output is applied to the raw records; use domain='raw' "
+                                 "and one filter per output")
         if self.slowest_mode is not None:      # record lengths: zero or negative would bound nothing sensible
             check_positive(self.slowest_mode, "slowest_mode")
 
@@ -437,11 +466,12 @@ class FitProblem:
         raw = self.domain == "raw" if raw is None else raw
         dus, ys, tails, window = self.records.input_deviations(), self.records.outputs(), None, None
         tests = all(t.kind != "general" for t in self.records.tests)
-        if settle is not None and raw and not self.trend and settle > 0 and tests:
+        if settle is not None and raw and not self.trend and settle > 0 and tests and self.whitening is None:
             window = int(min(math.ceil(math.log(1 / SETTLE_TOL) / settle), 2 ** 40)) if math.isfinite(settle) else 1
             delay = int(np.max(model.input_delay, initial=0) + np.max(model.output_delay, initial=0))
             dus, ys, tails = settled_tails(dus, ys, delay, window)
-        return Simulator(layout, dus, ys, model.input_delay, model.output_delay, raw, tails, window)
+        return Simulator(layout, dus, ys, model.input_delay, model.output_delay, raw, tails, window,
+                         white=self.whitening)
 
     def fit(self, model: StateSpaceModel, *, budget: int = 100, covariance: bool = False) -> Refinement:
         """Refine ``model`` to the minimum weighted simulation error (at most ``budget`` evaluations).
@@ -550,6 +580,109 @@ def refine(model: StateSpaceModel, experiments: Sequence[Experiment], tests: Seq
     return problem.fit(model, budget=max_nfev, covariance=covariance)
 
 
+def noise_autoregression(residuals: Sequence[NDArray[np.float64]], *, max_order: int = AR_MAX_ORDER,
+                         min_gain: float = AR_MIN_GAIN) -> tuple[tuple[NDArray[np.float64], ...], NDArray[np.float64]]:
+    """Per output the autoregression ``A_a(q) v_a = e_a`` of its noise, its order chosen by BIC.
+
+    ``residuals``: one array (p, rows) per record. The coefficients are Yule-Walker's (from the
+    autocovariances within each record, pooled: a stationary autoregression), every order's
+    innovations variance from one Levinson-Durbin recursion; an order is kept where it lowers BIC by
+    at least ``min_gain`` below white noise. Returns the whitening filters ``[1, -a_1, .., -a_k]`` (``[1]``: white) and each
+    output's BIC gain.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from scipy.signal import lfilter
+    >>> from erakit.refine import noise_autoregression
+    >>> e = np.random.default_rng(0).normal(size=(2, 3000))
+    >>> v = np.vstack([lfilter([1], [1, -0.9], e[0]), e[1]])      # output 0 coloured, output 1 white
+    >>> filters, gain = noise_autoregression([v])
+    >>> [np.round(f, 2).tolist() for f in filters]
+    [[1.0, -0.9], [1.0]]
+    """
+    p = residuals[0].shape[0]
+    filters, gains = [], np.zeros(p)
+    for a in range(p):
+        # autocovariances pooled over the records (within each record only): Yule-Walker's, whose
+        # autoregression is stationary, as the exact likelihood's start (ar_start) needs
+        xs = [np.asarray(r[a], float) for r in residuals if r.shape[1] > max_order + 1]
+        n = sum(x.size for x in xs)
+        if not xs or n == 0:
+            filters.append(np.ones(1))
+            continue
+        xs = [x - x.mean() for x in xs]
+        gamma = np.array([sum(float(x[k:] @ x[: x.size - k]) for x in xs) for k in range(max_order + 1)]) / n
+        if gamma[0] <= 0:
+            filters.append(np.ones(1))
+            continue
+        # Levinson-Durbin: every order's coefficients and innovations variance in one recursion
+        coef, var = np.zeros(0), gamma[0]
+        white = best = n * math.log(var)
+        best_coef = coef
+        for k in range(1, max_order + 1):
+            refl = (gamma[k] - coef @ gamma[k - 1: 0: -1]) / var if coef.size else gamma[1] / var
+            coef = np.concatenate([coef - refl * coef[::-1], [refl]])
+            var *= 1 - refl ** 2
+            if var <= 0:
+                break
+            bic = n * math.log(var) + k * math.log(n)
+            if bic < best:
+                best, best_coef = bic, coef.copy()
+        gains[a] = white - best
+        filters.append(np.concatenate([[1.0], -best_coef]) if gains[a] >= min_gain else np.ones(1))
+    return tuple(filters), gains
+
+
+def unit_root_t(residuals: Sequence[NDArray[np.float64]], lags: Sequence[int]) -> NDArray[np.float64]:
+    """Per output the augmented Dickey-Fuller statistic of its errors: the t-value of ``beta`` in
+    ``dx_t = alpha + beta x_(t-1) + sum_i gamma_i dx_(t-i) + e_t`` (``lags[a]`` differences, the records
+    pooled, a constant per record). Below about -3.43 (1 %, with a constant) the errors are stationary
+    rather than a random walk: what differencing whitens is then an autoregression short of one."""
+    p = residuals[0].shape[0]
+    out = np.full(p, -np.inf)
+    for a in range(p):
+        k = int(lags[a])
+        rows, regs = [], []
+        for e, r in enumerate(residuals):
+            x = np.asarray(r[a], float)
+            if x.size <= k + 3:
+                continue
+            dx = np.diff(x)
+            t = np.arange(k, dx.size)
+            const = np.zeros((t.size, len(residuals)))
+            const[:, e] = 1.0
+            rows.append(dx[t])
+            regs.append(np.column_stack([x[t], const] + [dx[t - i] for i in range(1, k + 1)]))
+        if not rows:
+            continue
+        y, X = np.concatenate(rows), np.concatenate(regs)
+        X = X[:, np.any(X != 0, axis=0)]
+        coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+        e = y - X @ coef
+        s2 = float(e @ e) / max(y.size - X.shape[1], 1)
+        cov = s2 * np.linalg.pinv(X.T @ X)
+        if cov[0, 0] > 0:
+            out[a] = coef[0] / math.sqrt(cov[0, 0])
+    return out
+
+
+def record_residuals(problem: FitProblem, ref: Refinement) -> list[NDArray[np.float64]]:
+    """``ref``'s errors on every record as measured, whole (no tail compressed, not whitened), one array
+    (p, rows) each: the outputs less the model, its offsets included (``problem`` in either domain: a
+    differenced fit's level per record is the mean it leaves)."""
+    lay, theta = ref._layout, ref.parameters
+    raw = replace(problem, whitening=None)
+    if problem.domain == "raw":
+        sim = raw.simulator(lay, ref.model)
+        return sim.split(sim.residuals(theta))
+    n_exp, p = len(problem.records), ref.model.n_outputs
+    levels = raw.simulator(lay, ref.model, raw=True)
+    n_fixed = lay.n_modal + int(lay.d_mask.sum())
+    r = levels.residuals(np.concatenate([theta[:n_fixed], np.zeros(n_exp * p), theta[n_fixed:]]))
+    return [x - x.mean(axis=1, keepdims=True) for x in levels.split(r)]
+
+
 def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: bool) -> Refinement:
     """:meth:`FitProblem.fit`: variable projection (Golub & Pereyra) with a Levenberg-Marquardt outer loop.
 
@@ -619,7 +752,7 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
     tail = sim.tail_cost(scale)                     # the settled tails' part of both costs
     return Refinement(refined, float(r0 @ r0) + tail, float(r_final @ r_final) + tail, problem.domain, noise_std,
                       cov, y0s, n_eval, p * sim.n_full, rms, converged, final_scale, rec_rms, theta, lay,
-                      tuple(sim.full_sizes), null, cov_sqrt)
+                      tuple(sim.full_sizes), null, cov_sqrt, whitening=problem.whitening)
 
 
 def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, gain: NDArray[np.float64] | None,
@@ -808,7 +941,7 @@ def _grow_pair(problem: FitProblem, ref: Refinement, n_frequencies: int, damping
             X = sim.fitted(sim.candidate_pair_responses(z[cut]))                  # (P, C, 2, q, rows)
             X = (X * np.array([2.0, -2.0])[:, None, None]).reshape(X.shape[0], X.shape[1], 2 * q, -1)
             for a in range(p):
-                x = X[min(a, X.shape[0] - 1)]
+                x = sim.whiten(X[min(a, X.shape[0] - 1)], a)
                 x = x if W is None else x * W[a]
                 xt = x - (x @ bases[a].T) @ bases[a]
                 G = np.einsum("cin,cjn->cij", xt, xt)
@@ -904,6 +1037,7 @@ def _grow(problem: FitProblem, ref: Refinement, n_candidates: int, channels) -> 
 
     def offer(a: int, x: NDArray[np.float64]):
         """(reduction of output a's squared residual, coefficient) per candidate regressor row of x."""
+        x = sim.whiten(x, a)
         x = x if W is None else x * W[a]
         xt = x - (x @ bases[a].T) @ bases[a]
         num, den = xt @ r[a], np.einsum("cn,cn->c", xt, xt)

@@ -173,7 +173,7 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
                f"<p><b>Order {er.order.order}</b> ({html.escape(er.order.rule)}): {html.escape(er.order.reason)}.</p>")
     if "operating_point" in model.provenance:
         sv_html += f"<p><b>Operating point</b>: {html.escape(str(model.provenance['operating_point']))}.</p>"
-    if model.noise_gain is not None:
+    if model.noise_gain is not None or "noise_autoregression" in model.provenance:
         # the same line the summary prints: how the noise model was fitted, and its innovations' std
         line = next((ln for ln in ident.summary().splitlines() if ln.startswith("noise model:")), "")
         sv_html += f"<p><b>Noise model</b>: {html.escape(line.removeprefix('noise model: '))}.</p>"

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.signal import lfilter
 
 from ._validation import check_int
 from .data import Experiment
@@ -226,7 +227,8 @@ class ResidualTests:
 
 def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
                    operating_points: Sequence[tuple[ArrayLike, ArrayLike]] | None = None, *,
-                   lags: int = 20, domain: str = "raw") -> ResidualTests:
+                   lags: int = 20, domain: str = "raw",
+                   whitening: Sequence[ArrayLike] | None = None) -> ResidualTests:
     """Residual analysis over one or more records (residuals of each record pooled by lag).
 
     The residuals are the simulation errors; for a model with a noise gain (the innovations form)
@@ -239,6 +241,10 @@ def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
     domain : {"raw", "differenced"}
         Test the residuals as they are, or their first differences (when the noise
         is white on the differenced records, e.g. noise on Markov parameters).
+    whitening : sequence of array_like, optional
+        A noise autoregression per output (the filters ``[1, -a_1, .., -a_k]`` of an output-error
+        fit with coloured noise, :attr:`~erakit.refine.Refinement.whitening`): each record's
+        residuals are tested through them, as the innovations the fit took them for.
     """
     from scipy.stats import chi2
 
@@ -260,6 +266,8 @@ def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
         if domain == "differenced":
             r, du = np.diff(r, axis=0), np.diff(du, axis=0)
         r = r - r.mean(axis=0)
+        if whitening is not None:
+            r = np.column_stack([lfilter(np.asarray(c, float), [1.0], r[:, a]) for a, c in enumerate(whitening)])
         n = r.shape[0]
         N += n
         ee += np.sum(r * r, axis=0)
