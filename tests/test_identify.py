@@ -441,3 +441,7 @@ def test_step_tests_under_a_slow_disturbance_are_fitted_with_its_autoregression(
     assert fit > 50.0 and fit > fit_white + 50.0
     # the residual tests see the innovations the fit took them for
     assert ident.residuals.white.all() and not white.residuals.white.all()
+    # the disturbance's wander is not read as an unsettled plant or a record too short: the drift checks
+    # allow for how far the fitted noise reaches (the white-noise fit's warnings ask for both)
+    for advice in ("record longer", "wait longer"):
+        assert not any(advice in w for w in ident.warnings) and any(advice in w for w in white.warnings)

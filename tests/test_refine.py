@@ -166,6 +166,21 @@ def test_noise_autoregression_finds_the_colour_and_leaves_white_noise_white():
     assert filters[1].tolist() == [1.0] and gain[1] < 10.0 and gain[0] > 1000.0
 
 
+def test_noise_colour_is_the_long_run_over_the_changes_std():
+    from scipy.signal import lfilter
+
+    from erakit.refine import noise_colour
+    e = np.random.default_rng(2).standard_normal(400_000)
+    filters = [[1.0, -0.9], [1.0], [1.0, -1.6, 0.7]]
+    got = noise_colour(filters, 3)
+    assert got[1] == 1.0
+    for k in (0, 2):
+        # the long-run std sigma_e / |A(1)| over the std of the changes / sqrt(2), the latter simulated
+        # (400,000 samples: within 0.5 %)
+        v = lfilter([1.0], filters[k], e)
+        assert abs(got[k] / (1 / abs(sum(filters[k])) / (np.std(np.diff(v)) / np.sqrt(2))) - 1) < 5e-3
+
+
 def test_unit_root_statistic_tells_a_random_walk_from_a_slow_autoregression():
     from scipy.signal import lfilter
 

@@ -639,26 +639,31 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
 REST_MIN = 10
 
 
-def rest_drift(y: NDArray[np.float64], start: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def rest_drift(y: NDArray[np.float64], start: int,
+               colour: NDArray[np.float64] | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """How far each output drifts over the first ``start`` samples (a fitted slope times ``start``), and
     the most its noise explains: 6 standard errors of that drift, with the noise from the record's
-    sample-to-sample changes."""
+    sample-to-sample changes, times ``colour`` per output where the noise is correlated (its long-run
+    std over that std: :func:`~erakit.refine.noise_colour`; a slow disturbance drifts further)."""
     rest = y[:start]
     t = np.arange(start) - (start - 1) / 2
     drift = np.abs((t @ (rest - rest.mean(axis=0))) / (t @ t)) * start
-    return drift, 6 * diff_noise_std(y, axis=0) / np.sqrt(start / 12)
+    limit = 6 * diff_noise_std(y, axis=0) / np.sqrt(start / 12)
+    return drift, limit if colour is None else limit * np.asarray(colour, float)
 
 
 #: A test's rest period is checked for a drift from this many samples on (fewer tell too little).
 REST_CHECKED = 20
 
 
-def rest_moving(y: NDArray[np.float64], start: int) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+def rest_moving(y: NDArray[np.float64], start: int,
+                colour: NDArray[np.float64] | None = None) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
     """Per output, whether it drifts over a test's rest period (its first ``start`` samples) beyond its
-    noise (:func:`rest_drift`; nothing is checked below ``REST_CHECKED`` samples), and the drift."""
+    noise (:func:`rest_drift`, with its ``colour``; nothing is checked below ``REST_CHECKED`` samples),
+    and the drift."""
     if start < REST_CHECKED:
         return np.zeros(y.shape[1], dtype=bool), np.zeros(y.shape[1])
-    drift, limit = rest_drift(y, start)
+    drift, limit = rest_drift(y, start, colour)
     return drift > np.maximum(limit, 1e-12), drift
 
 

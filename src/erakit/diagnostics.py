@@ -18,6 +18,7 @@ from .data import Experiment, Records, TestInfo, rest_moving
 from .era import EraResult
 from .markov import MarkovEstimate
 from .models import StateSpaceModel
+from .refine import noise_colour
 from .validation import ResidualTests
 
 __all__ = ["FEEDBACK_LAGS", "FEEDBACK_SHARE", "feedback_inputs", "identification_warnings"]
@@ -146,6 +147,8 @@ def _record_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo) -> list
                    "the step is taken as 0 for the input and as the first sample for the outputs")
     y = e.y
     noise = diff_noise_std(y, axis=0)
+    # a fitted noise autoregression: a slow disturbance drifts further than its changes suggest
+    colour = noise_colour(model.provenance.get("noise_autoregression"), y.shape[1])
     for k, name in enumerate(e.outputs):
         col = y[:, k]
         at_edge = max(np.sum(col == col.max()), np.sum(col == col.min()))
@@ -153,9 +156,9 @@ def _record_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo) -> list
             out.append(f"{e.source}: {name} sits at its extreme value for {at_edge} samples: saturation or "
                        "clipping; keep the test inside the sensor's and the plant's range")
     if i.kind == "step":
-        out += _step_warnings(model, e, i, noise)
+        out += _step_warnings(model, e, i, noise, colour)
     if rested:
-        moving, drift = rest_moving(y, i.start)
+        moving, drift = rest_moving(y, i.start, colour)
         for k in np.flatnonzero(moving):
             out.append(f"{e.source}: {e.outputs[k]} drifts by {drift[k]:.3g} during the rest period: the plant "
                        "was not at rest (the fit weighs an initial state or a drift per record for it, see the "
@@ -163,8 +166,10 @@ def _record_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo) -> list
     return out
 
 
-def _step_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo, noise: NDArray[np.float64]) -> list[str]:
-    """A step too small for the noise, or a record that ends before steady state."""
+def _step_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo, noise: NDArray[np.float64],
+                   colour: NDArray[np.float64]) -> list[str]:
+    """A step too small for the noise, or a record that ends before steady state (beyond what the
+    noise, ``colour`` times as far-reaching where it is correlated, explains)."""
     out = []
     j = i.moving_inputs[0]
     resp = e.y[i.start:] - i.y0
@@ -179,7 +184,7 @@ def _step_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo, noise: ND
         seg = resp[-tail:, k]
         t = np.arange(tail) - (tail - 1) / 2
         drift = abs(t @ seg / (t @ t)) * tail
-        if drift > max(0.02 * abs(steady[k]), 4 * noise[k] / np.sqrt(tail / 12)):
+        if drift > max(0.02 * abs(steady[k]), 4 * noise[k] * colour[k] / np.sqrt(tail / 12)):
             out.append(f"{e.source}: {name} still moves by {drift:.3g} over the last {tail} samples: the "
                        "record ends before steady state; record longer")
     return out

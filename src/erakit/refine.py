@@ -38,7 +38,8 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
+from scipy import linalg
 
 from ._modal import R_MAX, R_MIN, Layout, dc_gain, fixed_entries, layout_from, markov, to_model
 from ._numerics import diff_noise_std, inverse_normal, levenberg_marquardt
@@ -52,7 +53,7 @@ from .markov import markov_noise_std, noise_domain, remove_dead_times
 from .models import StateSpaceModel
 
 __all__ = ["FitProblem", "Growth", "Refinement", "bic_per_output", "extend", "extend_channels", "noise_autoregression",
-           "record_residuals", "refine", "unit_root_t"]
+           "noise_colour", "record_residuals", "refine", "unit_root_t"]
 
 Domain = Literal["raw", "differenced"]
 
@@ -632,6 +633,29 @@ def noise_autoregression(residuals: Sequence[NDArray[np.float64]], *, max_order:
         gains[a] = white - best
         filters.append(np.concatenate([[1.0], -best_coef]) if gains[a] >= min_gain else np.ones(1))
     return tuple(filters), gains
+
+
+def noise_colour(filters: Sequence[ArrayLike] | None, p: int) -> NDArray[np.float64]:
+    """Per output, the long-run std of a stationary autoregressive noise (``sigma_e / |A(1)|``, what a
+    drift fitted over a long window sees) over the std its sample-to-sample changes show (what the
+    records' noise estimates measure): how much further such a disturbance wanders than white noise
+    of that level. Ones without filters (white noise)."""
+    out = np.ones(p)
+    for a, c in enumerate(filters or []):
+        c = np.asarray(c, float)
+        k = c.size - 1
+        if k == 0 or abs(float(np.sum(c))) < 1e-12:
+            continue
+        F = np.zeros((k, k))
+        F[0] = -c[1:]
+        F[1:, :-1] = np.eye(k - 1)
+        E = np.zeros((k, k))
+        E[0, 0] = 1.0
+        P = linalg.solve_discrete_lyapunov(F, E)
+        step = P[0, 0] - (F @ P)[0, 0]          # (gamma_0 - gamma_1): half the variance of a change
+        if step > 0:
+            out[a] = max(1.0, 1.0 / (abs(float(np.sum(c))) * math.sqrt(step)))
+    return out
 
 
 def unit_root_t(residuals: Sequence[NDArray[np.float64]], lags: Sequence[int]) -> NDArray[np.float64]:
