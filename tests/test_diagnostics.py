@@ -50,3 +50,20 @@ def test_a_random_binary_input_held_for_many_samples_is_not_taken_for_feedback()
     y = plant.simulate(u)
     y += lfilter([1.0], [1, -0.85], rng.standard_normal(y.shape), axis=0) * 0.05 * y.std(axis=0)
     assert feedback_inputs(Records.analyze([Experiment(np.arange(2000.0), u, y)])) == []
+
+
+def test_a_multisine_input_is_not_taken_for_feedback():
+    # a sum of five sines is its own past's exact prediction; what that leaves, the outputs' echo of its
+    # older values predicts (the share was 23-40 % with four or five sines): a deterministic input is not
+    # tested, since it carries no noise a loop could have fed back. A noisy controller output still is.
+    from erakit import StateSpaceModel
+    rng = np.random.default_rng(0)
+    n = 1500
+    t = np.arange(n)
+    u = sum(np.sin(2 * np.pi * f * t + rng.uniform(0, 6.28)) for f in [0.002, 0.005, 0.011, 0.023, 0.05])[:, None]
+    plant = StateSpaceModel([[0.96]], [[0.04]], [[1.0]], [[0.0]], dt=2.0, input_delay_s=[6.0])
+    y = plant.simulate(u) + 0.05 * rng.standard_normal((n, 1))
+    record = Experiment(t * 2.0, u + 10, y + 30)
+    assert feedback_inputs(Records.analyze([record])) == []
+    assert not any("loop closed" in w for w in identify(record).warnings)
+    assert [j for j, _ in feedback_inputs(Records.analyze([_loop(True, np.random.default_rng(3))]))] == [0]

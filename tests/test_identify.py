@@ -272,6 +272,11 @@ def test_a_record_that_starts_mid_sequence_is_identified_as_well_as_one_from_res
     mid_ident = identify(mid)
     assert mid_ident.refinement.initial_states
     assert step_fit(mid_ident.model, plant).min() >= fit_rest - 2.0
+    if noise == "white":
+        # the residual tests run from the estimated state: the start a simulation from rest leaves is not
+        # read as coloured residuals (it was: Ljung-Box p = 0.0008 on superheat)
+        assert mid_ident.residuals.white.all()
+        assert not any("not white" in w for w in mid_ident.warnings)
 
 
 

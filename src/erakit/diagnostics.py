@@ -21,7 +21,7 @@ from .models import StateSpaceModel
 from .refine import noise_colour
 from .validation import ResidualTests
 
-__all__ = ["FEEDBACK_LAGS", "FEEDBACK_SHARE", "feedback_inputs", "identification_warnings"]
+__all__ = ["FEEDBACK_DETERMINED", "FEEDBACK_LAGS", "FEEDBACK_SHARE", "feedback_inputs", "identification_warnings"]
 
 
 def identification_warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate, records: Records,
@@ -195,6 +195,9 @@ FEEDBACK_LAGS = 10
 #: An input counts as fed back where the past outputs explain at least this share of what its own
 #: past leaves of it (and BIC prefers them): a few percent is what a finite open-loop record shows.
 FEEDBACK_SHARE = 0.05
+#: An input whose own past explains at least this share of its variance is deterministic to the test
+#: (a multisine: 1 - 1e-6 and more; the closed-loop benchmark's PI outputs: 0.76-0.85) and is not tested.
+FEEDBACK_DETERMINED = 0.999
 
 
 def feedback_inputs(records: Records) -> list[tuple[int, float]]:
@@ -232,7 +235,10 @@ def feedback_inputs(records: Records) -> list[tuple[int, float]]:
         n = z.size
         rss0 = _rss(X, z)
         rss1 = _rss(np.hstack([X, Xy]), z)
-        if rss0 <= 0 or rss1 <= 0:
+        if rss0 <= 0 or rss1 <= 0 or rss0 <= (1 - FEEDBACK_DETERMINED) * float(z @ z):
+            # an input its own past predicts all but entirely (a multisine, any periodic signal) carries no
+            # noise a loop fed back, which is what biases open-loop fits; and the sliver its past leaves is
+            # what the outputs' echo of its older values predicts best, so the test cannot tell there
             continue
         bic0, bic1 = n * math.log(rss0 / n) + X.shape[1] * math.log(n), \
             n * math.log(rss1 / n) + (X.shape[1] + Xy.shape[1]) * math.log(n)

@@ -408,9 +408,14 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
     stage("fits and residual tests")
     fits = np.array([fit_percent(e.y, _record_simulation(model, e, i, refinement, k))
                      for k, (e, i) in enumerate(records)])
-    resid = residual_tests(model, records.experiments, [(i.u0, i.y0) for i in records.tests],
-                           domain=refinement.domain if refinement is not None else "raw",
-                           whitening=refinement.whitening if refinement is not None else None)
+    # the residuals of the fit: each record from its fitted level, and from its estimated state where the
+    # fit estimated one (as the fits above)
+    ref = refinement
+    resid = residual_tests(model, records.experiments,
+                           [(i.u0, ref.y0[k] if ref is not None else i.y0) for k, i in enumerate(records.tests)],
+                           domain=ref.domain if ref is not None else "raw",
+                           whitening=ref.whitening if ref is not None else None,
+                           initial_state="estimate" if ref is not None and ref.initial_states else "zero")
     held = tuple(_validation(model, e) for e in validate)
     warnings = tuple(identification_warnings(model, res, est_raw, records, resid, fits, feedback) + notes)
     gain = _observer_gain(model, okid_est) if okid_est is not None and model.n_states else None

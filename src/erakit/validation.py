@@ -228,7 +228,7 @@ class ResidualTests:
 def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
                    operating_points: Sequence[tuple[ArrayLike, ArrayLike]] | None = None, *,
                    lags: int = 20, domain: str = "raw",
-                   whitening: Sequence[ArrayLike] | None = None) -> ResidualTests:
+                   whitening: Sequence[ArrayLike] | None = None, initial_state: str = "zero") -> ResidualTests:
     """Residual analysis over one or more records (residuals of each record pooled by lag).
 
     The residuals are the simulation errors; for a model with a noise gain (the innovations form)
@@ -241,6 +241,9 @@ def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
     domain : {"raw", "differenced"}
         Test the residuals as they are, or their first differences (when the noise
         is white on the differenced records, e.g. noise on Markov parameters).
+    initial_state : {"zero", "estimate"}
+        Simulate each record from rest, or from its least-squares initial state (:func:`compare`: for
+        records that start anywhere, whose start a simulation from rest would leave in the residuals).
     whitening : sequence of array_like, optional
         A noise autoregression per output (the filters ``[1, -a_1, .., -a_k]`` of an output-error
         fit with coloured noise, :attr:`~erakit.refine.Refinement.whitening`): each record's
@@ -261,6 +264,8 @@ def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
         if model.noise_gain is not None and not model.output_delay.any():
             at = model.replace(u0=u0, y0=y0)
             r = e.y - _predictions(at, e, compare(at, e).x0, 1)
+        elif initial_state == "estimate":
+            r = e.y - compare(model.replace(u0=u0, y0=y0), e).simulated
         else:
             r = e.y - (model.simulate(du, deviation=True) + np.asarray(y0, dtype=float))
         if domain == "differenced":
