@@ -699,10 +699,15 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     if chosen.whitening is not None:
         # the comparison with white noise, which _whitened left last among the notes
         orders = [len(c) - 1 for c in chosen.whitening]
+        # each coloured output's slowest noise pole as a time constant: how long the disturbance remembers
+        dt = ref.model.dt
+        memory = [f"{name} {-dt / np.log(max(abs(np.roots(c)).max(), 1e-12)):.3g} s"
+                  for name, c in zip(ref.model.outputs, chosen.whitening) if len(c) > 1]
         ref = replace(ref, model=ref.model.replace(provenance={
             **ref.model.provenance, "noise_autoregression": [np.asarray(c).tolist() for c in chosen.whitening],
-            "noise_model": f"coloured: an autoregression per output (orders {orders}) whitens the output-error "
-                           f"plant's errors, fitted with it ({white_note})"}))
+            "noise_model": f"coloured: an autoregression per output (orders {orders}; its slowest time constant "
+                           f"{', '.join(memory)}) whitens the output-error plant's errors, fitted with it "
+                           f"({white_note})"}))
     what = "an offset and a linear drift per record and output" if chosen.trend else "an offset per record and output"
     if chosen.initial_states or ref.noise_gain is not None:
         what += ", and each record's initial state"
