@@ -196,7 +196,9 @@ FEEDBACK_LAGS = 10
 #: past leaves of it (and BIC prefers them): a few percent is what a finite open-loop record shows.
 FEEDBACK_SHARE = 0.05
 #: An input whose own past explains at least this share of its variance is deterministic to the test
-#: (a multisine: 1 - 1e-6 and more; the closed-loop benchmark's PI outputs: 0.76-0.85) and is not tested.
+#: and is not tested (a multisine: 1 - 1e-6 and more; DaISy's CD player arm, closed-loop data made
+#: open-loop equivalent by taking the inputs' part the reference explains: 0.9994 and 0.9997, where the
+#: test read 87 % and 20 % of feedback; the closed-loop benchmark's PI outputs: 0.76-0.85).
 FEEDBACK_DETERMINED = 0.999
 
 
