@@ -145,7 +145,9 @@ def test_whitened_simulator_is_the_exact_likelihood_of_autoregressive_noise(gene
     parts = [[_exact_whitening(c, r[a]) for a, c in enumerate(white)] for r in plain.split(plain.residuals(at))]
     expect = np.hstack([np.vstack([w for w, _ in rec]) for rec in parts])
     assert np.abs(sim.residuals(at) - expect).max() < 1e-9
-    assert np.allclose(sim.white_log_det, np.sum([[ld for _, ld in rec] for rec in parts], axis=0), atol=1e-9)
+    from erakit._simulator import ar_start
+    assert np.allclose([2 * ar_start(c)[1] for c in white], np.sum([[ld for _, ld in rec] for rec in parts], axis=0),
+                       atol=1e-9)
     assert np.abs(sim.residuals(th)).max() < 1e-10       # the true model stays exact
     _assert_jacobian(sim, at)
 

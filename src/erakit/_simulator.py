@@ -21,9 +21,9 @@ from scipy import linalg, signal
 from ._modal import Layout, modes
 from ._numerics import diff_noise_std, inverse_normal, least_squares_rows, levenberg_marquardt
 
-__all__ = ["Response", "SETTLE_TOL", "Simulator", "alike", "ar_start", "input_changes", "linear_columns", "parameter_covariance",
-           "pooled_weights", "project", "record_rms", "rest_states", "row_weights", "settled_tails", "solve",
-           "start_states", "weigh"]
+__all__ = ["Response", "SETTLE_TOL", "Simulator", "alike", "ar_covariance", "ar_start", "input_changes", "linear_columns",
+           "parameter_covariance", "pooled_weights", "project", "record_rms", "rest_states", "row_weights",
+           "settled_tails", "solve", "start_states", "weigh"]
 
 #: A record's tail counts as settled once every mode has decayed to this fraction of its amplitude.
 SETTLE_TOL = 1e-6
@@ -144,9 +144,9 @@ class Simulator:
     alike, is then whitened within each record (:meth:`whiten`): from row k on by the filter
     ``A_a(q)``, the first k rows by the inverse Cholesky factor of their stationary covariance
     (:func:`ar_start`). The residuals are then the innovations, and the least squares plus each
-    record's ``log det`` of that covariance (:attr:`white_log_det`) is the exact Gaussian likelihood of
-    an output-error plant with that noise. Not with compressed tails (a filtered tail is no longer
-    one row).
+    record's ``log det`` of that covariance (``ar_start``'s, which BIC adds) is the exact Gaussian
+    likelihood of an output-error plant with that noise. Not with compressed tails (a filtered tail
+    is no longer one row).
     """
 
     def __init__(self, lay: Layout, dus, ys, din, dout, raw: bool,
@@ -259,14 +259,6 @@ class Simulator:
             out[..., s0:s1] = signal.lfilter(c, [1.0], x[..., s0:s1], axis=-1)
             out[..., s0: s0 + k] = x[..., s0: s0 + k] @ start.T
         return out
-
-    @property
-    def white_log_det(self) -> NDArray[np.float64]:
-        """Per output, the records' sum of ``log det`` of their first rows' stationary covariance (in
-        units of the innovations' variance): the exact likelihood's term beside the whitened squares."""
-        if self.white is None:
-            return np.zeros(self.lay.p)
-        return np.array([ld for _, ld in self._white_start]) * len(self.responses)
 
     def tail_cost(self, scale: NDArray[np.float64]) -> float:
         """The settled tails' sum of squares about their means, weighted by ``scale`` (n_exp, p): the
@@ -496,6 +488,21 @@ class Simulator:
         return np.split(r, np.cumsum(self.sizes)[:-1], axis=-1)
 
 
+def ar_covariance(c: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """For the stationary autoregression ``[1, -a_1, .., -a_k]`` (k >= 1) with unit innovations, its
+    companion matrix ``F`` (state: the last k samples, newest first) and the state's stationary
+    covariance ``P = F P F^T + e_1 e_1^T``: ``P[0, 0]`` is the variance, ``(F P)[0, 0]`` the lag-1
+    autocovariance, and ``P`` the covariance of any k consecutive samples."""
+    k = len(c) - 1
+    F = np.zeros((k, k))
+    F[0] = -np.asarray(c[1:], float)
+    F[1:, :-1] = np.eye(k - 1)
+    E = np.zeros((k, k))
+    E[0, 0] = 1.0
+    P = linalg.solve_discrete_lyapunov(F, E)
+    return F, (P + P.T) / 2
+
+
 def ar_start(c: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
     """For the stationary autoregression ``[1, -a_1, .., -a_k]`` with unit innovations, the inverse
     Cholesky factor of the covariance of k consecutive samples (whitens a record's first k rows,
@@ -503,13 +510,7 @@ def ar_start(c: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
     k = len(c) - 1
     if k == 0:
         return np.zeros((0, 0)), 0.0
-    F = np.zeros((k, k))
-    F[0] = -np.asarray(c[1:], float)
-    F[1:, :-1] = np.eye(k - 1)
-    E = np.zeros((k, k))
-    E[0, 0] = 1.0
-    P = linalg.solve_discrete_lyapunov(F, E)
-    L = np.linalg.cholesky((P + P.T) / 2)
+    L = np.linalg.cholesky(ar_covariance(c)[1])
     return linalg.solve_triangular(L, np.eye(k), lower=True), float(2 * np.sum(np.log(np.diag(L))))
 
 

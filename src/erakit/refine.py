@@ -39,13 +39,12 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy import linalg
 
 from ._modal import R_MAX, R_MIN, Layout, dc_gain, fixed_entries, layout_from, markov, to_model
 from ._numerics import diff_noise_std, inverse_normal, levenberg_marquardt
 from ._predictor import Predictor
-from ._simulator import (SETTLE_TOL, Simulator, alike, ar_start, parameter_covariance, pooled_weights, project, record_rms,
-                         rest_states, row_weights, settled_tails, solve, start_states, weigh)
+from ._simulator import (SETTLE_TOL, Simulator, alike, ar_covariance, ar_start, parameter_covariance, pooled_weights,
+                         project, record_rms, rest_states, row_weights, settled_tails, solve, start_states, weigh)
 from ._validation import check_choice, check_positive
 from .data import Experiment, Records, TestInfo
 from .exceptions import ParameterError, RealizationError
@@ -588,8 +587,8 @@ def noise_autoregression(residuals: Sequence[NDArray[np.float64]], *, max_order:
     ``residuals``: one array (p, rows) per record. The coefficients are Yule-Walker's (from the
     autocovariances within each record, pooled: a stationary autoregression), every order's
     innovations variance from one Levinson-Durbin recursion; an order is kept where it lowers BIC by
-    at least ``min_gain`` below white noise. Returns the whitening filters ``[1, -a_1, .., -a_k]`` (``[1]``: white) and each
-    output's BIC gain.
+    at least ``min_gain`` below white noise. Returns the whitening filters ``[1, -a_1, .., -a_k]``
+    (``[1]``: white) and each output's BIC gain.
 
     Examples
     --------
@@ -643,15 +642,9 @@ def noise_colour(filters: Sequence[ArrayLike] | None, p: int) -> NDArray[np.floa
     out = np.ones(p)
     for a, c in enumerate(filters or []):
         c = np.asarray(c, float)
-        k = c.size - 1
-        if k == 0 or abs(float(np.sum(c))) < 1e-12:
+        if c.size == 1 or abs(float(np.sum(c))) < 1e-12:
             continue
-        F = np.zeros((k, k))
-        F[0] = -c[1:]
-        F[1:, :-1] = np.eye(k - 1)
-        E = np.zeros((k, k))
-        E[0, 0] = 1.0
-        P = linalg.solve_discrete_lyapunov(F, E)
+        F, P = ar_covariance(c)
         step = P[0, 0] - (F @ P)[0, 0]          # (gamma_0 - gamma_1): half the variance of a change
         if step > 0:
             out[a] = max(1.0, 1.0 / (abs(float(np.sum(c))) * math.sqrt(step)))
@@ -662,9 +655,10 @@ def unit_root_t(residuals: Sequence[NDArray[np.float64]], lags: Sequence[int]) -
     """Per output the augmented Dickey-Fuller statistic of its errors: the t-value of ``beta`` in
     ``dx_t = alpha + beta x_(t-1) + sum_i gamma_i dx_(t-i) + e_t`` (``lags[a]`` differences, the records
     pooled, a constant per record). Below about -3.43 (1 %, with a constant) the errors are stationary
-    rather than a random walk: what differencing whitens is then an autoregression short of one."""
+    rather than a random walk: what differencing whitens is then an autoregression short of one.
+    ``inf`` for an output whose records are too short to tell (no evidence against the walk)."""
     p = residuals[0].shape[0]
-    out = np.full(p, -np.inf)
+    out = np.full(p, np.inf)
     for a in range(p):
         k = int(lags[a])
         rows, regs = [], []
