@@ -450,3 +450,26 @@ def test_step_tests_under_a_slow_disturbance_are_fitted_with_its_autoregression(
     # allow for how far the fitted noise reaches (the white-noise fit's warnings ask for both)
     for advice in ("record longer", "wait longer"):
         assert not any(advice in w for w in ident.warnings) and any(advice in w for w in white.warnings)
+
+
+def test_a_slow_start_is_not_taken_for_a_dead_time():
+    # two lags (30 s and 10 s), no dead time, 1 % noise: the step response starts slowly, the dead-time
+    # estimate read 6 s here and a third state fitted it; the orders are scanned once more without dead
+    # times, and the likelihood keeps the plant's own structure
+    from scipy.signal import cont2discrete, tf2ss
+
+    from erakit.data import Records
+    from erakit.refine import FitProblem
+    Ad, Bd, Cd, Dd, _ = cont2discrete(tf2ss([1.0], np.polymul([30, 1], [10, 1])), 1.0, method="zoh")
+    plant = StateSpaceModel(Ad, Bd, Cd, Dd, dt=1.0)
+    rng = np.random.default_rng(3)       # seeds 0 and 3-5 read 2-6 s; 0 and 3 spent a third state on them
+    u = np.where(np.arange(600) >= 30, 1.0, 0.0)[:, None]
+    tests = [Experiment(np.arange(600.0), u, plant.simulate(u) + 0.01 * rng.standard_normal((600, 1)))]
+    ident = identify(tests)
+    assert not ident.model.output_delay.any() and not ident.model.input_delay.any()
+    assert ident.model.n_states == 2
+    truth = FitProblem(Records.analyze(tests), "raw").fit(plant)
+    assert ident.refinement.bic() <= truth.bic() + 1e-6 * abs(truth.bic())
+    # a true dead time stays (the cooling benchmark's 7 s and 3 s sensor delays, found exactly)
+    delayed = identify(simulate_step_tests(noise="measurement", level=0.02, seed=0, output_delay_s=(7.0, 3.0)))
+    assert delayed.model.output_delay_s.tolist() == [7.0, 3.0]

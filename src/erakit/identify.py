@@ -11,7 +11,7 @@ fleet runner.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal, get_args
 
@@ -477,11 +477,20 @@ class Realizations:
 
     def __init__(self, est: MarkovEstimate, first: EraResult, *, options: IdentifyOptions, provenance: dict,
                  delays: tuple[NDArray[np.int64], NDArray[np.int64]], cache: SvdCache,
-                 deficit: NDArray[np.float64] | None = None) -> None:
+                 deficit: NDArray[np.float64] | None = None,
+                 undelayed: Callable[[], Realizations] | None = None) -> None:
         self._est, self._raw_first, self._options, self._prov = est, first, options, provenance
         self._delays, self._cache, self._deficit = delays, cache, deficit
+        self._undelayed, self._undelayed_made = undelayed, None
         self.noise_free = deficit is None and first.order.noise_free
         self.first = self._finish(first)
+
+    def undelayed(self) -> Realizations | None:
+        """The same records' realizations without dead times (made once, when first asked for), or None
+        where these have none."""
+        if self._undelayed is not None and self._undelayed_made is None:
+            self._undelayed_made = self._undelayed()
+        return self._undelayed_made
 
     @classmethod
     def first_of(cls, est: MarkovEstimate, est_raw: MarkovEstimate, records: Records, okid_est: OkidEstimate | None,
@@ -490,6 +499,9 @@ class Realizations:
         """The first realization of ``est`` (dead times removed; ``est_raw`` with them)."""
         cache = SvdCache()
         o = options
+        zero = (np.zeros_like(delays[0]), np.zeros_like(delays[1]))
+        undelayed = None if not (np.any(delays[0]) or np.any(delays[1])) else \
+            (lambda: cls.first_of(est_raw, est_raw, records, okid_est, options, provenance, zero))
         if okid_est is not None:
             return cls(est, _first_general(est, records, okid_est, o, provenance, cache), options=o,
                        provenance=provenance, delays=delays, cache=cache)
@@ -502,10 +514,11 @@ class Realizations:
             first = era_step_deficit(est, deficit, **kw)
             plain = None if not first.order.noise_free else era(est, rows=o.rows, cols=o.cols, **kw)
             if plain is None or not plain.order.noise_free:
-                return cls(est, first, options=o, provenance=provenance, delays=delays, cache=cache, deficit=deficit)
+                return cls(est, first, options=o, provenance=provenance, delays=delays, cache=cache, deficit=deficit,
+                           undelayed=undelayed)
         else:
             plain = era(est, rows=o.rows, cols=o.cols, **kw)
-        return cls(est, plain, options=o, provenance=provenance, delays=delays, cache=cache)
+        return cls(est, plain, options=o, provenance=provenance, delays=delays, cache=cache, undelayed=undelayed)
 
     def at(self, n: int) -> EraResult:
         """ERA's realization of order ``n`` (the first one where that is its order)."""
@@ -548,11 +561,13 @@ def _first_general(est: MarkovEstimate, records: Records, okid_est: OkidEstimate
 
 
 def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, general: bool,
-            search_delays: bool) -> tuple[EraResult, Refinement | None, list[str]]:
+            search_delays: bool, undelay: bool = False) -> tuple[EraResult, Refinement | None, list[str]]:
     """The searches (orders, dead times, structure), then the final fit with its covariance.
 
-    Returns the realization of the chosen order, the refinement (None where none improved on
-    ERA) and notes for the warnings.
+    ``undelay`` (step and pulse tests, the first search of an identification): where the dead-time walk
+    ends on dead times, the orders are scanned once more without them (``real.undelayed()``) and the
+    lower BIC kept. Returns the realization of the chosen order, the refinement (None where none
+    improved on ERA) and notes for the warnings.
     """
     policy = o.policy
     # pairs grown where the residuals are free decays (impulse tests): under steps and operating
@@ -572,6 +587,17 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
         walk = walk_dead_times(problem, ref, policy=policy)
         ref, moved = walk.refinement, walk.changed
         weights = None if moved else weights
+        undelayed = real.undelayed() if undelay and not general and (
+            ref.model.input_delay.any() or ref.model.output_delay.any()) else None
+        if undelayed is not None:
+            # a slow start (several lags, a lightly damped pair) reads as a dead time, and a state more
+            # fits it: the walk compares dead times at one order and cannot leave that pairing. The orders
+            # are scanned once more without dead times, the lower BIC kept
+            stage("orders without dead times", "evaluations")
+            plain = scan_orders(problem, undelayed.first, undelayed.at, auto=o.order == "auto", climb=False,
+                                pairs=free_decays, policy=policy)
+            if plain.refinement is not None and plain.refinement.bic() < ref.bic():
+                res, ref, moved, weights = plain.realization, plain.refinement, False, plain.refinement.weights
     n_ch = ref.model.n_outputs * ref.model.n_inputs
     if o.structure == "channels" or (o.structure == "auto" and o.order == "auto" and 1 < n_ch <= policy.max_channels):
         if moved:  # the walk's screening fit, converged, to compare BICs fairly
@@ -621,7 +647,10 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     records with coloured disturbances, searches with every extra freedom pick what the white-noise
     likelihood overrates (the shared DaISy records validate far worse that way).
     """
-    res, ref, notes = _select(problem, real, o, general=general, search_delays=search_delays)
+    res, ref, notes = _select(problem, real, o, general=general, search_delays=search_delays, undelay=True)
+    if ref is not None and not (ref.model.input_delay.any() or ref.model.output_delay.any()) \
+            and real.undelayed() is not None:
+        real = real.undelayed()     # the tests' dead times did not stand: the searches below start without
     chosen = problem
     alts = []
     if general and not problem.initial_states and ref is not None:
