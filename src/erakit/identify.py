@@ -648,7 +648,7 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     likelihood overrates (the shared DaISy records validate far worse that way).
     """
     res, ref, notes = _select(problem, real, o, general=general, search_delays=search_delays, undelay=True)
-    if ref is not None and not (ref.model.input_delay.any() or ref.model.output_delay.any()) \
+    if not general and ref is not None and not (ref.model.input_delay.any() or ref.model.output_delay.any()) \
             and real.undelayed() is not None:
         real = real.undelayed()     # the tests' dead times did not stand: the searches below start without
     chosen = problem
