@@ -30,7 +30,8 @@ from .hankel import SvdCache
 from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, fit_domain, markov_from_experiments,
                      markov_noise_std, noise_domain, okid, remove_dead_times, step_deficit)
 from .models import StateSpaceModel
-from .refine import AR_MAX_ORDER, AR_MIN_GAIN, FitProblem, Refinement, noise_autoregression, record_residuals, unit_root_t
+from .refine import (AR_MAX_ORDER, AR_MIN_GAIN, FitProblem, Refinement, noise_autoregression, record_residuals,
+                     unit_root_t)
 from .search import SearchPolicy, compete_channels, fit_noise_model, scan_orders, walk_dead_times
 from .validation import ResidualTests, compare, fit_percent, residual_tests
 
@@ -757,13 +758,13 @@ def _whitened(problem: FitProblem, real: Realizations, o: IdentifyOptions,
               ) -> tuple[EraResult, Refinement, list[str], FitProblem]:
     """Step and pulse tests whose errors are coloured (a slow disturbance, a drifting sensor: an
     autoregression of them beats white noise by ``AR_MIN_GAIN`` in BIC), or fitted differenced (the
-    random walk differencing whitens may be an autoregression short of one): the searches redone on the raw
-    records with each output's noise autoregression (:func:`~erakit.refine.noise_autoregression` of
-    ``selected``'s residuals) whitening data and model, the autoregression re-estimated on the
-    whitened fit's residuals until it settles (generalized least squares, Clarke's iteration: at most
-    ``WHITEN_ROUNDS``), kept where its BIC, the coefficients counted, is lower by ``AR_MIN_GAIN``. A white-noise fit
-    of such records weighs the disturbance as dynamics, and its BIC counts every correlated sample
-    as new evidence; its intervals are too narrow by the same count."""
+    random walk differencing whitens may be an autoregression short of one): the searches redone on the
+    raw records with each output's noise autoregression (:func:`~erakit.refine.noise_autoregression` of
+    ``selected``'s residuals) whitening data and model, the autoregression re-estimated on the whitened
+    fit's residuals until it settles (generalized least squares, Clarke's iteration: at most
+    ``WHITEN_ROUNDS``), kept where its BIC, the coefficients counted, is lower by ``AR_MIN_GAIN``. A
+    white-noise fit of such records weighs the disturbance as dynamics, and its BIC counts every
+    correlated sample as new evidence; its intervals are too narrow by the same count."""
     res, ref, notes = selected
     # the errors as measured (a differenced fit's too: differencing assumed a random walk, and the
     # likelihood decides against the autoregression they show)
