@@ -60,6 +60,10 @@ def test_residual_tests_tell_right_from_wrong_models():
     wrong = cooling_plant(dt=1.0).replace(B=cooling_plant(dt=1.0).B * 1.1)
     r = residual_tests(wrong, tests)
     assert not r.uncorrelated.all()
+    # from the estimated initial state the right model stays white; a misspelt start is refused by name
+    assert residual_tests(cooling_plant(dt=1.0), tests, initial_state="estimate").white.all()
+    with pytest.raises(DataError, match="initial_state must be 'estimate' or 'zero'"):
+        residual_tests(cooling_plant(dt=1.0), tests, initial_state="rest")
 
 
 def test_clean_benchmark_has_no_warnings():

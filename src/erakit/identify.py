@@ -260,7 +260,7 @@ class Identification:
         if "operating_point" in self.model.provenance:
             lines.append(f"operating point: {self.model.provenance['operating_point']}")
         m = self.model
-        if m.output_delay.any() or m.input_delay.any():
+        if m.has_delays:
             said = [f"{n} {v:g} s" for n, v in zip((*m.outputs, *m.inputs), (*m.output_delay_s, *m.input_delay_s)) if v]
             lines.append(f"dead times (the model carries them, no states spent): {', '.join(said)}")
         if self.model.noise_gain is not None:
@@ -588,8 +588,7 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
         walk = walk_dead_times(problem, ref, policy=policy)
         ref, moved = walk.refinement, walk.changed
         weights = None if moved else weights
-        undelayed = real.undelayed() if undelay and not general and (
-            ref.model.input_delay.any() or ref.model.output_delay.any()) else None
+        undelayed = real.undelayed() if undelay and not general and ref.model.has_delays else None
         if undelayed is not None:
             # a slow start (several lags, a lightly damped pair) reads as a dead time, and a state more
             # fits it: the walk compares dead times at one order and cannot leave that pairing. The orders
@@ -649,8 +648,7 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     likelihood overrates (the shared DaISy records validate far worse that way).
     """
     res, ref, notes = _select(problem, real, o, general=general, search_delays=search_delays, undelay=True)
-    if not general and ref is not None and not (ref.model.input_delay.any() or ref.model.output_delay.any()) \
-            and real.undelayed() is not None:
+    if not general and ref is not None and not ref.model.has_delays and real.undelayed() is not None:
         real = real.undelayed()     # the tests' dead times did not stand: the searches below start without
     chosen = problem
     alts = []

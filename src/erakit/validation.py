@@ -251,6 +251,8 @@ def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
     """
     from scipy.stats import chi2
 
+    if initial_state not in ("estimate", "zero"):
+        raise DataError(f"initial_state must be 'estimate' or 'zero'; got {initial_state!r}")
     exps = list(experiments)
     ops = operating_points or [(model.u0, model.y0)] * len(exps)
     p, q = model.n_outputs, model.n_inputs
