@@ -62,7 +62,9 @@ def _csv(tmp_path, name, t, u, y):
 @pytest.mark.parametrize("case,match", [
     ("nan", "no row has every named column filled"), ("text", "non-numeric"), ("column", "no column named 'power'"),
     ("nonuniform", "sampling interval varies by up to 50 %"), ("decreasing", "not strictly increasing"),
-    ("single", "1 sample"), ("constant", "no input moves"), ("general", "speed never move"),
+    ("single", "1 sample"), ("constant", "no input moves"),
+    ("general", "speed never move in any record: OKID cannot tell their effect; add a record that excites them, "
+                "or leave them out of the inputs"),
     ("fewsamples", "too few samples"),
     ("short", "needs 2001 Markov parameters"), ("missing", "cannot read"), ("order", "--order"),
 ])

@@ -129,10 +129,12 @@ def modal_blocks(model: StateSpaceModel):
 
 
 def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int, initial_states: bool = False,
-                trend: bool = False, r_min: float = R_MIN) -> tuple[Layout, NDArray[np.float64], NDArray[np.bool_]]:
+                trend: bool = False, r_min: float = R_MIN, fitted: bool = False
+                ) -> tuple[Layout, NDArray[np.float64], NDArray[np.bool_]]:
     """The layout of ``model`` (modes slowest first), its modal parameters and D entries, and which
     of those are fixed (outside a mode's channels, or the entry that fixes a mode's scale). A pole
-    slower than ``r_min`` allows (see :meth:`Layout.clamp`) starts at that bound."""
+    slower than ``r_min`` allows (see :meth:`Layout.clamp`) starts at that bound; a real pole beyond
+    ``1 - 1e-4`` at that value, unless ``fitted`` (a model the likelihood refined) and stable."""
     lam, Bm, Cm, out_mask, in_mask, group = modal_blocks(model)
     p, q = model.n_outputs, model.n_inputs
     order = np.argsort(-np.abs(lam), kind="stable")
@@ -159,9 +161,18 @@ def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int, i
             pos += 2 + 2 * p + 2 * q
         else:
             # an unstable or aliased ERA pole (noise) starts inside the stable, non-aliased range:
-            # the parameterization keeps it there and the fit decides where it goes
-            zr = float(np.clip(abs(z.real), 1e-3, 1 - 1e-4))
+            # the parameterization keeps it there and the fit decides where it goes. With ``fitted``, a
+            # stable pole keeps its place however slow (within r_min): a refitted integrator starts where
+            # the likelihood put it, not where a noise pole of ERA's would
+            zr = abs(z.real)
+            zr = 1 - 1e-4 if zr >= 1 or (zr > 1 - 1e-4 and not fitted) else max(zr, 1e-3)
             r = max(math.log(-math.log(zr)), r_min)
+            # poles at one start that share a channel (clipped there: an integrator's, unstable by noise)
+            # would be twins the fit cannot part (their regressors coincide): each further one starts
+            # twice as fast
+            while any(k == "real" and theta[o] == r and np.any(om & o_m) and np.any(im & i_m)
+                      for k, o, om, im in zip(kinds, offsets, outs, ins)):
+                r += math.log(2.0)
             c, b = balanced_residue(Cm[:, i].real * o_m, Bm[i].real * i_m)
             theta += [r, *c, *b]
             kinds.append("real")

@@ -577,7 +577,10 @@ def rest_states(th: NDArray[np.float64], lay: Layout, dus: list[NDArray[np.float
     out = []
     for du in dus:
         for kind, z, c, b in modes(th, lay):
-            x = (b @ du[0]) / (1 - z)
+            # a mode ten records slow (an integrator, for the record) has no rest the record shows: its state
+            # starts at zero (the offset takes its level), not at the huge b u / (1 - z) the start states
+            # would then have to undo
+            x = (b @ du[0]) / (1 - z) if abs(1 - z) * du.shape[0] * 10 > 1 else 0.0
             out += [float(x)] if kind == "real" else [x.real, x.imag]
     return np.array(out, dtype=float)
 

@@ -26,13 +26,16 @@ __all__ = ["FEEDBACK_DETERMINED", "FEEDBACK_LAGS", "FEEDBACK_SHARE", "feedback_i
 
 def identification_warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate, records: Records,
               resid: ResidualTests, fits: NDArray[np.float64],
-              feedback: list[tuple[int, float]] | None = None) -> list[str]:
+              feedback: list[tuple[int, float]] | None = None, slowest_mode: float | None = None) -> list[str]:
     """Plain sentences on what in the data or the model deserves attention, each with what to do.
 
     ``fits`` are the model's fits (%) on the records, per record and output; ``feedback`` the records'
-    :func:`feedback_inputs` where the caller has them.
+    :func:`feedback_inputs` where the caller has them; ``slowest_mode`` (general records) the slowest mode,
+    in record lengths, the records resolve (:class:`~erakit.search.SearchPolicy`): a slower one the
+    searches kept integrates the inputs.
     """
-    out = _model_warnings(model, res, est)
+    general = all(i.kind == "general" for i in records.tests)
+    out = _model_warnings(model, res, est, records.longest * model.dt if general else None, slowest_mode)
     for e, i in records:
         out += _record_warnings(model, e, i)
     out += _gain_warnings(model, records)
@@ -109,7 +112,9 @@ def _poor_fit(model: StateSpaceModel, e: Experiment, i: TestInfo, name: str, fit
             + "; or ".join(causes))
 
 
-def _model_warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate) -> list[str]:
+def _model_warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate, general_s: float | None,
+                    slowest_mode: float | None) -> list[str]:
+    """``general_s``: the longest record's duration where every record is a general one (None: tests)."""
     out = []
     if not model.is_stable():
         out.append("the identified model is unstable; check the data for drift or choose a lower order")
@@ -120,7 +125,18 @@ def _model_warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate)
     modes = model.modes()
     taus = [m.time_constant_s for m in modes if m.kind == "real" and m.stable]
     record_s = est.n_samples * dt
-    if taus and max(taus) * 5 > record_s:
+    integrating = [t for t in taus if general_s is not None and slowest_mode is not None
+                   and t > slowest_mode * general_s]
+    if integrating:
+        out.append(f"{len(integrating)} mode(s) slower than the records resolve ({max(integrating):.3g} s; the records "
+                   f"last {general_s:.4g} s) integrate the inputs: the plant integrates (a level, a position) or "
+                   "settles too slowly for these records to tell; the model is right over the records' time "
+                   "scale, but its time constants and DC gains through those modes are not determined (treat "
+                   "them as integrators, or record a step test until it settles, if it does)")
+    elif general_s is not None and taus and max(taus) * 5 > general_s:
+        out.append(f"the records ({general_s:.4g} s) are shorter than 5 x the slowest time constant "
+                   f"({max(taus):.4g} s): the DC gains extrapolate beyond what they show; record longer")
+    elif taus and max(taus) * 5 > record_s:
         out.append(f"the record after the test ({record_s:.4g} s) is shorter than 5 x the slowest time constant "
                    f"({max(taus):.4g} s): the steady state is not reached; record longer")
     fast = modes.near_nyquist(dt)

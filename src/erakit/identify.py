@@ -25,7 +25,7 @@ from ._version import __version__
 from .data import Experiment, Records, TestInfo, analyze_experiment, rest_moving
 from .diagnostics import feedback_inputs, identification_warnings
 from .era import EraResult, era, era_dc, era_step_deficit
-from .exceptions import DataError, ExcitationError, ParameterError
+from .exceptions import DataError, ErakitError, ExcitationError, ParameterError
 from .hankel import SvdCache
 from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, fit_domain, markov_from_experiments,
                      markov_noise_std, noise_domain, okid, remove_dead_times, step_deficit)
@@ -73,6 +73,12 @@ WHITEN_RESEARCH = 0.02
 #: an autoregression whose ``A(1) = 1 - sum a_i`` is within ``UNIT_ROOT_GAP`` of a random walk's 0.
 UNIT_ROOT_T = -3.43
 UNIT_ROOT_GAP = 0.01
+#: General records with coloured errors (:func:`_holdout`): the whitened search's model and the output-error
+#: one are each refitted on the first part of every record, all but ``HOLDOUT_SHARE``, and simulated on the
+#: rest from its estimated initial state; the whitened one is kept where it simulates that rest better by more
+#: than ``HOLDOUT_MARGIN`` fit points (min over outputs), or as well within that with fewer states.
+HOLDOUT_SHARE = 1 / 3
+HOLDOUT_MARGIN = 2.0
 
 
 @dataclass(frozen=True)
@@ -418,7 +424,8 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
                            whitening=ref.whitening if ref is not None else None,
                            initial_state="estimate" if ref is not None and ref.initial_states else "zero")
     held = tuple(_validation(model, e) for e in validate)
-    warnings = tuple(identification_warnings(model, res, est_raw, records, resid, fits, feedback) + notes)
+    warnings = tuple(identification_warnings(model, res, est_raw, records, resid, fits, feedback,
+                                             opts.policy.slowest_mode) + notes)
     gain = _observer_gain(model, okid_est) if okid_est is not None and model.n_states else None
     return Identification(model, res, est, records.experiments, records.tests, fits, est.method, warnings,
                           refinement, resid, held, gain, opts)
@@ -562,12 +569,14 @@ def _first_general(est: MarkovEstimate, records: Records, okid_est: OkidEstimate
 
 
 def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, general: bool,
-            search_delays: bool, undelay: bool = False) -> tuple[EraResult, Refinement | None, list[str]]:
+            search_delays: bool, undelay: bool = False, inherited: bool = False
+            ) -> tuple[EraResult, Refinement | None, list[str]]:
     """The searches (orders, dead times, structure), then the final fit with its covariance.
 
     ``undelay`` (step and pulse tests, the first search of an identification): where the dead-time walk
     ends on dead times, the orders are scanned once more without them (``real.undelayed()``) and the
-    lower BIC kept. Returns the realization of the chosen order, the refinement (None where none
+    lower BIC kept. ``inherited``: the structure in ``o`` is an earlier search's choice, not the user's
+    (the summary says so). Returns the realization of the chosen order, the refinement (None where none
     improved on ERA) and notes for the warnings.
     """
     policy = o.policy
@@ -601,11 +610,12 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
     n_ch = ref.model.n_outputs * ref.model.n_inputs
     if o.structure == "channels" or (o.structure == "auto" and o.order == "auto" and 1 < n_ch <= policy.max_channels):
         if moved:  # the walk's screening fit, converged, to compare BICs fairly
-            ref = problem.fit(ref.model, budget=policy.fit_budget)
+            ref = problem.fit(ref.model, budget=policy.fit_budget, warm=True)
             weights = ref.weights
         stage("per-channel models (transfer-function matrix)", "evaluations")
         comp = compete_channels(problem, ref, forced=o.structure == "channels", recheck_delays=search_delays,
-                                max_states=o.max_order, policy=policy)
+                                max_states=o.max_order, policy=policy,
+                                forced_why="as the white-noise search chose" if inherited else "asked for")
         if comp.changed:
             reason = f"{res.order.reason}; {comp.reason}"
             res = replace(res, order=replace(res.order, order=comp.refinement.model.n_states, rule="bic",
@@ -615,11 +625,11 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
             weights = ref.weights
     # the searches compare fits without their covariances: the chosen one is fitted once more
     # with it (a warm start, a few evaluations)
-    final = problem.weighted(weights).fit(ref.model, budget=policy.fit_budget, covariance=True)
-    if problem.unresolved(final.model) and not problem.unresolved(ref.model):
+    final = problem.weighted(weights).fit(ref.model, budget=policy.fit_budget, covariance=True, warm=True)
+    if problem.unresolved(final.model, final.residual_rms) and not problem.unresolved(ref.model, ref.residual_rms):
         # the polish ran a mode into the slowness bound (the likelihood is flat towards a drift there):
         # the selected fit stays, with its covariance where it is
-        final = problem.weighted(weights).fit(ref.model, budget=1, covariance=True)
+        final = problem.weighted(weights).fit(ref.model, budget=1, covariance=True, warm=True)
     return res, replace(final, model=final.model.replace(uncertainty=final.uncertainty())), []
 
 
@@ -639,9 +649,10 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     states estimated (a nonlinear plant may be better linearized about where the fit puts it), the
     lower BIC kept; with ``detrend="auto"`` the chosen fit once more with a drift per record, kept where
     BIC prefers it (and where it explains ``DRIFT_REDO`` of the residual variance, the search redone with
-    it); on general records the noise model (:func:`~erakit.search.fit_noise_model`, the
-    plant refitted with it where ``closed`` or asked for). The model's provenance says what of the
-    records' levels was estimated.
+    it); coloured errors get a noise autoregression and the searches redone with it (:func:`_whitened`;
+    on general records open-loop only, kept where the records' left-out part agrees, :func:`_holdout`); on
+    general records the noise model (:func:`~erakit.search.fit_noise_model`, the plant refitted with it
+    where ``closed`` or asked for). The model's provenance says what of the records' levels was estimated.
 
     The drift is weighed on the chosen model rather than searched for from the start: on measured
     records with coloured disturbances, searches with every extra freedom pick what the white-noise
@@ -683,26 +694,46 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     if not general and alts:
         note = ("; a rest period moves or the fit from rest needs a mode slower than a third of the record: "
                 "fits with each record's initial state and with a drift per record competed")
+    drift_share = 0.0
     if o.detrend == "auto" and general and not chosen.trend:
         drifting = replace(chosen, trend=True)
-        drift = drifting.weighted(ref.weights).fit(ref.model, budget=o.policy.fit_budget, covariance=True)
+        drift = drifting.weighted(ref.weights).fit(ref.model, budget=o.policy.fit_budget, covariance=True,
+                                                   warm=True)
         # a drift that only pays with a mode as slow as itself (the two cancel), or with slow modes the
         # records cannot determine (their intervals unbounded: they cancel each other and the drift,
         # and the model is wild outside the records), is not the record's
-        if drift.bic() < ref.bic() and not drifting.unresolved(drift.model) and not _undetermined_slow(drift, drifting):
+        if drift.bic() < ref.bic() and not drifting.unresolved(drift.model, drift.residual_rms) \
+                and not _undetermined_slow(drift, drifting):
             note = f": BIC {drift.bic():.1f} against {ref.bic():.1f} without the drift"
             # the share of the residual variance the drift explains (BIC per residual is log SSE)
-            share = 1 - np.exp(-(ref.bic() - drift.bic()) / ref.n_residuals)
+            share = drift_share = 1 - np.exp(-(ref.bic() - drift.bic()) / ref.n_residuals)
             ref, chosen = replace(drift, model=drift.model.replace(uncertainty=drift.uncertainty())), drifting
             if share >= DRIFT_REDO:
                 # the drift was the records' largest unexplained part, and the search spent modes on it:
                 # it is searched again with the drift, the lower BIC kept
                 d_res, d_ref, d_notes = _select(drifting, real, o, general=True, search_delays=search_delays)
-                if d_ref is not None and d_ref.bic() < ref.bic() and not drifting.unresolved(d_ref.model) \
+                if d_ref is not None and d_ref.bic() < ref.bic() \
+                        and not drifting.unresolved(d_ref.model, d_ref.residual_rms) \
                         and not _undetermined_slow(d_ref, drifting):
                     res, ref, notes = d_res, d_ref, d_notes
                     note += f"; the search redone with it (the drift explains {100 * share:.0f} % of the residual " \
                             f"variance): BIC {ref.bic():.1f}"
+    if general and o.noise_model != "none" and not closed:
+        # operating records, after their levels and drifts: what they leave coloured may be noise; but a
+        # plant's misfit (a nonlinearity, a drifting gain) is coloured too, and whitening forgives what
+        # simulation then shows: the records' own last part decides
+        plain = (res, ref, notes, chosen)
+        # a drift the white-noise fit chose on weak evidence (less than DRIFT_REDO of its residual variance:
+        # its BIC counts every correlated sample) is left to the autoregression, which takes slow
+        # disturbances as noise; one asked for, or that dominated the residuals, stays
+        base = replace(chosen, trend=chosen.trend and (o.detrend == "linear" or drift_share >= DRIFT_REDO))
+        res, ref, notes, chosen = _whitened(base, real, o, (res, ref, notes), search_delays, general=True)
+        if chosen.whitening is not None:
+            better, white_note = _holdout(plain[3], plain[1], chosen, ref, o.policy, notes.pop())
+            if not better:
+                res, ref, notes, chosen = plain
+            elif plain[3].trend and not chosen.trend:
+                note = f"; the drift the white-noise fit took ({note.lstrip(': ')}) is the noise model's"
     if general and o.noise_model != "none" and chosen.domain == "raw":
         # open loop: the output-error plant (consistent, it simulates best) gains its own noise model;
         # closed loop or asked for: the plant is fitted with it by prediction error, and where the loop
@@ -744,6 +775,42 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
         notes
 
 
+def _holdout(plain: FitProblem, plain_ref: Refinement, white: FitProblem, white_ref: Refinement,
+             policy: SearchPolicy, note: str) -> tuple[bool, str]:
+    """Whether the whitened fit ``white_ref`` is kept against the output-error fit ``plain_ref`` on general
+    records: each structure refitted (warm) on the first part of every record (``HOLDOUT_SHARE`` left out),
+    both simulated on the part left out from its estimated initial state at the record's fitted offset (min
+    over outputs of the records' mean fit). The whitened one is kept where it simulates better by more than
+    ``HOLDOUT_MARGIN`` points, or within that margin with fewer states (at equal size the output-error one,
+    which simulates best, stays). Where the records are too short to split, or a fit fails, the
+    output-error fit stays. Returns the verdict and the note for the summary.
+
+    Measured on the shared DaISy records, the whitened search validates far worse on three of them
+    (heating system 68.7 % against 93.1 %): a plant's misfit there is coloured too, and whitening
+    forgives it; on synthetic plants with slow disturbances it finds the plant's order where output error
+    spends states on the disturbance. The records' own left-out part tells the two apart."""
+    try:
+        parts = [e.split(1 - HOLDOUT_SHARE) for e in plain.records.experiments]
+        head = Records.analyze([h for h, _ in parts])
+        scores = []
+        for problem, ref in ((plain, plain_ref), (white, white_ref)):
+            fit = replace(problem, records=head, weights=None).fit(ref.model, budget=policy.fit_budget, warm=True)
+            per = [compare(fit.model.replace(u0=i.u0, y0=fit.y0[k]), tail).fit
+                   for k, ((_, tail), i) in enumerate(zip(parts, head.tests))]
+            scores.append(float(np.min(np.mean(per, axis=0))))
+    except (ErakitError, np.linalg.LinAlgError, ValueError):
+        return False, note
+    # within the left-out part's resolution the smaller model, at equal size the output-error one
+    tie = abs(scores[1] - scores[0]) <= HOLDOUT_MARGIN
+    kept = scores[1] > scores[0] + HOLDOUT_MARGIN or (tie and white_ref.model.n_states < plain_ref.model.n_states)
+    verdict = (f"the last {100 * HOLDOUT_SHARE:.0f} % of the records, left out of both fits, simulated at "
+               f"{scores[1]:.1f} % (min over outputs) against {scores[0]:.1f} % with white noise")
+    if kept and tie:
+        verdict += (f", as well with {white_ref.model.n_states} states as the white-noise fit with "
+                    f"{plain_ref.model.n_states}")
+    return kept, f"{note}; {verdict}" if kept else note
+
+
 def _filter_change(a: Sequence[NDArray[np.float64]], b: Sequence[NDArray[np.float64]]) -> float:
     """The largest change of a coefficient between two sets of whitening filters (missing ones count 0)."""
     width = max(max(len(x) for x in a), max(len(x) for x in b))
@@ -752,9 +819,9 @@ def _filter_change(a: Sequence[NDArray[np.float64]], b: Sequence[NDArray[np.floa
 
 
 def _whitened(problem: FitProblem, real: Realizations, o: IdentifyOptions,
-              selected: tuple[EraResult, Refinement, list[str]], search_delays: bool
+              selected: tuple[EraResult, Refinement, list[str]], search_delays: bool, general: bool = False
               ) -> tuple[EraResult, Refinement, list[str], FitProblem]:
-    """Step and pulse tests whose errors are coloured (a slow disturbance, a drifting sensor: an
+    """Records whose errors are coloured (a slow disturbance, a drifting sensor: an
     autoregression of them beats white noise by ``AR_MIN_GAIN`` in BIC), or fitted differenced (the
     random walk differencing whitens may be an autoregression short of one): the searches redone on the
     raw records with each output's noise autoregression (:func:`~erakit.refine.noise_autoregression` of
@@ -762,7 +829,9 @@ def _whitened(problem: FitProblem, real: Realizations, o: IdentifyOptions,
     fit's residuals until it settles (generalized least squares, Clarke's iteration: at most
     ``WHITEN_ROUNDS``), kept where its BIC, the coefficients counted, is lower by ``AR_MIN_GAIN``. A
     white-noise fit of such records weighs the disturbance as dynamics, and its BIC counts every
-    correlated sample as new evidence; its intervals are too narrow by the same count."""
+    correlated sample as new evidence; its intervals are too narrow by the same count. Step and pulse
+    tests, and with ``general`` operating records (searched as such, the channel structure the
+    output-error search chose kept; the caller weighs the result, :func:`_holdout`)."""
     res, ref, notes = selected
     # the errors as measured (a differenced fit's too: differencing assumed a random walk, and the
     # likelihood decides against the autoregression they show)
@@ -779,7 +848,22 @@ def _whitened(problem: FitProblem, real: Realizations, o: IdentifyOptions,
         if not np.any(stationary & (np.array([abs(float(np.sum(c))) for c in filters]) >= UNIT_ROOT_GAP)):
             return res, ref, notes, problem
     white = replace(problem, domain="raw", whitening=filters, weights=None)
-    w_res, w_ref, w_notes = _select(white, real, o, general=False, search_delays=search_delays)
+    inherited = general and o.structure == "auto"
+    if inherited:
+        # operating records: the noise model reweighs the errors, not whether the channels have poles of
+        # their own (output error is consistent for that): the white-noise search's structure is kept, and
+        # the channel competition is not run twice
+        channels = str(ref.model.provenance.get("structure", "")).startswith("channels")
+        o = o.replace(structure="channels" if channels else "shared")
+    if general and o.order == "auto":
+        # and it is there to stop the white-noise likelihood spending states on a disturbance: the climb
+        # goes no further than the white-noise fit's order (a larger whitened model could only be kept by
+        # simulating the left-out part clearly better, and each order above costs the most of any)
+        n0 = real.first.order.order
+        top = min(n0 + o.policy.climb_span, ref.model.n_states)
+        o = o.replace(policy=replace(o.policy, climb_span=max(1, top - n0)))
+    w_res, w_ref, w_notes = _select(white, real, o, general=general, search_delays=search_delays,
+                                    inherited=inherited)
     if w_ref is None:
         return res, ref, notes, problem
     for _ in range(WHITEN_ROUNDS):
@@ -791,11 +875,12 @@ def _whitened(problem: FitProblem, real: Realizations, o: IdentifyOptions,
         if change > WHITEN_RESEARCH:
             # the first filter came from a fit whose slow errors looked like noise: the search is redone
             # with the noise model its own whitened fit shows (else the structure keeps the first one's bias)
-            w_res, w_ref, w_notes = _select(white, real, o, general=False, search_delays=search_delays)
+            w_res, w_ref, w_notes = _select(white, real, o, general=general, search_delays=search_delays,
+                                            inherited=inherited)
             if w_ref is None:
                 return res, ref, notes, problem
             continue
-        fit = white.fit(w_ref.model, budget=o.policy.fit_budget, covariance=True)
+        fit = white.fit(w_ref.model, budget=o.policy.fit_budget, covariance=True, warm=True)
         w_ref = replace(fit, model=fit.model.replace(uncertainty=fit.uncertainty()))
     if all(len(c) == 1 for c in white.whitening) or w_ref.bic() > ref.bic() - AR_MIN_GAIN:
         # its own errors white, or no strong evidence for it (a differenced fit's random walk and an

@@ -406,7 +406,8 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
     if not moved.all():
         names = ", ".join(exps[0].inputs[j] for j in np.nonzero(~moved)[0])
         raise ExcitationError(f"input(s) {names} never move in any record: OKID cannot tell their effect; "
-                              "add a record that excites them")
+                              "add a record that excites them, or leave them out of the inputs (--inputs; a "
+                              "constant input is part of the operating point)")
     n_total = sum(e.n_samples for e in exps)
     if observer_order is None:
         candidates = [2 ** k for k in range(1, 9)]

@@ -39,6 +39,7 @@ from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy import signal
 
 from ._modal import R_MAX, R_MIN, Layout, dc_gain, fixed_entries, layout_from, markov, to_model
 from ._numerics import diff_noise_std, inverse_normal, levenberg_marquardt
@@ -90,6 +91,11 @@ DRIFT_SLOWEST = 1.0
 #: slower modes on its way to the optimum (and keeps its gain finite there); a candidate that ends
 #: beyond ``slowest_mode`` is refused by the searches.
 SLOWEST_BOUND = 10.0
+#: A real mode slower than the records resolve still shows where it integrates the inputs (a level, a
+#: position): the slow modes' forced response, less what each record's offset and the modes' own free
+#: responses can take (over a record, a constant and a ramp), moves an output by at least this many times
+#: the fit's residual rms. Modes that fit a drift or an offset do not.
+SLOW_SWING = 10.0
 #: How much slower than its start's slowest mode a fit's may get on a step record's settled-tail window
 #: before it is redone on a longer one.
 SETTLE_MARGIN = 2.0
@@ -473,14 +479,17 @@ class FitProblem:
         return Simulator(layout, dus, ys, model.input_delay, model.output_delay, raw, tails, window,
                          white=self.whitening)
 
-    def fit(self, model: StateSpaceModel, *, budget: int = 100, covariance: bool = False) -> Refinement:
+    def fit(self, model: StateSpaceModel, *, budget: int = 100, covariance: bool = False,
+            warm: bool = False) -> Refinement:
         """Refine ``model`` to the minimum weighted simulation error (at most ``budget`` evaluations).
 
         ``covariance=False`` (fits that only compete) skips the asymptotic covariance: the
         intervals are then unknown (infinite, the covariance NaN) and the solver stops on a
-        coarser cost change (``FTOL_UNITS_SCREENING``).
+        coarser cost change (``FTOL_UNITS_SCREENING``). ``warm``: ``model`` is a fit already (a polish,
+        or the same structure on other records), and its slowest poles start where they are; else a
+        real pole beyond ``1 - 1e-4`` (ERA's, at the noise) starts there (:func:`~erakit._modal.layout_from`).
         """
-        return _fit(self, model, budget, covariance)
+        return _fit(self, model, budget, covariance, warm)
 
     def fit_innovations(self, start: Refinement | StateSpaceModel, *, gain: NDArray[np.float64] | None = None,
                         budget: int = 100, covariance: bool = False, plant: bool = True) -> Refinement:
@@ -525,17 +534,46 @@ class FitProblem:
             return R_MIN
         return max(R_MIN, -math.log(SLOWEST_BOUND * self.slowest_mode * self.records.longest))
 
-    def unresolved(self, model: StateSpaceModel) -> list[float]:
+    def unresolved(self, model: StateSpaceModel, residual_rms: NDArray[np.float64] | None = None) -> list[float]:
         """Time constants (s) of ``model``'s real modes beyond ``slowest_mode`` record lengths, or beyond
         one record length where a drift is estimated (the drift does what so slow a mode would, and the
         two cancel): such a mode fits an offset or a drift, not dynamics the record shows, and the
-        searches refuse the candidate. None without ``slowest_mode``."""
+        searches refuse the candidate; unless together they integrate the inputs visibly (an integrating
+        plant: :meth:`slow_swing` at least ``SLOW_SWING`` of the fit's ``residual_rms``). Empty without
+        ``slowest_mode``."""
         if self.slowest_mode is None:
             return []
         limit = (min(self.slowest_mode, DRIFT_SLOWEST) if self.trend else self.slowest_mode) * self.records.longest
-        return [float(m.time_constant_s) for m in model.modes()
+        slow = [float(m.time_constant_s) for m in model.modes()
                 if m.kind == "real" and m.time_constant_s is not None
                 and m.time_constant_s > limit * model.dt]
+        return slow if slow and self.slow_swing(model, limit, residual_rms) < SLOW_SWING else []
+
+    def slow_swing(self, model: StateSpaceModel, limit: float,
+                   residual_rms: NDArray[np.float64] | None = None) -> float:
+        """How far ``model``'s real modes slower than ``limit`` samples move the outputs through the inputs
+        beyond what an offset and their own free responses can: their summed zero-state response on every
+        record, a constant and a ramp per record removed by least squares, its largest std over outputs in
+        units of that output's ``residual_rms`` (the fit's; by default the noise level of its sample-to-sample
+        changes). A fit that misses a drift has large residuals, and its slow modes must move more."""
+        z, V = np.linalg.eig(model.A)
+        with np.errstate(divide="ignore"):
+            slow = np.flatnonzero((np.abs(z.imag) <= 1e-12) & (np.abs(z) > np.exp(-1.0 / limit)))
+        if not slow.size:
+            return 0.0
+        Vi = np.linalg.solve(V, np.eye(V.shape[0]))
+        b, c = (Vi[slow] @ model.B).real, (model.C @ V[:, slow]).real          # (modes, q), (p, modes)
+        parts = []
+        for du in self.records.input_deviations():
+            x = np.array([signal.lfilter([0.0, 1.0], [1.0, -zi], du @ bi) for zi, bi in zip(z[slow].real, b)])
+            resp = (c @ x).T                                                   # (N, p)
+            k = np.arange(du.shape[0], dtype=float)
+            F = np.column_stack([np.ones_like(k), k / max(k.size, 1)])
+            parts.append(resp - F @ np.linalg.lstsq(F, resp, rcond=None)[0])
+        noise = diff_noise_std(np.vstack(self.records.outputs()), axis=0) if residual_rms is None else \
+            np.asarray(residual_rms, dtype=float)
+        spread = np.std(np.vstack(parts), axis=0)
+        return float(np.max(np.where(noise > 0, spread / np.where(noise > 0, noise, 1.0), 0.0)))
 
     def response_swing(self, model: StateSpaceModel) -> NDArray[np.float64]:
         """How far each channel (p, q) of ``model`` moves its output within the records: the step
@@ -701,7 +739,7 @@ def record_residuals(problem: FitProblem, ref: Refinement) -> list[NDArray[np.fl
     return [x - x.mean(axis=1, keepdims=True) for x in levels.split(r)]
 
 
-def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: bool) -> Refinement:
+def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: bool, warm: bool = False) -> Refinement:
     """:meth:`FitProblem.fit`: variable projection (Golub & Pereyra) with a Levenberg-Marquardt outer loop.
 
     Given the poles and input vectors, the outputs are linear in the output vectors, D and
@@ -712,7 +750,7 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
     """
     n_exp, p = len(problem.records), model.n_outputs
     lay, th_modal, fixed_modal = layout_from(model, problem.free_feedthrough(model), n_exp, problem.initial_states,
-                                             problem.trend, problem.r_min)
+                                             problem.trend, problem.r_min, fitted=warm)
     # offsets cancel in differences; drifts start flat; initial states at rest under the first inputs
     theta0 = np.concatenate([th_modal,
                              np.array([i.y0 for i in problem.records.tests]).ravel() if problem.domain == "raw" else [],

@@ -239,7 +239,7 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
             if ref.cost > ref.initial_cost:
                 failures.append(f"order {n}: the refinement ended above its start")
                 continue
-            slow = problem.unresolved(ref.model)
+            slow = problem.unresolved(ref.model, ref.residual_rms)
             if slow:
                 failures.append(f"order {n}: a mode of {max(slow):.3g} s, slower than the record, fits a drift")
                 continue
@@ -428,7 +428,7 @@ def grow_channels(problem: FitProblem, shared: Refinement, *, max_states: int, b
                          failures, f"orders {new_orders.tolist()}", budget=policy.fit_budget)
         if trial is None:
             break
-        slow = problem.unresolved(trial.model)
+        slow = problem.unresolved(trial.model, trial.residual_rms)
         if slow:
             failures.append(f"orders {new_orders.tolist()}: a mode of {max(slow):.3g} s, slower than the record, "
                             "fits a drift")
@@ -490,7 +490,8 @@ def _drop_uncoupled(problem: FitProblem, weighted: FitProblem, best: Refinement,
 
 
 def compete_channels(problem: FitProblem, shared: Refinement, *, forced: bool = False, recheck_delays: bool = False,
-                     max_states: int | None = None, policy: SearchPolicy = SearchPolicy()) -> Selected:
+                     max_states: int | None = None, policy: SearchPolicy = SearchPolicy(),
+                     forced_why: str = "asked for") -> Selected:
     """The per-channel model against the shared one: ``changed`` where it wins by BIC (or is ``forced``).
 
     Grows the channel model (:func:`grow_channels`, at most ``max_states`` states: by
@@ -499,7 +500,8 @@ def compete_channels(problem: FitProblem, shared: Refinement, *, forced: bool = 
     with a dead time, the dead time (settled on the shared model, which can absorb it) took
     the start of that channel's response: the shared model is refitted without those dead
     times, the channel model grown again from it, and the better BIC stays.
-    Returns ``shared`` itself (``changed`` False) where the shared modes stay.
+    Returns ``shared`` itself (``changed`` False) where the shared modes stay. ``forced_why``: why the
+    channels were forced, for the reason (the user asked, or an earlier search chose them).
     """
     p, q = shared.model.n_outputs, shared.model.n_inputs
     cap = max_states or max(policy.poles_per_channel * p * q, shared.model.n_states + p * q)
@@ -528,7 +530,7 @@ def compete_channels(problem: FitProblem, shared: Refinement, *, forced: bool = 
             f"shared modes fit better by BIC ({shared_bic:.1f} against {found.bic:.1f} with poles per channel, "
             f"{found.reason})")
         return Selected(shared, shared_bic, found.tried, why, tuple(failures), changed=False)
-    how = "asked for" if forced else (f"fit better by BIC ({found.bic:.1f} against {shared_bic:.1f} with "
+    how = forced_why if forced else (f"fit better by BIC ({found.bic:.1f} against {shared_bic:.1f} with "
                                       f"{shared.model.n_states} shared modes)")
     return Selected(found.refinement, found.bic, found.tried,
                     f"poles of their own per channel (orders {found.channel_orders.tolist()}, outputs by rows) {how}",
@@ -616,7 +618,7 @@ def _scan_innovations(problem: FitProblem, chosen: Refinement, realize: Callable
         oe = _try_fit(weighted, start, failures, f"order {n}", budget=3 * policy.race_budget)
         r = None if oe is None else _try_innovations(problem, oe, failures, f"order {n}", budget=6 * policy.race_budget)
         tried.append(("prediction error, order", n))
-        if r is None or problem.unresolved(r.model):
+        if r is None or problem.unresolved(r.model, r.residual_rms):
             continue
         bic = r.bic()
         if best is None or bic < best.bic():
