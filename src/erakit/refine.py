@@ -561,7 +561,10 @@ class FitProblem:
             slow = np.flatnonzero((np.abs(z.imag) <= 1e-12) & (np.abs(z) > np.exp(-1.0 / limit)))
         if not slow.size:
             return 0.0
-        Vi = np.linalg.solve(V, np.eye(V.shape[0]))
+        try:
+            Vi = np.linalg.solve(V, np.eye(V.shape[0]))
+        except np.linalg.LinAlgError:       # a defective A (a Jordan block): no modal split, nothing shown
+            return 0.0
         b, c = (Vi[slow] @ model.B).real, (model.C @ V[:, slow]).real          # (modes, q), (p, modes)
         parts = []
         for du in self.records.input_deviations():
