@@ -493,13 +493,11 @@ def test_a_general_record_cannot_run_a_mode_out_to_an_integrator():
     assert N < max(taus) <= SLOWEST_BOUND * N * (1 + 1e-9)
     # within the bound, a candidate beyond slowest_mode (one record) is refused; with a drift estimated too
     beyond = sorted(t for t in taus if t > N)
-    rms = bounded.residual_rms
-    assert sorted(FitProblem(records, "raw", initial_states=True, slowest_mode=1.0).unresolved(bounded.model, rms)) \
-        == beyond
-    assert FitProblem(records, "raw", initial_states=True, slowest_mode=20.0).unresolved(bounded.model, rms) == []
+    assert sorted(FitProblem(records, "raw", initial_states=True, slowest_mode=1.0).unresolved(bounded)) == beyond
+    assert FitProblem(records, "raw", initial_states=True, slowest_mode=20.0).unresolved(bounded) == []
     drifting = FitProblem(records, "raw", initial_states=True, trend=True, slowest_mode=20.0)
-    assert sorted(drifting.unresolved(bounded.model, rms)) == beyond
-    assert FitProblem(records, "raw").unresolved(free.model) == []     # no bound, nothing refused
+    assert sorted(drifting.unresolved(bounded)) == beyond
+    assert FitProblem(records, "raw").unresolved(free) == []     # no bound, nothing refused
     from erakit.exceptions import ParameterError
     with pytest.raises(ParameterError, match="slowest_mode must be a finite number > 0"):
         FitProblem(records, "raw", slowest_mode=0.0)

@@ -97,8 +97,8 @@ class OrderProblem:
         rms = np.full(2, np.exp((bic - k.sum() * np.log(N_RES)) / N_RES / 2))
         return StubFit(model, rms, k, cost=2.0 if n in self.worse else 0.0, initial_cost=1.0, converged=budget >= 100)
 
-    def unresolved(self, model, residual_rms=None):
-        return [1e9] if model.n_states in self.unresolved_orders else []
+    def unresolved(self, fit):
+        return [1e9] if fit.model.n_states in self.unresolved_orders else []
 
     def extend(self, ref):
         grown = diag_model(ref.model.n_states + 1, y0=[1.0, 1.0])
@@ -321,7 +321,7 @@ class ChannelProblem:
     def response_swing(self, model):
         return np.full((2, 2), self.swing)
 
-    def unresolved(self, model, residual_rms=None):
+    def unresolved(self, fit):
         return []
 
 
@@ -407,7 +407,7 @@ class NoiseProblem:
     def weighted(self, w):
         return self
 
-    def unresolved(self, model, residual_rms=None):
+    def unresolved(self, fit):
         return []
 
     def fit(self, model, **kw):

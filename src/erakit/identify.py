@@ -626,7 +626,7 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
     # the searches compare fits without their covariances: the chosen one is fitted once more
     # with it (a warm start, a few evaluations)
     final = problem.weighted(weights).fit(ref.model, budget=policy.fit_budget, covariance=True, warm=True)
-    if problem.unresolved(final.model, final.residual_rms) and not problem.unresolved(ref.model, ref.residual_rms):
+    if problem.unresolved(final) and not problem.unresolved(ref):
         # the polish ran a mode into the slowness bound (the likelihood is flat towards a drift there):
         # the selected fit stays, with its covariance where it is
         final = problem.weighted(weights).fit(ref.model, budget=1, covariance=True, warm=True)
@@ -702,8 +702,7 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
         # a drift that only pays with a mode as slow as itself (the two cancel), or with slow modes the
         # records cannot determine (their intervals unbounded: they cancel each other and the drift,
         # and the model is wild outside the records), is not the record's
-        if drift.bic() < ref.bic() and not drifting.unresolved(drift.model, drift.residual_rms) \
-                and not _undetermined_slow(drift, drifting):
+        if drift.bic() < ref.bic() and not drifting.unresolved(drift) and not _undetermined_slow(drift, drifting):
             note = f": BIC {drift.bic():.1f} against {ref.bic():.1f} without the drift"
             # the share of the residual variance the drift explains (BIC per residual is log SSE)
             share = drift_share = 1 - np.exp(-(ref.bic() - drift.bic()) / ref.n_residuals)
@@ -712,8 +711,7 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
                 # the drift was the records' largest unexplained part, and the search spent modes on it:
                 # it is searched again with the drift, the lower BIC kept
                 d_res, d_ref, d_notes = _select(drifting, real, o, general=True, search_delays=search_delays)
-                if d_ref is not None and d_ref.bic() < ref.bic() \
-                        and not drifting.unresolved(d_ref.model, d_ref.residual_rms) \
+                if d_ref is not None and d_ref.bic() < ref.bic() and not drifting.unresolved(d_ref) \
                         and not _undetermined_slow(d_ref, drifting):
                     res, ref, notes = d_res, d_ref, d_notes
                     note += f"; the search redone with it (the drift explains {100 * share:.0f} % of the residual " \

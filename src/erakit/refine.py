@@ -534,28 +534,28 @@ class FitProblem:
             return R_MIN
         return max(R_MIN, -math.log(SLOWEST_BOUND * self.slowest_mode * self.records.longest))
 
-    def unresolved(self, model: StateSpaceModel, residual_rms: NDArray[np.float64] | None = None) -> list[float]:
-        """Time constants (s) of ``model``'s real modes beyond ``slowest_mode`` record lengths, or beyond
+    def unresolved(self, fit: Refinement) -> list[float]:
+        """Time constants (s) of the fit's real modes beyond ``slowest_mode`` record lengths, or beyond
         one record length where a drift is estimated (the drift does what so slow a mode would, and the
         two cancel): such a mode fits an offset or a drift, not dynamics the record shows, and the
         searches refuse the candidate; unless together they integrate the inputs visibly (an integrating
-        plant: :meth:`slow_swing` at least ``SLOW_SWING`` of the fit's ``residual_rms``). Empty without
+        plant: :meth:`slow_swing` at least ``SLOW_SWING`` times the fit's residual rms). Empty without
         ``slowest_mode``."""
         if self.slowest_mode is None:
             return []
         limit = (min(self.slowest_mode, DRIFT_SLOWEST) if self.trend else self.slowest_mode) * self.records.longest
+        model = fit.model
         slow = [float(m.time_constant_s) for m in model.modes()
                 if m.kind == "real" and m.time_constant_s is not None
                 and m.time_constant_s > limit * model.dt]
-        return slow if slow and self.slow_swing(model, limit, residual_rms) < SLOW_SWING else []
+        return slow if slow and self.slow_swing(model, limit, fit.residual_rms) < SLOW_SWING else []
 
-    def slow_swing(self, model: StateSpaceModel, limit: float,
-                   residual_rms: NDArray[np.float64] | None = None) -> float:
+    def slow_swing(self, model: StateSpaceModel, limit: float, residual_rms: NDArray[np.float64]) -> float:
         """How far ``model``'s real modes slower than ``limit`` samples move the outputs through the inputs
         beyond what an offset and their own free responses can: their summed zero-state response on every
         record, a constant and a ramp per record removed by least squares, its largest std over outputs in
-        units of that output's ``residual_rms`` (the fit's; by default the noise level of its sample-to-sample
-        changes). A fit that misses a drift has large residuals, and its slow modes must move more."""
+        units of that output's ``residual_rms`` (the fit's: one that misses a drift has large residuals, and
+        its slow modes must move more)."""
         z, V = np.linalg.eig(model.A)
         with np.errstate(divide="ignore"):
             slow = np.flatnonzero((np.abs(z.imag) <= 1e-12) & (np.abs(z) > np.exp(-1.0 / limit)))
@@ -573,8 +573,7 @@ class FitProblem:
             k = np.arange(du.shape[0], dtype=float)
             F = np.column_stack([np.ones_like(k), k / max(k.size, 1)])
             parts.append(resp - F @ np.linalg.lstsq(F, resp, rcond=None)[0])
-        noise = diff_noise_std(np.vstack(self.records.outputs()), axis=0) if residual_rms is None else \
-            np.asarray(residual_rms, dtype=float)
+        noise = np.asarray(residual_rms, dtype=float)
         spread = np.std(np.vstack(parts), axis=0)
         return float(np.max(np.where(noise > 0, spread / np.where(noise > 0, noise, 1.0), 0.0)))
 

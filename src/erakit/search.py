@@ -239,7 +239,7 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
             if ref.cost > ref.initial_cost:
                 failures.append(f"order {n}: the refinement ended above its start")
                 continue
-            slow = problem.unresolved(ref.model, ref.residual_rms)
+            slow = problem.unresolved(ref)
             if slow:
                 failures.append(f"order {n}: a mode of {max(slow):.3g} s, slower than the record, fits a drift")
                 continue
@@ -428,7 +428,7 @@ def grow_channels(problem: FitProblem, shared: Refinement, *, max_states: int, b
                          failures, f"orders {new_orders.tolist()}", budget=policy.fit_budget)
         if trial is None:
             break
-        slow = problem.unresolved(trial.model, trial.residual_rms)
+        slow = problem.unresolved(trial)
         if slow:
             failures.append(f"orders {new_orders.tolist()}: a mode of {max(slow):.3g} s, slower than the record, "
                             "fits a drift")
@@ -618,7 +618,7 @@ def _scan_innovations(problem: FitProblem, chosen: Refinement, realize: Callable
         oe = _try_fit(weighted, start, failures, f"order {n}", budget=3 * policy.race_budget)
         r = None if oe is None else _try_innovations(problem, oe, failures, f"order {n}", budget=6 * policy.race_budget)
         tried.append(("prediction error, order", n))
-        if r is None or problem.unresolved(r.model, r.residual_rms):
+        if r is None or problem.unresolved(r):
             continue
         bic = r.bic()
         if best is None or bic < best.bic():
