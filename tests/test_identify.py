@@ -534,3 +534,53 @@ def test_an_integrating_plant_keeps_its_integrator_and_is_told_so():
         # operating records are not told of a test's steady state; what their slow modes leave open is said
         assert not any("after the test" in w for w in ident.warnings)
         assert any("integrate the inputs" in w or "the DC gains extrapolate" in w for w in ident.warnings)
+
+
+def test_a_sampling_zero_is_not_read_as_non_minimum_phase():
+    # three lags in series sampled at 1 s: the sampled plant has zeros near -3.4 and -0.25 (sampling zeros
+    # of a response that starts with t^2), outside the unit circle but not a right-half-plane zero: its
+    # step response never moves the wrong way, and no warning sends the user to the order or dead times
+    import scipy.signal as sig
+
+    from erakit import StateSpaceModel
+    from erakit.models import nonminimum_phase_zeros
+    A, B, C, D = sig.tf2ss([1.0], np.polymul(np.polymul([20.0, 1.0], [10.0, 1.0]), [5.0, 1.0]))
+    plant = StateSpaceModel(A, B, C, D, dt=0.0).c2d(1.0)
+    z = plant.zeros()
+    assert np.any((np.abs(z) > 1) & (z.real < 0)) and plant.is_minimum_phase()
+    assert np.all(np.diff(plant.step_response(200)[:, 0, 0]) >= -1e-12)
+    assert not any("non-minimum phase" in w for w in _warnings_of([_siso_step(plant)]))
+    # a right-half-plane zero s = 1/10 maps to z = e^(0.1) and is kept (its test above warns)
+    assert nonminimum_phase_zeros([np.exp(0.1), -3.4, 0.5, 20.0], discrete=True).tolist() == [np.exp(0.1)]
+    assert nonminimum_phase_zeros([0.1 + 1j, -2.0], discrete=False).tolist() == [0.1 + 1j]
+
+
+def _step_test(num, den, seed, output_delay_s=0.0, n=600):
+    from scipy.signal import cont2discrete, tf2ss
+    Ad, Bd, Cd, Dd, _ = cont2discrete(tf2ss(num, den), 1.0, method="zoh")
+    plant = StateSpaceModel(Ad, Bd, Cd, Dd, dt=1.0, output_delay_s=[output_delay_s])
+    u = np.where(np.arange(n) >= 30, 1.0, 0.0)[:, None]
+    y = plant.simulate(u) + 0.01 * np.random.default_rng(seed).standard_normal((n, 1))
+    return plant, [Experiment(np.arange(float(n)), u, y)]
+
+
+def test_slow_starts_with_and_without_a_dead_time_end_at_the_plants_structure():
+    # a lightly damped pair (zeta 0.1, 10 s) starts slowly: read as a 2 s dead time, the order was chosen
+    # with it (3 states, BIC 12 above the plant's own structure), and the walk then took the dead time
+    # away: the orders are scanned again without dead times wherever the first scan had them
+    from erakit.data import Records
+    from erakit.refine import FitProblem
+    plant, tests = _step_test([1.0], [100.0, 2.0, 1.0], seed=0)
+    ident = identify(tests)
+    truth = FitProblem(Records.analyze(tests), "raw").fit(plant)
+    assert ident.model.n_states == 2 and not ident.model.has_delays
+    assert ident.refinement.bic() <= truth.bic() + 1e-6 * abs(truth.bic())
+    # two lags behind a 4 s dead time: the scan without dead times wins at 2 states, and from there the
+    # dead time shows over several samples (the first alone gains 5.6, below the test's 6.63): walked
+    # from zero, the model gets it back (3 s here; BIC within 0.1 of the plant's own structure, 9.8
+    # above it without)
+    plant, tests = _step_test([1.0], np.polymul([30.0, 1.0], [10.0, 1.0]), seed=2, output_delay_s=4.0)
+    ident = identify(tests)
+    truth = FitProblem(Records.analyze(tests), "raw").fit(plant)
+    assert ident.model.n_states == 2 and 2 <= ident.model.output_delay[0] <= 5
+    assert ident.refinement.bic() <= truth.bic() + 0.1

@@ -449,3 +449,30 @@ def test_noise_model_closed_loop_scans_orders_by_prediction_error():
     worse = NoiseProblem({6: 1.2})
     assert not fit_noise_model(worse, chosen).changed
     assert fit_noise_model(worse, chosen, forced=True).changed
+
+
+def test_scan_screens_against_a_bic_to_beat_and_goes_where_it_would():
+    # ``beat`` (the BIC of another structure the caller has): the scan tries the orders it tries without
+    # it and ends on the same order, but converges no fit that stays above it
+    bics = {3: -100.0, 4: -130.0, 5: -120.0}
+    free = scan_orders(OrderProblem(bics), realization(3), realization, auto=True)
+    problem = OrderProblem(bics)
+    sel = scan_orders(problem, realization(3), realization, auto=True, beat=-500.0)
+    assert sel.tried == free.tried == (3, 4, 5) and sel.refinement.model.n_states == 4
+    assert all(budget == 10 for _, _, budget in problem.calls) and not sel.refinement.converged
+    # once an order falls below it, the scan converges as usual: order 3 screened only, order 4 refined
+    problem = OrderProblem(bics)
+    sel = scan_orders(problem, realization(3), realization, auto=True, beat=-125.0)
+    assert problem.calls[0] == (3, False, 10) and (4, False, 100) in problem.calls
+    assert sel.refinement.converged and sel.bic == pytest.approx(-130.0)
+
+
+def test_walk_leaves_zero_where_a_dead_time_shows_over_several_samples():
+    # a shallow bowl around 4 samples: the first sample from zero gains 3.5 (< 6.63), the four together 8:
+    # the walk goes on from zero while the cost falls and keeps the best of the way, which passes the test
+    _, sel = walk_from([0.0, 0.0], [0.0, 0.0], DelayProblem([0, 4], [0, 0], curvature=0.5))
+    assert sel.refinement.model.output_delay.tolist() == [0, 4] and sel.changed
+    # where the way's best gains less than the test asks (4.8 in all), zero stays
+    _, sel = walk_from([0.0, 0.0], [0.0, 0.0], DelayProblem([0, 4], [0, 0], curvature=0.3))
+    assert sel.refinement.model.output_delay.tolist() == [0, 0] and not sel.changed
+    assert ((0, 4), (0, 0)) in sel.tried           # the way was walked

@@ -119,8 +119,9 @@ def _model_warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate,
     if not model.is_stable():
         out.append("the identified model is unstable; check the data for drift or choose a lower order")
     if not model.is_minimum_phase():
-        out.append("the model has invariant zeros outside the unit circle (non-minimum phase): this limits the "
-                   "control bandwidth; if the plant is not known to be so, suspect the order or the dead times")
+        out.append("the model has right-half-plane zeros (non-minimum phase: its response starts the wrong way): "
+                   "this limits the control bandwidth; if the plant is not known to be so, suspect the order or the "
+                   "dead times")
     dt = model.dt
     modes = model.modes()
     taus = [m.time_constant_s for m in modes if m.kind == "real" and m.stable]

@@ -597,16 +597,24 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
         walk = walk_dead_times(problem, ref, policy=policy)
         ref, moved = walk.refinement, walk.changed
         weights = None if moved else weights
-        undelayed = real.undelayed() if undelay and not general and ref.model.has_delays else None
+        # a slow start (several lags, a lightly damped pair) reads as a dead time, and a state more fits it:
+        # the walk compares dead times at one order and cannot leave that pairing (nor, where it walked them
+        # to zero, the order chosen with them). Wherever the scan had dead times, the orders are scanned once
+        # more without them, the lower BIC kept
+        undelayed = real.undelayed() if undelay and not general and (ref.model.has_delays or
+                                                                      real.first.model.has_delays) else None
         if undelayed is not None:
-            # a slow start (several lags, a lightly damped pair) reads as a dead time, and a state more
-            # fits it: the walk compares dead times at one order and cannot leave that pairing. The orders
-            # are scanned once more without dead times, the lower BIC kept
             stage("orders without dead times", "evaluations")
             plain = scan_orders(problem, undelayed.first, undelayed.at, auto=o.order == "auto", climb=False,
-                                pairs=free_decays, policy=policy)
-            if plain.refinement is not None and plain.refinement.bic() < ref.bic():
-                res, ref, moved, weights = plain.realization, plain.refinement, False, plain.refinement.weights
+                                pairs=free_decays, beat=ref.bic(), policy=policy)
+            cand, walked = plain.refinement, False
+            if cand is not None and (cand.bic() < ref.bic() or cand.model.n_states < ref.model.n_states):
+                # at the order the records take without dead times a true one may still stand (a slow plant
+                # behind a dead time: at the walk's order a state had absorbed part of it): walked from zero
+                walk = walk_dead_times(problem, cand, policy=policy)
+                cand, walked = walk.refinement, walk.changed
+            if cand is not None and cand.bic() < ref.bic():
+                res, ref, moved, weights = plain.realization, cand, walked, None if walked else cand.weights
     n_ch = ref.model.n_outputs * ref.model.n_inputs
     if o.structure == "channels" or (o.structure == "auto" and o.order == "auto" and 1 < n_ch <= policy.max_channels):
         if moved:  # the walk's screening fit, converged, to compare BICs fairly

@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from ._validation import as_matrix, check_names, check_positive, jsonable, write_atomic
 from .exceptions import ModelError, ModelFileError, ParameterError
 
-__all__ = ["Mode", "ModalTable", "StateSpaceModel", "load_model", "FORMAT"]
+__all__ = ["Mode", "ModalTable", "StateSpaceModel", "load_model", "nonminimum_phase_zeros", "FORMAT"]
 
 FORMAT = "erakit-model/1"
 _EIG_AT_ONE_TOL = 1e-9
@@ -132,6 +132,24 @@ def _array_readonly(a: NDArray[np.float64]) -> NDArray[np.float64]:
     a = np.array(a, dtype=float, copy=True)
     a.setflags(write=False)
     return a
+
+
+def nonminimum_phase_zeros(z: ArrayLike, discrete: bool) -> NDArray[np.complex128]:
+    """The zeros among ``z`` that make a plant non-minimum phase: in the right half-plane, or for a
+    discrete model outside the unit circle in the right half of the z-plane.
+
+    A right-half-plane zero ``s = 1 / tau`` of a sampled plant maps to ``z = e^(dt / tau)`` (below half
+    the Nyquist frequency, where a sampled plant's dynamics are, ``Re z > 0``). Zeros in the left half of
+    the z-plane outside the unit circle are sampling zeros: sampling a plant whose response starts with
+    the second or a higher power of time (three lags in series: a zero near -3.7) puts them there, and
+    they do not make its response start the wrong way (a discrete controller still must not cancel them).
+    Discrete zeros beyond ``|z| = 10`` come from a negligible direct feedthrough (a noisy ``D`` near zero
+    puts a zero near infinity) and are left out too.
+    """
+    z = np.asarray(z, dtype=complex).ravel()
+    if discrete:
+        return z[(np.abs(z) >= 1) & (np.abs(z) <= 10) & (z.real > 0)]
+    return z[z.real >= 0]
 
 
 class StateSpaceModel:
@@ -365,19 +383,9 @@ class StateSpaceModel:
         return out
 
     def is_minimum_phase(self) -> bool:
-        """Whether every invariant zero lies inside the stability region.
-
-        Discrete zeros beyond ``|z| = 10`` are ignored: they come from a negligible
-        direct feedthrough (a noisy ``D`` near zero puts a zero near infinity), not
-        from a right-half-plane zero of a sampled plant, which maps to ``e^(dt/tau)``.
-        """
-        z = self.zeros()
-        if not z.size:
-            return True
-        if self.is_discrete:
-            z = z[np.abs(z) <= 10]
-            return bool(np.all(np.abs(z) < 1))
-        return bool(np.all(z.real < 0))
+        """Whether the model has no right-half-plane zero (:func:`nonminimum_phase_zeros` of its
+        invariant zeros): whether its response to an input can start the wrong way."""
+        return not nonminimum_phase_zeros(self.zeros(), self.is_discrete).size
 
     def is_stable(self) -> bool:
         """Asymptotic stability of the state matrix."""

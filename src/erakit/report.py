@@ -16,7 +16,7 @@ import numpy as np
 from ._version import __version__
 from .identify import Identification
 from ._validation import jsonable
-from .models import StateSpaceModel
+from .models import StateSpaceModel, nonminimum_phase_zeros
 from .order import hankel_noise_floor
 from .plots import (figure_png, plot_closed_loop, plot_experiment, plot_frequency_response, plot_poles_zeros,
                     plot_response_grid, plot_rga, plot_singular_values, plot_stabilization)
@@ -257,11 +257,11 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
                                            for w in chz[i][j]) or "none" for j in range(model.n_inputs))]
             for i in range(model.n_outputs)]
     nmp = [f"{model.inputs[j]} -> {model.outputs[i]}" for i in range(model.n_outputs) for j in range(model.n_inputs)
-           if any(abs(w) > 1 for w in chz[i][j])]
+           if nonminimum_phase_zeros(chz[i][j], model.is_discrete).size]
     pz_html = (_img(plot_poles_zeros(model), "poles and zeros") + "<h3>Channel zeros (z-plane)</h3>" +
                _table(["output \\ input", *model.inputs], rows) +
-               ("<p>Non-minimum-phase channels (a zero outside the unit circle: the response first moves the "
-                f"wrong way): {html.escape(', '.join(nmp))}.</p>" if nmp else "<p>No channel is non-minimum phase.</p>") +
+               ("<p>Non-minimum-phase channels (a right-half-plane zero, outside the unit circle with a positive "
+                f"real part: the response first moves the wrong way): {html.escape(', '.join(nmp))}.</p>" if nmp else "<p>No channel is non-minimum phase.</p>") +
                f"<p>The MIMO model is {'minimum' if model.is_minimum_phase() else '<b>non-minimum</b>'} phase "
                "(invariant zeros).</p>")
     sections.append(("poles-zeros", "Poles and zeros", pz_html))

@@ -177,7 +177,8 @@ def _try_fit(problem: FitProblem, start: StateSpaceModel, failures: list[str], w
 
 
 def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], EraResult], *, auto: bool,
-                climb: bool = False, pairs: bool = True, policy: SearchPolicy = SearchPolicy()) -> Selected:
+                climb: bool = False, pairs: bool = True, beat: float | None = None,
+                policy: SearchPolicy = SearchPolicy()) -> Selected:
     """Refine ERA's model; with an automatic order also the next orders, keeping the best BIC.
 
     Near the noise floor the singular values cannot tell a weak mode from noise; the
@@ -192,6 +193,11 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
     a fit that cannot win is the scan's dearest step). A rise does not end the scan where a pair on
     the best order promises a lower BIC (it needs two states). A fit that ends above its own start is
     not a candidate.
+
+    ``beat``: the BIC of a model the caller has already (another structure of the same records). Until an
+    order falls below it, each order's fit is screened against it as after a rise (one that cannot win
+    is not converged) but stays the scan's own candidate, so the scan goes where it would without
+    ``beat``; only what cannot win against it is not refined to the end.
 
     ``pairs=False`` grows by real modes only. The caller grows pairs on free decays (impulse
     tests), whose residuals are the noise and the modes too weak for ERA; under steps and operating
@@ -229,13 +235,18 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         grown = _grown_start(problem, best, pair_on if pairs and n - 2 in fits else None, n)
         if grown is not None:
             grown = grown.replace(provenance=r_n.model.provenance)
-        # after a rise, an order whose screening fit is still above the best BIC is not refined further
-        bar = best[0] if best is not None and rises else None
-        ref = _race(problem, [r_n.model] + ([grown] if grown is not None else []), failures, f"order {n}", policy, bar)
+        # after a rise, an order whose screening fit is still above the best BIC is not refined further; nor,
+        # until an order has beaten it, one above the caller's ``beat`` (that one stays a candidate of the
+        # scan's own: its next orders grow from it)
+        own = best[0] if best is not None and rises else None
+        unbeaten = beat is not None and (best is None or best[0] >= beat)
+        bars = [b for b in (own, beat if unbeaten else None) if b is not None]
+        ref = _race(problem, [r_n.model] + ([grown] if grown is not None else []), failures, f"order {n}", policy,
+                    min(bars) if bars else None)
         if ref is None:
             continue
         # a screening fit left above the best BIC counts as a rise, and is no candidate
-        if ref.converged or bar is None or ref.bic() < bar:
+        if ref.converged or own is None or ref.bic() < own:
             if ref.cost > ref.initial_cost:
                 failures.append(f"order {n}: the refinement ended above its start")
                 continue
@@ -323,8 +334,9 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
     fooled by noise; the refined model, warm-started, tells which neighbour fits the
     records better. The parameter count does not change, so costs compare directly:
     reaching zero (no dead time) needs only not to fit worse by ``delay_lr_margin``,
-    leaving it must beat that margin, a move between non-zero dead times must beat
-    ``delay_move_margin``. No jump straight to zero from a longer dead time: the model
+    leaving it must beat that margin (the walk goes on from zero while the cost falls, and the best
+    dead time of the way must: behind a slow start a dead time shows over several samples, each
+    sample a little), a move between non-zero dead times must beat ``delay_move_margin``. No jump straight to zero from a longer dead time: the model
     without it has had the delay absorbed by a fast mode, and such a jump on measured data
     is wrong more often than right.
 
@@ -341,19 +353,16 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
     failures: list[str] = []
     tried: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
 
-    def attempt(d: list[NDArray[np.int64]], margin: float) -> bool:
-        nonlocal best, best_cost
+    def trial(d: list[NDArray[np.int64]], start: Refinement) -> Refinement | None:
+        """``start`` refitted at the dead times ``d`` (None where one is negative or the fit fails)."""
         if min(d[0].min(initial=0), d[1].min(initial=0)) < 0:
-            return False
+            return None
         tried.append((tuple(d[0].tolist()), tuple(d[1].tolist())))
-        trial = _try_fit(weighted, best.model.replace(output_delay_s=d[0] * model.dt, input_delay_s=d[1] * model.dt),
-                         failures, f"dead times {tried[-1]}", budget=policy.delay_budget)
-        if trial is not None and trial.cost < best_cost - margin:
-            best, best_cost = trial, trial.cost
-            return True
-        return False
+        return _try_fit(weighted, start.model.replace(output_delay_s=d[0] * model.dt, input_delay_s=d[1] * model.dt),
+                        failures, f"dead times {tried[-1]}", budget=policy.delay_budget)
 
     lr, move = policy.delay_lr_margin, policy.delay_move_margin
+    longest = ref.n_residuals // (4 * model.n_outputs)     # samples per output: a dead time leaves a response
     for side, count in ((0, model.n_outputs), (1, model.n_inputs)):
         for i in range(count):
             for step in (-1, 1):
@@ -361,8 +370,27 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
                     d = [best.model.output_delay.copy(), best.model.input_delay.copy()]
                     d[side][i] += step
                     new = d[side][i]
-                    if not attempt(d, -lr if new == 0 else (lr if new - step == 0 else move)):
-                        break
+                    t = trial(d, best)
+                    if t is not None and t.cost < best_cost - (-lr if new == 0 else (lr if new - step == 0 else move)):
+                        best, best_cost = t, t.cost
+                        continue
+                    if t is not None and new - step == 0 and t.cost < best_cost:
+                        # leaving zero: a dead time behind a slow start shows over several samples, each
+                        # a little (the first sample alone below the margin); on while the cost falls,
+                        # the best of the way kept where it beats zero by the margin
+                        run = t
+                        while run.model.output_delay[i] + run.model.input_delay.max(initial=0) < longest \
+                                if side == 0 else run.model.input_delay[i] + run.model.output_delay.max(initial=0) < longest:
+                            d = [run.model.output_delay.copy(), run.model.input_delay.copy()]
+                            d[side][i] += step
+                            t = trial(d, run)
+                            if t is None or t.cost >= run.cost:
+                                break
+                            run = t
+                        if run.cost < best_cost - lr:
+                            best, best_cost = run, run.cost
+                            continue
+                    break
     m = best.model
     reason = (f"dead times in samples: outputs {m.output_delay.tolist()}, inputs {m.input_delay.tolist()} "
               f"({len(tried)} neighbours tried by likelihood)")
