@@ -584,3 +584,23 @@ def test_slow_starts_with_and_without_a_dead_time_end_at_the_plants_structure():
     truth = FitProblem(Records.analyze(tests), "raw").fit(plant)
     assert ident.model.n_states == 2 and 2 <= ident.model.output_delay[0] <= 5
     assert ident.refinement.bic() <= truth.bic() + 0.1
+
+
+def test_a_fast_mode_beside_a_dead_time_is_taken_for_the_sample_it_stands_for():
+    # a first-order plant behind 12 s of dead time: ERA and the fits spent a fast mode on the start (2
+    # states, the dead time 13 s, BIC 14 above the plant's own structure), and the walk at that order
+    # found nothing better; the model without the mode, refitted and walked, is the plant's
+    from erakit.data import Records
+    from erakit.refine import FitProblem
+    plant, tests = _step_test([1.5], [60.0, 1.0], seed=2, output_delay_s=12.0, n=800)
+    ident = identify(tests)
+    truth = FitProblem(Records.analyze(tests), "raw").fit(plant)
+    assert ident.model.n_states == 1 and ident.model.output_delay.tolist() == [12]
+    assert ident.refinement.bic() <= truth.bic() + 1e-6 * abs(truth.bic())
+    # two lags behind 25 s: the dead time read 29 s and a mode of a fraction of a second came with it (3
+    # states, BIC 17 above the plant's structure); without the mode the walk goes down the slow start
+    plant, tests = _step_test([2.0], np.polymul([40.0, 1.0], [15.0, 1.0]), seed=2, output_delay_s=25.0, n=800)
+    ident = identify(tests)
+    truth = FitProblem(Records.analyze(tests), "raw").fit(plant)
+    assert ident.model.n_states == 2 and ident.model.output_delay.tolist() == [25]
+    assert ident.refinement.bic() <= truth.bic() + 1e-6 * abs(truth.bic())

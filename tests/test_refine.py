@@ -590,3 +590,20 @@ def test_a_settled_step_tail_is_one_row_and_the_fit_is_unchanged():
     assert general.tests[0].kind == "general"
     one, _, _ = layout_from(truth, np.zeros((2, 2), bool), 1)
     assert FitProblem(general, "raw").simulator(one, truth, settle=1.0).window is None
+
+
+def test_own_cost_is_the_weighted_sum_of_squares_at_the_fits_weights():
+    # a fit weighed by its own residual rms costs its number of residuals; one whose weights were fixed
+    # at another fit's (half the noise here) costs what its residuals weigh at those, which is what the
+    # dead-time walk compares its trials with
+    from erakit.data import Records
+    from erakit.refine import FitProblem
+    tests = simulate_step_tests(noise="measurement", level=0.02, seed=0)
+    problem = FitProblem(Records.analyze(tests), "raw")
+    start = identify(tests, refine=False).model
+    own = problem.fit(start)
+    assert own.own_cost == pytest.approx(own.n_residuals, rel=1e-9)
+    fixed = problem.weighted(own.weights / 2).fit(own.model, budget=5)
+    n_rows = own.n_residuals / own.model.n_outputs
+    by_hand = float(np.sum(n_rows * (fixed.residual_rms / (own.weights / 2)) ** 2))
+    assert fixed.own_cost == pytest.approx(by_hand, rel=1e-9) and fixed.own_cost > 3 * own.n_residuals

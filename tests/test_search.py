@@ -59,6 +59,10 @@ class StubFit:
     def channel_time_constants(self):
         return []
 
+    @property
+    def own_cost(self):
+        return float(self.n_residuals)     # every stub is weighed by its own residual rms
+
 
 def diag_model(n, p=2, q=2, **kw):
     return StateSpaceModel(np.diag(np.linspace(0.9, 0.5, n)), np.ones((n, q)), np.ones((p, n)), np.zeros((p, q)),
@@ -265,11 +269,12 @@ def test_walk_margins_keep_it_off_noise():
 
 
 def test_walk_never_jumps_to_zero_from_a_longer_dead_time():
-    # the truth is 0, but from 4 the walk only steps through 3, 2, 1: each step must pay its way
+    # the truth is 0, but from 4 the walk only steps through 3, 2, 1 (on while the cost falls, never to
+    # zero, the way's best gaining 1.5 < 2 at 1): it stays at 4 and never tries zero
     problem = DelayProblem([0, 0], [0, 0], curvature=0.1)
     _, sel = walk_from([4.0, 0.0], [0.0, 0.0], problem)
     assert sel.refinement.model.output_delay.tolist() == [4, 0]
-    assert all(t[0][0] in (3, 4, 5) for t in sel.tried)
+    assert all(t[0][0] >= 1 for t in sel.tried) and ((1, 0), (0, 0)) in sel.tried
 
 
 # ------------------------------------------------------------------ channel structure

@@ -32,7 +32,7 @@ from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, fit_doma
 from .models import StateSpaceModel
 from .refine import (AR_MAX_ORDER, AR_MIN_GAIN, FitProblem, Refinement, noise_autoregression, record_residuals,
                      unit_root_t)
-from .search import SearchPolicy, compete_channels, fit_noise_model, scan_orders, walk_dead_times
+from .search import SearchPolicy, compete_channels, fit_noise_model, fold_fast_mode, scan_orders, walk_dead_times
 from .validation import ResidualTests, compare, fit_percent, residual_tests
 
 __all__ = ["DETRENDS", "Detrend", "Identification", "IdentifyOptions", "METHODS", "Method", "NOISE_MODELS",
@@ -615,6 +615,14 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
                 cand, walked = walk.refinement, walk.changed
             if cand is not None and cand.bic() < ref.bic():
                 res, ref, moved, weights = plain.realization, cand, walked, None if walked else cand.weights
+        # a fast mode beside a test's dead times may be a sample of dead time the estimate missed (not on
+        # operating records: there the process plants of benchmarks/process_dead_times.py validated worse
+        # with it, 88.1 % against 88.9 % at worst)
+        fold = fold_fast_mode(problem, ref, policy=policy) if not general else None
+        if fold is not None and fold.changed:
+            reason = f"{res.order.reason}; {fold.reason}"
+            res = replace(res, order=replace(res.order, order=fold.refinement.model.n_states, rule="bic", reason=reason))
+            ref, moved, weights = fold.refinement, True, None
     n_ch = ref.model.n_outputs * ref.model.n_inputs
     if o.structure == "channels" or (o.structure == "auto" and o.order == "auto" and 1 < n_ch <= policy.max_channels):
         if moved:  # the walk's screening fit, converged, to compare BICs fairly

@@ -193,6 +193,13 @@ class Refinement:
         w = self.record_noise_std
         return w[0] if np.all(w == w[0]) else w
 
+    @property
+    def own_cost(self) -> float:
+        """The weighted sum of squares of this fit's residuals at its own :attr:`weights`: its number of
+        residuals where those are its residual rms, more where a fit's weights were fixed (another fit's)."""
+        rows = np.asarray(self._record_rows, dtype=float)[:, None]
+        return float(np.sum(rows * (self.record_rms / self.record_noise_std) ** 2))
+
     def bic_per_output(self) -> NDArray[np.float64]:
         """Each output's share of the Bayesian information criterion (see :func:`bic_per_output`);
         with a variance per record, ``sum_e N_e log(SSE_e / N_e) + k log(N_total)``."""

@@ -34,12 +34,12 @@ from ._progress import stage
 from ._validation import check_positive
 from .era import EraResult
 from .exceptions import ErakitError
-from .models import StateSpaceModel
+from .models import StateSpaceModel, coupled_groups
 from .reduction import channel_model
 from .refine import FitProblem, Growth, Refinement
 
-__all__ = ["SearchPolicy", "Selected", "absorbed_dead_times", "compete_channels", "fit_noise_model", "grow_channels",
-           "scan_orders", "walk_dead_times"]
+__all__ = ["SearchPolicy", "Selected", "absorbed_dead_times", "compete_channels", "fit_noise_model", "fold_fast_mode",
+           "grow_channels", "scan_orders", "walk_dead_times"]
 
 
 @dataclass(frozen=True)
@@ -334,9 +334,10 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
     fooled by noise; the refined model, warm-started, tells which neighbour fits the
     records better. The parameter count does not change, so costs compare directly:
     reaching zero (no dead time) needs only not to fit worse by ``delay_lr_margin``,
-    leaving it must beat that margin (the walk goes on from zero while the cost falls, and the best
-    dead time of the way must: behind a slow start a dead time shows over several samples, each
-    sample a little), a move between non-zero dead times must beat ``delay_move_margin``. No jump straight to zero from a longer dead time: the model
+    leaving it must beat that margin, a move between non-zero dead times must beat
+    ``delay_move_margin``. Behind a slow start a dead time shows over several samples, each a little:
+    where one step gains less than its margin, the walk goes on in that direction while the cost
+    falls (not to zero), and the best dead time of the way must beat the first step's margin. No jump straight to zero from a longer dead time: the model
     without it has had the delay absorbed by a fast mode, and such a jump on measured data
     is wrong more often than right.
 
@@ -345,11 +346,11 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
     refits to convergence with weights of its own.
     """
     model = ref.model
-    # every trial is weighed with the incumbent's residual std, at which the incumbent's own
-    # cost is exactly its number of residuals, and has the incumbent's free D entries (a longer
-    # dead time with a feedthrough is a shorter one in disguise): costs then compare directly
+    # every trial is weighed with the incumbent's weights (its residual std, at which its own cost is its
+    # number of residuals; a fit with fixed weights costs more) and has the incumbent's free D entries (a
+    # longer dead time with a feedthrough is a shorter one in disguise): costs then compare directly
     weighted = problem.weighted(ref.weights).with_feedthrough(ref.free_feedthrough)
-    best, best_cost = ref, float(ref.n_residuals)
+    best, best_cost = ref, ref.own_cost
     failures: list[str] = []
     tried: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
 
@@ -371,23 +372,25 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
                     d[side][i] += step
                     new = d[side][i]
                     t = trial(d, best)
-                    if t is not None and t.cost < best_cost - (-lr if new == 0 else (lr if new - step == 0 else move)):
+                    margin = -lr if new == 0 else (lr if new - step == 0 else move)
+                    if t is not None and t.cost < best_cost - margin:
                         best, best_cost = t, t.cost
                         continue
-                    if t is not None and new - step == 0 and t.cost < best_cost:
-                        # leaving zero: a dead time behind a slow start shows over several samples, each
-                        # a little (the first sample alone below the margin); on while the cost falls,
-                        # the best of the way kept where it beats zero by the margin
+                    if t is not None and new != 0 and t.cost < best_cost:
+                        # behind a slow start a dead time shows over several samples, each a little (one
+                        # alone below the margin): on while the cost falls, never to zero (reaching it is
+                        # the single step's), the best of the way kept where it beats the first step's margin
                         run = t
-                        while run.model.output_delay[i] + run.model.input_delay.max(initial=0) < longest \
-                                if side == 0 else run.model.input_delay[i] + run.model.output_delay.max(initial=0) < longest:
+                        while True:
                             d = [run.model.output_delay.copy(), run.model.input_delay.copy()]
                             d[side][i] += step
+                            if d[side][i] <= 0 or d[0].max(initial=0) + d[1].max(initial=0) > longest:
+                                break
                             t = trial(d, run)
                             if t is None or t.cost >= run.cost:
                                 break
                             run = t
-                        if run.cost < best_cost - lr:
+                        if run.cost < best_cost - margin:
                             best, best_cost = run, run.cost
                             continue
                     break
@@ -395,6 +398,46 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
     reason = (f"dead times in samples: outputs {m.output_delay.tolist()}, inputs {m.input_delay.tolist()} "
               f"({len(tried)} neighbours tried by likelihood)")
     return Selected(best, best.bic(), tuple(tried), reason, tuple(failures), changed=best is not ref)
+
+
+def fold_fast_mode(problem: FitProblem, ref: Refinement, *, policy: SearchPolicy = SearchPolicy()) -> Selected:
+    """The fastest real mode of ``ref`` as a sample of dead time: ``changed`` where that fits better by BIC.
+
+    A mode faster than ``fast_pole_samples`` samples is often a dead time one sample short at work: a
+    first-order plant behind 12 samples of dead time, started from an estimate of 11, needs a fast mode
+    to begin its response a sample later, and the walk, at that order, finds no better dead time (the
+    mode has taken the sample). The model without the mode, the dead times of the outputs it drives one
+    sample longer, is refitted and walked (:func:`walk_dead_times`); the lower BIC stays. Returns
+    ``ref`` (``changed`` False) where it has no such mode or that does not fit better.
+    """
+    m = ref.model
+    z = np.diag(m.A)
+    single = [int(g[0]) for g in coupled_groups(m.A) if g.size == 1]
+    fast = [i for i in single if abs(z[i]) < np.exp(-1.0 / policy.fast_pole_samples)]
+    if not fast or m.n_states < 2:
+        return Selected(ref, ref.bic(), (), "no mode as fast as a sample of dead time", changed=False)
+    i = min(fast, key=lambda k: abs(z[k]))
+    keep = np.delete(np.arange(m.n_states), i)
+    failures: list[str] = []
+    fit = None
+    # the mode as the sample the dead times lack, or as nothing (a dead time estimated too long, behind a
+    # slow start, leaves a fast mode of no use): each refitted and walked
+    for longer in (m.C[:, i] != 0, np.zeros(m.n_outputs, bool)):
+        start = m.replace(A=m.A[np.ix_(keep, keep)], B=m.B[keep], C=m.C[:, keep],
+                          output_delay_s=(m.output_delay + longer) * m.dt, mode_indicators=())
+        trial = _try_fit(problem.weighted(ref.weights), start, failures, "the model without its fastest mode",
+                         budget=policy.fit_budget)
+        if trial is not None:
+            walk = walk_dead_times(problem, trial, policy=policy)
+            failures += walk.failures
+            if fit is None or walk.refinement.bic() < fit.bic():
+                fit = walk.refinement
+    if fit is None or fit.bic() >= ref.bic():
+        return Selected(ref, ref.bic(), (m.n_states - 1,), "the fastest mode is not a sample of dead time",
+                        tuple(failures), changed=False)
+    return Selected(fit, fit.bic(), (m.n_states - 1,),
+                    f"a mode of {-m.dt / np.log(max(abs(z[i]), 1e-300)):.3g} s taken for a sample of dead time "
+                    f"(BIC {fit.bic():.1f} against {ref.bic():.1f})", tuple(failures))
 
 
 class _Offer(NamedTuple):
