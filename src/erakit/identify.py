@@ -621,7 +621,8 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
         fold = fold_fast_mode(problem, ref, policy=policy) if not general else None
         if fold is not None and fold.changed:
             reason = f"{res.order.reason}; {fold.reason}"
-            res = replace(res, order=replace(res.order, order=fold.refinement.model.n_states, rule="bic", reason=reason))
+            res = replace(res, order=replace(res.order, order=fold.refinement.model.n_states, rule="bic",
+                                             reason=reason))
             ref, moved, weights = fold.refinement, True, None
     n_ch = ref.model.n_outputs * ref.model.n_inputs
     if o.structure == "channels" or (o.structure == "auto" and o.order == "auto" and 1 < n_ch <= policy.max_channels):

@@ -335,11 +335,11 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
     records better. The parameter count does not change, so costs compare directly:
     reaching zero (no dead time) needs only not to fit worse by ``delay_lr_margin``,
     leaving it must beat that margin, a move between non-zero dead times must beat
-    ``delay_move_margin``. Behind a slow start a dead time shows over several samples, each a little:
-    where one step gains less than its margin, the walk goes on in that direction while the cost
-    falls (not to zero), and the best dead time of the way must beat the first step's margin. No jump straight to zero from a longer dead time: the model
-    without it has had the delay absorbed by a fast mode, and such a jump on measured data
-    is wrong more often than right.
+    ``delay_move_margin``. Behind a slow start a dead time shows over several samples, each a
+    little: where one step gains less than its margin, the walk goes on in that direction while the
+    cost falls (not to zero), and the best dead time of the way must beat the first step's margin.
+    No jump straight to zero from a longer dead time: the model without it has had the delay
+    absorbed by a fast mode, and such a jump on measured data is wrong more often than right.
 
     The refinement chosen is ``ref`` itself if no dead time moved (``changed`` False), else
     the last accepted candidate: a screening fit at ``ref``'s weights, which the caller
@@ -363,7 +363,7 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
                         failures, f"dead times {tried[-1]}", budget=policy.delay_budget)
 
     lr, move = policy.delay_lr_margin, policy.delay_move_margin
-    longest = ref.n_residuals // (4 * model.n_outputs)     # samples per output: a dead time leaves a response
+    reach = ref.n_residuals // (4 * model.n_outputs)     # a quarter of the samples: a dead time leaves a response
     for side, count in ((0, model.n_outputs), (1, model.n_inputs)):
         for i in range(count):
             for step in (-1, 1):
@@ -384,7 +384,7 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
                         while True:
                             d = [run.model.output_delay.copy(), run.model.input_delay.copy()]
                             d[side][i] += step
-                            if d[side][i] <= 0 or d[0].max(initial=0) + d[1].max(initial=0) > longest:
+                            if d[side][i] <= 0 or d[0].max(initial=0) + d[1].max(initial=0) > reach:
                                 break
                             t = trial(d, run)
                             if t is None or t.cost >= run.cost:
@@ -406,9 +406,10 @@ def fold_fast_mode(problem: FitProblem, ref: Refinement, *, policy: SearchPolicy
     A mode faster than ``fast_pole_samples`` samples is often a dead time one sample short at work: a
     first-order plant behind 12 samples of dead time, started from an estimate of 11, needs a fast mode
     to begin its response a sample later, and the walk, at that order, finds no better dead time (the
-    mode has taken the sample). The model without the mode, the dead times of the outputs it drives one
-    sample longer, is refitted and walked (:func:`walk_dead_times`); the lower BIC stays. Returns
-    ``ref`` (``changed`` False) where it has no such mode or that does not fit better.
+    mode has taken the sample); behind a slow start, a dead time estimated too long leaves a fast mode
+    of no use. The model without the mode, with the dead times of the outputs it drives one sample
+    longer and as they are, is refitted and walked (:func:`walk_dead_times`); the lowest BIC stays.
+    Returns ``ref`` (``changed`` False) where it has no such mode or that does not fit better.
     """
     m = ref.model
     z = np.diag(m.A)
