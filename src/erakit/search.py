@@ -403,7 +403,8 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
 def fold_fast_mode(problem: FitProblem, ref: Refinement, *, policy: SearchPolicy = SearchPolicy()) -> Selected:
     """The fastest real mode of ``ref`` as a sample of dead time: ``changed`` where that fits better by BIC.
 
-    A mode faster than ``fast_pole_samples`` samples is often a dead time one sample short at work: a
+    A mode that decays within the dead time of the channels it drives (or faster than
+    ``fast_pole_samples`` samples) is often a dead time one sample short at work: a
     first-order plant behind 12 samples of dead time, started from an estimate of 11, needs a fast mode
     to begin its response a sample later, and the walk, at that order, finds no better dead time (the
     mode has taken the sample); behind a slow start, a dead time estimated too long leaves a fast mode
@@ -414,7 +415,11 @@ def fold_fast_mode(problem: FitProblem, ref: Refinement, *, policy: SearchPolicy
     m = ref.model
     z = np.diag(m.A)
     single = [int(g[0]) for g in coupled_groups(m.A) if g.size == 1]
-    fast = [i for i in single if abs(z[i]) < np.exp(-1.0 / policy.fast_pole_samples)]
+    # faster than the samples a dead time of the channels it drives spans (at least fast_pole_samples): it
+    # decays where the start of their response and the dead time trade
+    span = m.output_delay[:, None] + m.input_delay[None, :]
+    reach = [max(policy.fast_pole_samples, float(span[m.C[:, i] != 0][:, m.B[i] != 0].max(initial=0))) for i in single]
+    fast = [i for i, r in zip(single, reach) if abs(z[i]) < np.exp(-1.0 / r)]
     if not fast or m.n_states < 2:
         return Selected(ref, ref.bic(), (), "no mode as fast as a sample of dead time", changed=False)
     i = min(fast, key=lambda k: abs(z[k]))
