@@ -565,9 +565,9 @@ def _step_test(num, den, seed, output_delay_s=0.0, n=600):
 
 
 def test_slow_starts_with_and_without_a_dead_time_end_at_the_plants_structure():
-    # a lightly damped pair (zeta 0.1, 10 s) starts slowly: read as a 2 s dead time, the order was chosen
-    # with it (3 states, BIC 12 above the plant's own structure), and the walk then took the dead time
-    # away: the orders are scanned again without dead times wherever the first scan had them
+    # a lightly damped pair (zeta 0.1, 10 s) starts slowly: read as a dead time, the order was chosen with
+    # it (3 states, BIC 12 above the plant's own structure), and the walk then took the dead time away:
+    # the orders are scanned again without dead times wherever the first scan had them
     from erakit.data import Records
     from erakit.refine import FitProblem
     plant, tests = _step_test([1.0], [100.0, 2.0, 1.0], seed=0)
@@ -588,7 +588,7 @@ def test_slow_starts_with_and_without_a_dead_time_end_at_the_plants_structure():
 
 def test_a_fast_mode_beside_a_dead_time_is_taken_for_the_sample_it_stands_for():
     # a first-order plant behind 12 s of dead time: ERA and the fits spent a fast mode on the start (2
-    # states, the dead time 13 s, BIC 14 above the plant's own structure), and the walk at that order
+    # states, the dead time 13 s, BIC 13 above the plant's own structure), and the walk at that order
     # found nothing better; the model without the mode, refitted and walked, is the plant's
     from erakit.data import Records
     from erakit.refine import FitProblem
