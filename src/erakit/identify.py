@@ -573,9 +573,10 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
             ) -> tuple[EraResult, Refinement | None, list[str]]:
     """The searches (orders, dead times, structure), then the final fit with its covariance.
 
-    ``undelay`` (step and pulse tests, the first search of an identification): where the dead-time walk
-    ends on dead times, the orders are scanned once more without them (``real.undelayed()``) and the
-    lower BIC kept. ``inherited``: the structure in ``o`` is an earlier search's choice, not the user's
+    ``undelay`` (step and pulse tests, the first search of an identification): where the first scan had
+    dead times, the orders are scanned once more without them (``real.undelayed()``), the winner walked
+    from zero, and the lower BIC kept. On step and pulse tests a fast mode beside the dead times is tried
+    as a sample of dead time (:func:`~erakit.search.fold_fast_mode`). ``inherited``: the structure in ``o`` is an earlier search's choice, not the user's
     (the summary says so). Returns the realization of the chosen order, the refinement (None where none
     improved on ERA) and notes for the warnings.
     """

@@ -239,10 +239,10 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         # until an order has beaten it, one above the caller's ``beat`` (that one stays a candidate of the
         # scan's own: its next orders grow from it)
         own = best[0] if best is not None and rises else None
-        unbeaten = beat is not None and (best is None or best[0] >= beat)
-        bars = [b for b in (own, beat if unbeaten else None) if b is not None]
-        ref = _race(problem, [r_n.model] + ([grown] if grown is not None else []), failures, f"order {n}", policy,
-                    min(bars) if bars else None)
+        bar = own
+        if beat is not None and (best is None or best[0] >= beat):
+            bar = beat if own is None else min(own, beat)
+        ref = _race(problem, [r_n.model] + ([grown] if grown is not None else []), failures, f"order {n}", policy, bar)
         if ref is None:
             continue
         # a screening fit left above the best BIC counts as a rise, and is no candidate
@@ -353,6 +353,7 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
     best, best_cost = ref, ref.own_cost
     failures: list[str] = []
     tried: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
+    reach = ref.n_residuals // (4 * model.n_outputs)     # a quarter of the samples: a dead time leaves a response
 
     def trial(d: list[NDArray[np.int64]], start: Refinement) -> Refinement | None:
         """``start`` refitted at the dead times ``d`` (None where one is negative or the fit fails)."""
@@ -362,8 +363,20 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
         return _try_fit(weighted, start.model.replace(output_delay_s=d[0] * model.dt, input_delay_s=d[1] * model.dt),
                         failures, f"dead times {tried[-1]}", budget=policy.delay_budget)
 
+    def onward(run: Refinement, side: int, i: int, step: int) -> Refinement:
+        """From ``run``, on by ``step`` in dead time ``i`` of ``side`` while the cost falls, never to zero
+        (nor beyond ``reach``): the best of the way."""
+        while True:
+            d = [run.model.output_delay.copy(), run.model.input_delay.copy()]
+            d[side][i] += step
+            if d[side][i] <= 0 or d[0].max(initial=0) + d[1].max(initial=0) > reach:
+                return run
+            t = trial(d, run)
+            if t is None or t.cost >= run.cost:
+                return run
+            run = t
+
     lr, move = policy.delay_lr_margin, policy.delay_move_margin
-    reach = ref.n_residuals // (4 * model.n_outputs)     # a quarter of the samples: a dead time leaves a response
     for side, count in ((0, model.n_outputs), (1, model.n_inputs)):
         for i in range(count):
             for step in (-1, 1):
@@ -378,18 +391,9 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
                         continue
                     if t is not None and new != 0 and t.cost < best_cost:
                         # behind a slow start a dead time shows over several samples, each a little (one
-                        # alone below the margin): on while the cost falls, never to zero (reaching it is
-                        # the single step's), the best of the way kept where it beats the first step's margin
-                        run = t
-                        while True:
-                            d = [run.model.output_delay.copy(), run.model.input_delay.copy()]
-                            d[side][i] += step
-                            if d[side][i] <= 0 or d[0].max(initial=0) + d[1].max(initial=0) > reach:
-                                break
-                            t = trial(d, run)
-                            if t is None or t.cost >= run.cost:
-                                break
-                            run = t
+                        # alone below the margin): the best of the way on (never to zero: reaching it is the
+                        # single step's), kept where it beats the first step's margin
+                        run = onward(t, side, i, step)
                         if run.cost < best_cost - margin:
                             best, best_cost = run, run.cost
                             continue
