@@ -22,6 +22,8 @@ def test_load_good_csv(tmp_path):
 
 @pytest.mark.parametrize("text,match", [
     (GOOD.replace("superheat", "superheatt"), r"no column named 'superheat'.*did you mean 'superheatt'"),
+    (GOOD.replace("time", "timestamp", 1), r"no column named 'time'.*did you mean 'timestamp'\? \(name the time column "
+                                          r"with --time NAME, or time=NAME\)"),
     (GOOD.replace("\n3,", "\n3.7,", 1), r"sampling interval varies by up to 70 % \(0.3 s from row 5"),
     (GOOD.replace("\n3,", "\n1,", 1), "not strictly increasing"),
     (GOOD.replace(",1500\n", ",nan\n", 1), r"1 row\(s\) from row 2 \(t=0 s\) with empty cells.*gap-free"),
@@ -131,6 +133,61 @@ def test_an_input_moving_at_every_sample_is_an_excitation_not_noise():
     noisy = 55 + 0.01 * rng.standard_normal(400)
     info = analyze_experiment(Experiment(t, np.c_[step, noisy], live))
     assert info.kind == "step" and info.moving_inputs == (0,)
+
+
+def test_white_inputs_all_move_whichever_strays_past_its_tolerance():
+    # five filtered-noise inputs (a short operating record, powerplant-like): a white signal strays past 5
+    # of its sample-to-sample stds now and then, and the old check read the inputs that did as steps and
+    # the others, beside them, as sensor noise ("u3 never moves": refused)
+    from scipy.signal import lfilter
+
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        u = lfilter([1.0], [1.0, -0.5], rng.standard_normal((200, 5)), axis=0)
+        y = lfilter([0.3], [1.0, -0.8], u @ rng.standard_normal((5, 3)), axis=0) + 0.01 * rng.standard_normal((200, 3))
+        info = analyze_experiment(Experiment(np.arange(200.0), u, y))
+        assert info.kind == "general" and info.moving_inputs == (0, 1, 2, 3, 4)
+
+
+def test_a_white_dither_beside_a_step_moves_where_the_outputs_answer_it():
+    # a step on one input and a white dither on the other: the outputs' response to the dither tells it
+    # from a held input's sensor noise (which leaves the record a step test)
+    from erakit.benchmark import cooling_plant
+
+    plant, rng, t = cooling_plant(dt=1.0), np.random.default_rng(0), np.arange(800.0)
+    u = np.zeros((800, 2))
+    u[200:, 0] = 1.0
+    for seed in range(3):
+        wiggle = 0.03 * np.random.default_rng(seed).standard_normal(800)
+        dithered = np.c_[u[:, 0], wiggle]
+        y = plant.simulate(dithered, deviation=True) + 0.01 * rng.standard_normal((800, 2))
+        info = analyze_experiment(Experiment(t, dithered + [40, 55], y + [8, 3000]))
+        assert (info.kind, info.moving_inputs) == ("general", (0, 1))
+        y = plant.simulate(u, deviation=True) + 0.01 * rng.standard_normal((800, 2))   # the same wiggle, unseen
+        info = analyze_experiment(Experiment(t, dithered + [40, 55], y + [8, 3000]))
+        assert (info.kind, info.moving_inputs, info.start) == ("step", (0,), 200)
+
+
+def test_an_input_a_loop_moves_at_every_sample_is_no_pulse_test():
+    # a ball on a beam held by a PD loop (a double integrator; the beam's angle, the loop's output, is the
+    # input): its set-point kicks stand out of its sample-to-sample changes like a pulse, but its variations
+    # between them drive the ball, and the record is no pulse test (it was read as one at t = 30 s)
+    rng = np.random.default_rng(1)
+    x, ref, prev, u, y = np.zeros(2), 0.0, 0.0, np.zeros(666), np.zeros(666)
+    for k in range(666):
+        ref = rng.uniform(-1, 1) if k % 100 == 0 else ref
+        y[k] = x[0] + 0.01 * rng.normal()
+        u[k] = -2.0 * (y[k] - ref) - 30.0 * (y[k] - prev) + 0.2 * rng.normal()
+        prev = y[k]
+        x = np.array([x[0] + 0.1 * x[1] + 0.0025 * u[k], x[1] + 0.05 * u[k] + 0.002 * rng.normal()])
+    info = analyze_experiment(Experiment(np.arange(666) * 0.1, u, y))
+    assert info.kind == "general" and not info.at_rest
+    # a pulse whose input sensor is noisy stays a pulse test (the noise drives nothing)
+    t = np.arange(600.0)
+    pulse = np.where((t >= 200) & (t < 203), 5.0, 0.0)
+    y = np.convolve(pulse, 0.2 * 0.9 ** np.arange(100))[:600] + 0.01 * rng.normal(size=600)
+    info = analyze_experiment(Experiment(t, pulse + 0.05 * rng.normal(size=600), y))
+    assert (info.kind, info.start) == ("impulse", 200)
 
 
 def test_a_step_at_the_first_sample_is_accepted_and_said():

@@ -67,3 +67,16 @@ def test_a_multisine_input_is_not_taken_for_feedback():
     assert feedback_inputs(Records.analyze([record])) == []
     assert not any("loop closed" in w for w in identify(record).warnings)
     assert [j for j, _ in feedback_inputs(Records.analyze([_loop(True, np.random.default_rng(3))]))] == [0]
+
+
+def test_the_feedback_test_takes_records_of_their_own_lengths_and_holds():
+    # a logger's gap splits a record in two pieces whose inputs' median holds differ: the test regresses
+    # every piece on the same past (it stacked rows of different widths: an internal error)
+    from erakit.benchmark import simulate_random_binary_test
+    from erakit.data import Records
+    from erakit.diagnostics import feedback_inputs
+
+    e = simulate_random_binary_test(seed=0, n_samples=1500)
+    pieces = [e.part(0, 700), e.part(760)]        # holds of 36 and 30 samples
+    assert feedback_inputs(Records.analyze(pieces)) == []             # an open-loop excitation
+    assert feedback_inputs(Records.analyze(pieces + [e.part(300, 360)])) == []     # one too short to regress on

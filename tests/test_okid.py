@@ -212,3 +212,25 @@ def test_pulse_tests_with_a_sensor_dead_time_get_it_not_states_for_it():
     assert ident.model.output_delay.tolist() == [3, 0] and not ident.model.input_delay.any()
     assert step_fit(ident.model, plant).min() > 95.0
     assert not any("Nyquist" in w for w in ident.warnings)
+
+
+def test_a_short_record_of_many_inputs_gets_the_smallest_observer():
+    # 5 inputs, 2 outputs, 57 samples (the shape of DaISy's Lake Erie series), identified on the first 38:
+    # an observer of order 2 needs 3 x 20 coefficients' rows and was refused; order 1 has twice its rows
+    from scipy.signal import lfilter
+
+    from erakit import StateSpaceModel
+    from erakit.validation import compare
+
+    rng = np.random.default_rng(0)
+    plant = StateSpaceModel(np.diag([0.8, 0.4]), 0.3 * rng.normal(size=(2, 5)), rng.normal(size=(2, 2)),
+                            np.zeros((2, 5)), dt=1.0)
+    u = lfilter([1.0], [1.0, -0.7], rng.normal(size=(57, 5)), axis=0)
+    y = plant.simulate(u) + 10.0
+    y = y + 0.05 * y.std(axis=0) * rng.normal(size=y.shape)
+    train, val = Experiment(np.arange(57.0), u + 5.0, y).split(2 / 3)
+    ident = identify(train)
+    assert "observer order 1" in ident.model.provenance["order_reason"]
+    # on the left-out 19 samples (min over outputs): the true plant 88.6 %, erakit 75.2 %, least-squares ARX
+    # of orders 1..3 at best 56.7 % (benchmarks/real_records.py's anchor)
+    assert compare(ident.model, val).fit.min() > 70.0

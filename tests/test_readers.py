@@ -192,6 +192,13 @@ def test_parquet_and_dataframe_with_a_datetime_index(tests, clean_score, tmp_pat
     gappy.iloc[300:320] = np.nan
     with pytest.raises(DataError, match="erakit.load_recording\\(frame, ...\\) returns its segments"):
         Experiment.from_dataframe(gappy, **IO)
+    # load_recording's default time column, absent from a frame: its DatetimeIndex is the time (it was
+    # refused: "no column named 'time'"); an index that only counts rows is no time, and is refused
+    assert load_recording(frames[0], **IO).segments[0].dt == 1.0
+    with pytest.raises(DataError, match="its index counts rows .* give the frame a DatetimeIndex"):
+        load_recording(frames[0].reset_index(drop=True), **IO)
+    rows = load_recording(frames[0].reset_index(drop=True), **IO, time=None).segments[0]   # asked for: seconds
+    np.testing.assert_array_equal(rows.y, tests[0].y)
 
 
 @pytest.mark.parametrize("text,match", [

@@ -66,9 +66,11 @@ class Table:
         return f"row {self.first_row + i} ({at})"
 
 
-def _missing(name: str, available: Sequence[str], source: str) -> DataError:
+def _missing(name: str, available: Sequence[str], source: str, what: str = "") -> DataError:
     close = difflib.get_close_matches(name, list(available), n=3)
     hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+    if what == "time":   # the default name, most often: say how to name another
+        hint += " (name the time column with --time NAME, or time=NAME)"
     if len(available) == 1 and name in available[0]:  # one column holding all the names: another delimiter
         seps = [c for c in available[0] if not (c.isalnum() or c in "_-. ")] or [" "]
         sep = max(set(seps), key=seps.count)
@@ -211,7 +213,7 @@ def read_csv(path: str | os.PathLike[str], columns: Sequence[str], time: str, *,
     for name in wanted:
         hits = [j for j, h in enumerate(names) if h == name]
         if not hits:
-            raise _missing(name, names, str(path))
+            raise _missing(name, names, str(path), "time" if name == time else "")
         if len(hits) > 1:
             raise DataError(f"{path}: the header names column {name!r} {len(hits)} times (columns "
                             f"{', '.join(str(j + 1) for j in hits)}); rename all but one")
@@ -255,7 +257,7 @@ def read_parquet(path: str | os.PathLike[str], columns: Sequence[str], time: str
     wanted = [time, *columns]
     for name in wanted:
         if name not in schema.names:
-            raise _missing(name, schema.names, str(path))
+            raise _missing(name, schema.names, str(path), "time" if name == time else "")
     try:
         table = pq.read_table(path, columns=wanted)
     except (pa.ArrowException, OSError) as exc:

@@ -240,7 +240,8 @@ def load_recording(source: str | os.PathLike[str] | Any, *, inputs: Sequence[str
     inputs, outputs : sequence of str
         Column names of the inputs and outputs (``outputs`` may be empty).
     time : str or None
-        The time column; for a DataFrame None takes the index (a DatetimeIndex or seconds).
+        The time column; for a DataFrame None takes the index (a DatetimeIndex or seconds), as
+        does the default ``"time"`` where the frame has no such column.
     delimiter, decimal : str, optional
         Override the detected delimiter (one character) and decimal sign (``.`` or ``,``).
 
@@ -282,6 +283,13 @@ def load_recording(source: str | os.PathLike[str] | Any, *, inputs: Sequence[str
     if dup:
         raise DataError(f"column(s) {dup} named more than once among time, inputs and outputs")
     if hasattr(source, "columns") and hasattr(source, "index"):
+        if time == "time" and "time" not in [str(c) for c in source.columns]:
+            # the default name, and no such column: a frame's time is its index, unless that only counts rows
+            if type(source.index).__name__ == "RangeIndex":
+                raise DataError("DataFrame: no column named 'time', and its index counts rows (0, 1, 2, ...), "
+                                "which says nothing of the sample time: give the frame a DatetimeIndex, name "
+                                "its time column (time=...), or pass time=None to take the row numbers as seconds")
+            time = None
         table = from_frame(source, inputs + outputs, time)
     else:
         if time is None:
@@ -582,9 +590,13 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
     An input moves when it leaves its first value by more than its noise (sample-to-sample
     changes, robustly, where it takes many values; any change where it holds a few commanded
     levels). An input that changes at nearly every sample has no rest to measure a noise on:
-    where no input steps out of its noise, every input that varies at all moves (an excitation
-    throughout the record), and beside a stepped input, one whose spread is well above its
-    sample-to-sample noise (a low-frequency excitation) does.
+    where no input steps or swings out of its noise (a move of 10 noise levels, or a spread of
+    3), or several do, every input that varies at all moves (an excitation throughout the
+    record). Beside one input that steps or swings, another's white variation is sensor noise
+    on a held input unless the outputs answer it (an F-test of its lags in a regression of the
+    outputs on their past), and so is the wiggle of the stepped or pulsed input itself while
+    it is held: where the outputs answer that, the input is an excitation (a loop's output, a
+    dither) and the record a general one.
 
     A record whose inputs are all constant, one of them nonzero, and whose outputs move away
     from their first sample is a step at the first sample (the input given as its deviation from
@@ -599,8 +611,19 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
         If an output is frozen (one exact value for a long run while it is noisy elsewhere).
     """
     N, q = exp.u.shape
-    first, tols = _first_moves(exp)
+    first, tols, doubtful = _first_moves(exp)
     moving = tuple(int(j) for j in np.nonzero(first < N)[0])
+    if doubtful:
+        # white variations beside one stepped or swung input: sensor noise on held inputs where the record is
+        # otherwise a step or pulse test on that input and they do not drive the outputs; else excitations
+        j = moving[0]
+        start = max(int(first[j]), 1)
+        single = len(moving) == 1 and \
+            _one_input_test(exp.u[start:, j] - exp.u[:start, j].mean(), tols[j], N) is not None
+        for k, at in doubtful.items():
+            if not single or _drives_outputs(exp, k, np.array(moving)):
+                first[k] = at
+        moving = tuple(int(j) for j in np.nonzero(first < N)[0])
     if not moving:
         info = _step_at_first_sample(exp)
         if info is None:
@@ -617,21 +640,49 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
     amplitude = np.zeros(q)
     if len(moving) == 1:
         j = moving[0]
-        dev = exp.u[start:, j] - u0[j]
-        tol = tols[j]
-        level = float(np.median(dev))
-        if abs(level) > tol and np.all(np.abs(dev - level) <= max(tol, 1e-6 * abs(level))):
-            amplitude[j] = float(np.mean(dev))
-            return TestInfo("step", moving, start, u0, y0, amplitude)
-        active = np.nonzero(np.abs(dev) > tol)[0]
-        span = active[-1] + 1 if active.size else N
-        if span <= max(MAX_PULSE_SAMPLES, N // 50) and abs(dev[:span].sum()) > tol:
-            amplitude[j] = float(dev[:span].sum())
-            return TestInfo("impulse", moving, start, u0, _impulse_baseline(exp.y, start, y0), amplitude)
+        kind = _one_input_test(exp.u[start:, j] - u0[j], tols[j], N)
+        if kind and _excited_while_held(exp, j, start, start + kind[2]):
+            # its variations around the step or pulse drive the outputs: an excitation throughout (a loop's
+            # output, a dither), not a held input's sensor noise
+            kind = None
+            x = exp.u[:, j]
+            start = int(np.nonzero(np.abs(x - x[0]) > 1e-9 * max(1.0, float(np.max(np.abs(x)))))[0][0])
+            u0, y0 = exp.u[:start].mean(axis=0), exp.y[:start].mean(axis=0)
+        if kind:
+            amplitude[j] = kind[1]
+            y0 = y0 if kind[0] == "step" else _impulse_baseline(exp.y, start, y0)
+            return TestInfo(kind[0], moving, start, u0, y0, amplitude)
     if _at_rest(exp.y, start):
         return TestInfo("general", moving, start, u0, y0, amplitude, at_rest=True)
     # starts mid-excitation: the operating point is estimated with the initial state (the means start it)
     return TestInfo("general", moving, start, exp.u.mean(axis=0), exp.y.mean(axis=0), amplitude, at_rest=False)
+
+
+def _one_input_test(dev: NDArray[np.float64], tol: float, N: int) -> tuple[str, float, int] | None:
+    """The test one input's deviation ``dev`` from its rest level (from its first move on) makes, with
+    its amplitude and the samples its move takes: ("step", level, 0) where it holds one level within
+    ``tol``, ("impulse", area, span) where it is back within ``max(MAX_PULSE_SAMPLES, N / 50)`` samples
+    (``N``: the record's length); else None."""
+    level = float(np.median(dev))
+    if abs(level) > tol and np.all(np.abs(dev - level) <= max(tol, 1e-6 * abs(level))):
+        return "step", float(np.mean(dev)), 0
+    active = np.nonzero(np.abs(dev) > tol)[0]
+    span = active[-1] + 1 if active.size else N
+    if span <= max(MAX_PULSE_SAMPLES, N // 50) and abs(dev[:span].sum()) > tol:
+        return "impulse", float(dev[:span].sum()), int(span)
+    return None
+
+
+def _excited_while_held(exp: Experiment, j: int, start: int, end: int) -> bool:
+    """Whether input ``j``'s variations within its noise, over the longer of the parts of the record
+    where it is held (before ``start``, from ``end`` on), drive the outputs (:func:`_drives_outputs`):
+    then they are an excitation, not a sensor's noise. Parts too short to tell, or where the input
+    holds exactly, leave the test as it is."""
+    piece = exp.part(0, start) if start >= exp.n_samples - end else exp.part(end)
+    x = piece.u[:, j]
+    if np.ptp(x) <= 1e-9 * max(1.0, float(np.max(np.abs(x)))):
+        return False
+    return _drives_outputs(piece, j, np.zeros(0, np.int64), unknown=False)
 
 
 #: A general record starts at rest when its inputs hold for at least this many samples first
@@ -681,8 +732,10 @@ def _at_rest(y: NDArray[np.float64], start: int) -> bool:
 EXCITATION_SPREAD = 3.0
 
 
-def _first_moves(exp: Experiment) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """Per input, the first sample where it moves (N where it never does) and its noise tolerance."""
+def _first_moves(exp: Experiment) -> tuple[NDArray[np.int64], NDArray[np.float64], dict[int, int]]:
+    """Per input, the first sample where it moves (N where it never does) and its noise tolerance; and the
+    inputs in doubt (their first change): white variations beside one input that steps or swings, which
+    :func:`analyze_experiment` settles."""
     N, q = exp.u.shape
     first = np.full(q, N)
     tols = np.empty(q)
@@ -698,12 +751,79 @@ def _first_moves(exp: Experiment) -> tuple[NDArray[np.int64], NDArray[np.float64
         if any_change.size:
             varies[j], changed[j] = True, any_change[0]
     stepped = first < N
-    for j in np.nonzero(varies & ~stepped)[0]:
-        x = exp.u[:, j]
-        # an input moving at every sample: its "noise" is the signal itself
-        if not stepped.any() or float(robust_std(x)) > EXCITATION_SPREAD * float(diff_noise_std(x)):
-            first[j] = changed[j]
-    return first, tols
+    # an input that left its noise by a step or a slow swing: its spread well above its sample-to-sample
+    # changes, or a move far beyond them (no white signal strays 10 of its stds); a white excitation's
+    # excursions, or a noisy held input's, are no such move
+    noise = np.array([float(diff_noise_std(exp.u[:, j])) for j in range(q)])
+    spread = np.array([float(robust_std(exp.u[:, j])) for j in range(q)]) > EXCITATION_SPREAD * noise
+    far = np.max(np.abs(exp.u - np.median(exp.u, axis=0)), axis=0) > SWING_NOISE * noise
+    swung = stepped & (spread | far)
+    doubtful: dict[int, int] = {}
+    for j in np.nonzero(varies & ~swung)[0]:
+        at = int(changed[j])     # a white variation moves from its first change, not its first excursion
+        if swung.sum() == 1:
+            # beside one input that steps or swings, a white variation may be a held input's sensor noise
+            # (a white noise strays past 5 stds of itself in long records: whether it crossed its tolerance
+            # says nothing): in doubt
+            doubtful[int(j)], first[j] = at, N
+        else:
+            # among excitations, or with none: an input that varies at every sample moves (its "noise" is
+            # the signal itself)
+            first[j] = at
+    return first, tols, doubtful
+
+
+#: An input whose largest deviation from its median is this many sample-to-sample noise levels moved
+#: (a step or a pulse): a white signal of a million samples strays about 5.
+SWING_NOISE = 10.0
+
+
+#: An input's variations drive the outputs where a regression on its lags explains them at this
+#: significance (F-test per output, Bonferroni over outputs): a held input's sensor noise passes it
+#: once in ten thousand records.
+DRIVE_SIGNIFICANCE = 1e-4
+#: The drive test regresses on at most this many samples (the record's first).
+DRIVE_MAX_SAMPLES = 20000
+
+
+def _drives_outputs(exp: Experiment, j: int, stepped: NDArray[np.int64], unknown: bool = True) -> bool:
+    """Whether input ``j``'s variations explain the outputs beyond an autoregression on their own past and
+    the ``stepped`` inputs' lags: an F-test per output of ``j``'s lags 0..L (a dead time of up to L samples
+    still shows), at :data:`DRIVE_SIGNIFICANCE` over all outputs; ``unknown`` where the record is too short
+    to tell."""
+    from scipy.special import fdtrc  # the F distribution's upper tail
+
+    if exp.n_samples > DRIVE_MAX_SAMPLES:   # the test's power is ample long before; its cost is not
+        exp = exp.part(0, DRIVE_MAX_SAMPLES)
+    N, p = exp.y.shape
+    na = int(min(4, max(1, N // 50)))
+    lags = int(min(30, max(2, N // 10)))
+    k0 = max(na, lags)
+    rows = N - k0
+    if rows < 4 * (1 + na + (na + 1) * stepped.size + lags + 1):
+        return unknown
+
+    def lagged(x: NDArray[np.float64], n_lags: int, first: int) -> NDArray[np.float64]:
+        return np.column_stack([x[k0 - i: N - i] for i in range(first, n_lags + 1)])
+
+    base = [np.ones((rows, 1))] + [lagged(exp.u[:, s], na, 0) for s in stepped]
+    test = lagged(exp.u[:, j], lags, 0)
+    for a in range(p):
+        y = exp.y[:, a]
+        X0 = np.hstack(base + [lagged(y, na, 1)])
+        X1 = np.hstack([X0, test])
+        target = y[k0:]
+        fit0, _, rank0, _ = np.linalg.lstsq(X0, target, rcond=None)
+        fit1, _, rank1, _ = np.linalg.lstsq(X1, target, rcond=None)
+        sse0, sse1 = float(np.sum((target - X0 @ fit0) ** 2)), float(np.sum((target - X1 @ fit1) ** 2))
+        extra, dof = rank1 - rank0, rows - rank1
+        if extra <= 0 or dof <= 0:
+            continue
+        if sse1 <= 0:
+            return sse0 > 0
+        if fdtrc(extra, dof, ((sse0 - sse1) / extra) / (sse1 / dof)) * p < DRIVE_SIGNIFICANCE:
+            return True
+    return False
 
 
 def _step_at_first_sample(exp: Experiment) -> TestInfo | None:

@@ -231,19 +231,24 @@ def feedback_inputs(records: Records) -> list[tuple[int, float]]:
     if not all(i.kind == "general" for i in records.tests):
         return []
     q = records.experiments[0].u.shape[1]
+    # one regression over all records (several of them where a logger's gaps split a record): its lags
+    # set by the longest, the inputs' own past over their hold too: an open-loop excitation held for H
+    # samples at a time (a random binary signal's clock) is predictable from its past only over more
+    # than H samples, and the past outputs, which carry older inputs through the plant and its dead
+    # times, would otherwise seem to predict its switches
+    longest = max(e.n_samples for e in records.experiments)
+    ell = min(FEEDBACK_LAGS, longest // 20)
+    ell_u = min(FEEDBACK_LAGS + max(max(_hold(e.u) for e in records.experiments) - 1, 0), longest // 20)
+    k0 = max(ell, ell_u)
+    if ell < 1:
+        return []
     out = []
     for j in range(q):
         rows, rows_y, target = [], [], []
         for e in records.experiments:
-            # the inputs' own past over their hold too: an open-loop excitation held for H samples at a
-            # time (a random binary signal's clock) is predictable from its past only over more than H
-            # samples, and the past outputs, which carry older inputs through the plant and its dead
-            # times, would otherwise seem to predict its switches
-            ell = min(FEEDBACK_LAGS, e.n_samples // 20)
-            ell_u = min(FEEDBACK_LAGS + max(_hold(e.u) - 1, 0), e.n_samples // 20)
-            if ell < 1:
+            N = e.n_samples
+            if N <= 2 * k0:     # too short a piece to regress on that past
                 continue
-            N, k0 = e.n_samples, max(ell, ell_u)
             u, y = e.u - e.u.mean(axis=0), e.y - e.y.mean(axis=0)
             rows.append(np.hstack([u[k0 - i: N - i] for i in range(1, ell_u + 1)] + [np.ones((N - k0, 1))]))
             rows_y.append(np.hstack([y[k0 - i: N - i] for i in range(1, ell + 1)]))

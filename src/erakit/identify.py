@@ -62,6 +62,13 @@ OKID_EXACT = 1e-8
 #: likelihood overrates).
 DRIFT_REDO = 0.1
 
+#: Coloured errors on operating records (:func:`_whitened`): the whitened search's shared modes replace the
+#: poles per channel the white-noise search chose where their BIC is lower by this much (twice the strong
+#: evidence an autoregression needs: a random binary record under an AR(0.95) disturbance, 3 shared modes
+#: the plant, shows 80; the cooling plant under AR(0.8) noise, whose valve -> power channel needs poles of
+#: its own, 16)
+STRUCTURE_SWITCH = 2 * AR_MIN_GAIN
+
 #: Coloured errors on step and pulse tests (:func:`_whitened`): rounds of re-estimating the noise
 #: autoregression on the whitened fit's residuals, and the change of its coefficients that ends them.
 WHITEN_ROUNDS = 3
@@ -798,7 +805,9 @@ def _holdout(plain: FitProblem, plain_ref: Refinement, white: FitProblem, white_
     both simulated on the part left out from its estimated initial state at the record's fitted offset (min
     over outputs of the records' mean fit). The whitened one is kept where it simulates better by more than
     ``HOLDOUT_MARGIN`` points, or within that margin with fewer states (at equal size the output-error one,
-    which simulates best, stays). Where the records are too short to split, or a fit fails, the
+    which simulates best, stays; judging ties by the whitened errors' likelihood instead, which the whitened
+    fit optimizes, kept it on the shared exchanger and CD player records, which then validate at 57.0 % and
+    66.3 % against 65.3 % and 74.0 %). Where the records are too short to split, or a fit fails, the
     output-error fit stays. Returns the verdict and the note for the summary.
 
     Measured on the shared DaISy records, the whitened search validates far worse on three of them
@@ -865,12 +874,16 @@ def _whitened(problem: FitProblem, real: Realizations, o: IdentifyOptions,
             return res, ref, notes, problem
     white = replace(problem, domain="raw", whitening=filters, weights=None)
     inherited = general and o.structure == "auto"
+    structures = [o.structure]
     if inherited:
         # operating records: the noise model reweighs the errors, not whether the channels have poles of
         # their own (output error is consistent for that): the white-noise search's structure is kept, and
-        # the channel competition is not run twice
+        # the channel competition is not run twice. Where it chose poles per channel, the shared modes are
+        # searched too and the whitened BIC decides: that likelihood may have spent the channels' poles on
+        # the disturbance (a random binary record under an AR(0.95) disturbance: 9 states per channel, where
+        # 3 shared modes are the plant and whiten better)
         channels = str(ref.model.provenance.get("structure", "")).startswith("channels")
-        o = o.replace(structure="channels" if channels else "shared")
+        structures = ["channels", "shared"] if channels else ["shared"]
     if general and o.order == "auto":
         # and it is there to stop the white-noise likelihood spending states on a disturbance: the climb
         # goes no further than the white-noise fit's order (a larger whitened model could only be kept by
@@ -878,8 +891,19 @@ def _whitened(problem: FitProblem, real: Realizations, o: IdentifyOptions,
         n0 = real.first.order.order
         top = min(n0 + o.policy.climb_span, ref.model.n_states)
         o = o.replace(policy=replace(o.policy, climb_span=max(1, top - n0)))
-    w_res, w_ref, w_notes = _select(white, real, o, general=general, search_delays=search_delays,
-                                    inherited=inherited)
+    def search(white: FitProblem) -> tuple[EraResult, Refinement | None, list[str]]:
+        best = (real.first, None, [])
+        for k, structure in enumerate(structures):
+            got = _select(white, real, o.replace(structure=structure), general=general,
+                          search_delays=search_delays, inherited=inherited)
+            # the structure the white-noise search chose stays unless the other beats it clearly (a weak
+            # channel's dynamics cost its poles more BIC than they gain; a disturbance's poles gain little)
+            margin = STRUCTURE_SWITCH if k else 0.0
+            if got[1] is not None and (best[1] is None or got[1].bic() < best[1].bic() - margin):
+                best = got
+        return best
+
+    w_res, w_ref, w_notes = search(white)
     if w_ref is None:
         return res, ref, notes, problem
     for _ in range(WHITEN_ROUNDS):
@@ -891,8 +915,7 @@ def _whitened(problem: FitProblem, real: Realizations, o: IdentifyOptions,
         if change > WHITEN_RESEARCH:
             # the first filter came from a fit whose slow errors looked like noise: the search is redone
             # with the noise model its own whitened fit shows (else the structure keeps the first one's bias)
-            w_res, w_ref, w_notes = _select(white, real, o, general=general, search_delays=search_delays,
-                                            inherited=inherited)
+            w_res, w_ref, w_notes = search(white)
             if w_ref is None:
                 return res, ref, notes, problem
             continue

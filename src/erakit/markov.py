@@ -387,9 +387,10 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
 
         Y_0 = D,  Y_k = Ybar1_k + sum_(i=1..k) M_i Y_(k-i)   (M_i: coefficients of y_(k-i))
 
-    (``Ybar1_k = 0`` beyond ``l``). ``l`` is chosen by BIC among 2, 4, 8, ... unless given.
-    With ``trend`` each record also gets a linear drift; ``trend=None`` lets BIC decide at the
-    chosen ``l`` (a drift the inputs do not explain would otherwise bend the Markov parameters).
+    (``Ybar1_k = 0`` beyond ``l``). ``l`` is chosen by BIC among 2, 4, 8, ... unless given (1 where
+    the records are too short for 2). With ``trend`` each record also gets a linear drift;
+    ``trend=None`` lets BIC decide at the chosen ``l`` (a drift the inputs do not explain would
+    otherwise bend the Markov parameters).
 
     Raises
     ------
@@ -417,11 +418,18 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
     for ell in candidates:
         n_par = q + ell * (q + p) + len(exps)
         n_rows = sum(max(e.n_samples - ell, 0) for e in exps)
-        if n_rows < 3 * n_par:
+        need = 3
+        if n_rows < need * n_par and not results and observer_order is None and ell == 2:
+            # a short record of many inputs (a few dozen samples: an environmental or economic series): the
+            # smallest observer, where its regression still has twice the rows it has coefficients
+            ell, need = 1, 2
+            n_par = q + (q + p) + len(exps)
+            n_rows = sum(max(e.n_samples - 1, 0) for e in exps)
+        if n_rows < need * n_par:
             if not results:
                 raise ExcitationError(f"too few samples ({n_total} in all) for an observer of order {ell}: it "
-                                      f"needs at least {3 * n_par + ell} (3 x its {n_par} coefficients); record "
-                                      "longer" + (" or give a smaller observer order" if observer_order else ""))
+                                      f"needs at least {need * n_par + ell} ({need} x its {n_par} coefficients); "
+                                      "record longer" + (" or give a smaller observer order" if observer_order else ""))
             break
         Phi, Y, _, _ = _okid_regression(exps, u0s, ell)
         scale = np.linalg.norm(Phi, axis=0)
