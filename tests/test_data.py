@@ -22,8 +22,8 @@ def test_load_good_csv(tmp_path):
 
 @pytest.mark.parametrize("text,match", [
     (GOOD.replace("superheat", "superheatt"), r"no column named 'superheat'.*did you mean 'superheatt'"),
-    (GOOD.replace("time", "timestamp", 1), r"no column named 'time'.*did you mean 'timestamp'\? \(name the time column "
-                                          r"with --time NAME, or time=NAME\)"),
+    (GOOD.replace("time", "timestamp", 1),
+     r"no column named 'time'.*did you mean 'timestamp'\? \(name the time column with --time NAME, or time=NAME\)"),
     (GOOD.replace("\n3,", "\n3.7,", 1), r"sampling interval varies by up to 70 % \(0.3 s from row 5"),
     (GOOD.replace("\n3,", "\n1,", 1), "not strictly increasing"),
     (GOOD.replace(",1500\n", ",nan\n", 1), r"1 row\(s\) from row 2 \(t=0 s\) with empty cells.*gap-free"),
@@ -168,6 +168,20 @@ def test_a_white_dither_beside_a_step_moves_where_the_outputs_answer_it():
         assert (info.kind, info.moving_inputs, info.start) == ("step", (0,), 200)
 
 
+def test_step_tests_whose_held_inputs_are_logged_with_sensor_noise_stay_step_tests():
+    # the benchmark's step tests with both inputs' sensors noisy (0.02 and 0.05: a valve position and a
+    # speed read back): a noisy held input strays past 5 of its noise levels from its first sample now and
+    # then, and was read as moving (4 of these 16 records general); the outputs do not answer that noise
+    from erakit.benchmark import simulate_step_tests
+
+    for seed in range(8):
+        rng = np.random.default_rng(100 + seed)
+        for k, e in enumerate(simulate_step_tests(noise="measurement", level=0.02, seed=seed)):
+            noisy = Experiment(e.time, e.u + rng.normal(size=e.u.shape) * [0.02, 0.05], e.y)
+            info = analyze_experiment(noisy)
+            assert (info.kind, info.moving_inputs, info.start) == ("step", (k,), 50)
+
+
 def test_an_input_a_loop_moves_at_every_sample_is_no_pulse_test():
     # a ball on a beam held by a PD loop (a double integrator; the beam's angle, the loop's output, is the
     # input): its set-point kicks stand out of its sample-to-sample changes like a pulse, but its variations
@@ -187,6 +201,9 @@ def test_an_input_a_loop_moves_at_every_sample_is_no_pulse_test():
     pulse = np.where((t >= 200) & (t < 203), 5.0, 0.0)
     y = np.convolve(pulse, 0.2 * 0.9 ** np.arange(100))[:600] + 0.01 * rng.normal(size=600)
     info = analyze_experiment(Experiment(t, pulse + 0.05 * rng.normal(size=600), y))
+    assert (info.kind, info.start) == ("impulse", 200)
+    # and so does one whose force sensor picks up the structure's motion in the same sample (crosstalk)
+    info = analyze_experiment(Experiment(t, pulse + 0.05 * rng.normal(size=600) + 0.02 * y, y))
     assert (info.kind, info.start) == ("impulse", 200)
 
 
@@ -216,6 +233,21 @@ def test_general_records_know_whether_they_start_at_rest():
     mid = analyze_experiment(full.part(500))
     assert mid.kind == "general" and not mid.at_rest
     np.testing.assert_allclose(mid.u0, full.u[500:].mean(axis=0))  # a starting value: the means
+
+
+def test_a_smooth_excitation_under_way_is_no_rest():
+    # low-pass filtered inputs (DaISy's CD player arm: they glide from the first sample): they stay within
+    # their tolerance over the first samples, and the outputs drift too little to tell there, but the inputs
+    # drift: the record does not start at rest (its operating point, and its initial state, are estimated)
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(4)
+    u = lfilter([0.05], [1, -0.95], rng.standard_normal((2000, 2)), axis=0) + 0.01 * rng.standard_normal((2000, 2))
+    u[:12] = np.linspace(0.0, -1.0, 12)[:, None] * 3 * np.std(np.diff(u[12:], axis=0), axis=0)   # gliding away
+    y = lfilter([0.1], [1, -0.9], u @ [[1.0, 0.3], [0.2, 1.0]], axis=0) + 0.05 * rng.standard_normal((2000, 2))
+    info = analyze_experiment(Experiment(np.arange(2000.0), u, y))
+    assert info.kind == "general" and not info.at_rest
+    np.testing.assert_allclose(info.u0, u.mean(axis=0))     # a starting value: the means, not the first samples
 
 
 def test_records_split_and_part():

@@ -12,6 +12,7 @@ inputs and outputs over the rest period before the first input change.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -652,7 +653,9 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
             amplitude[j] = kind[1]
             y0 = y0 if kind[0] == "step" else _impulse_baseline(exp.y, start, y0)
             return TestInfo(kind[0], moving, start, u0, y0, amplitude)
-    if _at_rest(exp.y, start):
+    if _at_rest(exp.y, start) and _at_rest(exp.u, start):
+        # outputs and inputs steady over the first samples (a smooth excitation under way drifts within its
+        # tolerance there and is no rest)
         return TestInfo("general", moving, start, u0, y0, amplitude, at_rest=True)
     # starts mid-excitation: the operating point is estimated with the initial state (the means start it)
     return TestInfo("general", moving, start, exp.u.mean(axis=0), exp.y.mean(axis=0), amplitude, at_rest=False)
@@ -719,16 +722,17 @@ def rest_moving(y: NDArray[np.float64], start: int,
 
 
 def _at_rest(y: NDArray[np.float64], start: int) -> bool:
-    """Whether the outputs are steady over the first ``start`` samples (no drift beyond their noise):
-    the plant rests, and the record's first samples give its operating point."""
+    """Whether the signals ``y`` (a record's outputs, or its inputs) are steady over the first ``start``
+    samples (no drift beyond their noise): the plant rests, and the record's first samples give its
+    operating point."""
     if start < REST_MIN:
         return False
     drift, limit = rest_drift(y, start)
     return bool(np.all(drift <= np.maximum(limit, 1e-12 * np.abs(y[:start]).max(initial=0))))
 
 
-#: Beside a stepped input, another counts as an excitation where its spread exceeds its
-#: sample-to-sample noise this many times (sensor noise on a held input has a ratio near 1).
+#: An input swings (a low-frequency excitation) where its spread exceeds its sample-to-sample noise
+#: this many times (sensor noise on a held input, and a white excitation, have a ratio near 1).
 EXCITATION_SPREAD = 3.0
 
 
@@ -744,7 +748,8 @@ def _first_moves(exp: Experiment) -> tuple[NDArray[np.int64], NDArray[np.float64
     for j in range(q):
         x = exp.u[:, j]
         tols[j] = _input_tolerance(x)
-        moved = np.nonzero(np.abs(x - x[0]) > tols[j])[0]
+        # against the first sample, noisy itself: the difference of two noisy samples has sqrt(2) their std
+        moved = np.nonzero(np.abs(x - x[0]) > math.sqrt(2) * tols[j])[0]
         if moved.size:
             first[j] = moved[0]
         any_change = np.nonzero(np.abs(x - x[0]) > 1e-9 * max(1.0, float(np.max(np.abs(x)))))[0]
@@ -780,15 +785,16 @@ SWING_NOISE = 10.0
 
 #: An input's variations drive the outputs where a regression on its lags explains them at this
 #: significance (F-test per output, Bonferroni over outputs): a held input's sensor noise passes it
-#: once in ten thousand records.
-DRIVE_SIGNIFICANCE = 1e-4
+#: once in a million records (at 1e-4, one of 120 noisy benchmark step and pulse records was read as
+#: excited; a dither the outputs answer shows 1e-24 and less at 3 % of the input's step).
+DRIVE_SIGNIFICANCE = 1e-6
 #: The drive test regresses on at most this many samples (the record's first).
 DRIVE_MAX_SAMPLES = 20000
 
 
 def _drives_outputs(exp: Experiment, j: int, stepped: NDArray[np.int64], unknown: bool = True) -> bool:
     """Whether input ``j``'s variations explain the outputs beyond an autoregression on their own past and
-    the ``stepped`` inputs' lags: an F-test per output of ``j``'s lags 0..L (a dead time of up to L samples
+    the ``stepped`` inputs' lags: an F-test per output of ``j``'s lags 1..L (a dead time of up to L samples
     still shows), at :data:`DRIVE_SIGNIFICANCE` over all outputs; ``unknown`` where the record is too short
     to tell."""
     from scipy.special import fdtrc  # the F distribution's upper tail
@@ -807,7 +813,10 @@ def _drives_outputs(exp: Experiment, j: int, stepped: NDArray[np.int64], unknown
         return np.column_stack([x[k0 - i: N - i] for i in range(first, n_lags + 1)])
 
     base = [np.ones((rows, 1))] + [lagged(exp.u[:, s], na, 0) for s in stepped]
-    test = lagged(exp.u[:, j], lags, 0)
+    # from lag 1: a sampled plant answers an input a sample later at the soonest, while a sensor's crosstalk
+    # (a force transducer picking up the structure it hit) or a loop acting on the sample it measures
+    # shows at lag 0
+    test = lagged(exp.u[:, j], lags, 1)
     for a in range(p):
         y = exp.y[:, a]
         X0 = np.hstack(base + [lagged(y, na, 1)])
