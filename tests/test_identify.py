@@ -606,4 +606,3 @@ def test_a_fast_mode_beside_a_dead_time_is_taken_for_the_sample_it_stands_for():
         truth = FitProblem(Records.analyze(tests), "raw").fit(plant)
         assert ident.model.n_states == 2 and abs(ident.model.output_delay[0] - 25) <= 3
         assert ident.refinement.bic() <= truth.bic() + tol
-

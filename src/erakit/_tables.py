@@ -69,7 +69,7 @@ class Table:
 def _missing(name: str, available: Sequence[str], source: str, what: str = "") -> DataError:
     close = difflib.get_close_matches(name, list(available), n=3)
     hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-    if what == "time":   # the default name, most often: say how to name another
+    if what == "time":   # most often the default name, where the logger calls it otherwise
         hint += " (name the time column with --time NAME, or time=NAME)"
     if len(available) == 1 and name in available[0]:  # one column holding all the names: another delimiter
         seps = [c for c in available[0] if not (c.isalnum() or c in "_-. ")] or [" "]

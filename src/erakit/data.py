@@ -681,6 +681,8 @@ def _excited_while_held(exp: Experiment, j: int, start: int, end: int) -> bool:
     where it is held (before ``start``, from ``end`` on), drive the outputs (:func:`_drives_outputs`):
     then they are an excitation, not a sensor's noise. Parts too short to tell, or where the input
     holds exactly, leave the test as it is."""
+    if max(start, exp.n_samples - end) < REST_CHECKED:
+        return False
     piece = exp.part(0, start) if start >= exp.n_samples - end else exp.part(end)
     x = piece.u[:, j]
     if np.ptp(x) <= 1e-9 * max(1.0, float(np.max(np.abs(x)))):
