@@ -65,7 +65,7 @@ DRIFT_REDO = 0.1
 #: Coloured errors on operating records (:func:`_whitened`): the whitened search's shared modes replace the
 #: poles per channel the white-noise search chose where their BIC is lower by this much (twice the strong
 #: evidence an autoregression needs: a random binary record under an AR(0.95) disturbance, 3 shared modes
-#: the plant, shows 80; the cooling plant under AR(0.8) noise, whose valve -> power channel needs poles of
+#: the plant, shows 90; the cooling plant under AR(0.8) noise, whose valve -> power channel needs poles of
 #: its own, 16)
 STRUCTURE_SWITCH = 2 * AR_MIN_GAIN
 
@@ -900,6 +900,12 @@ def _whitened(problem: FitProblem, real: Realizations, o: IdentifyOptions,
             # channel's dynamics cost its poles more BIC than they gain; a disturbance's poles gain little)
             margin = STRUCTURE_SWITCH if k else 0.0
             if got[1] is not None and (best[1] is None or got[1].bic() < best[1].bic() - margin):
+                if k and best[1] is not None:    # the summary says the structure moved, and why
+                    why = (f"; shared modes, not the white-noise search's poles per channel (whitened BIC "
+                           f"{got[1].bic():.1f} against {best[1].bic():.1f})")
+                    res_k = replace(got[0], order=replace(got[0].order, reason=got[0].order.reason + why))
+                    got = (res_k, replace(got[1], model=got[1].model.replace(provenance={
+                        **got[1].model.provenance, "order_reason": res_k.order.reason})), got[2])
                 best = got
         return best
 
