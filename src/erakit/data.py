@@ -614,17 +614,6 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
     N, q = exp.u.shape
     first, tols, doubtful = _first_moves(exp)
     moving = tuple(int(j) for j in np.nonzero(first < N)[0])
-    if doubtful:
-        # white variations beside one stepped or swung input: sensor noise on held inputs where the record is
-        # otherwise a step or pulse test on that input and they do not drive the outputs; else excitations
-        j = moving[0]
-        start = max(int(first[j]), 1)
-        single = len(moving) == 1 and \
-            _one_input_test(exp.u[start:, j] - exp.u[:start, j].mean(), tols[j], N) is not None
-        for k, at in doubtful.items():
-            if not single or _drives_outputs(exp, k, np.array(moving)):
-                first[k] = at
-        moving = tuple(int(j) for j in np.nonzero(first < N)[0])
     if not moving:
         info = _step_at_first_sample(exp)
         if info is None:
@@ -639,15 +628,23 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
     u0 = exp.u[:start].mean(axis=0)
     y0 = exp.y[:start].mean(axis=0)
     amplitude = np.zeros(q)
-    if len(moving) == 1:
+    kind = _one_input_test(exp.u[start:, moving[0]] - u0[moving[0]], tols[moving[0]], N) if len(moving) == 1 \
+        else None
+    # white variations beside the one input that steps or swings (doubtful: _first_moves): sensor noise on
+    # held inputs where the record is otherwise a step or pulse test on that input and they do not drive the
+    # outputs; else excitations, and the record a general one
+    promoted = [k for k in doubtful if kind is None or _drives_outputs(exp, k, np.array(moving))]
+    if promoted:
+        first[promoted] = [doubtful[k] for k in promoted]
+        moving = tuple(int(j) for j in np.nonzero(first < N)[0])
+        start, kind = int(first[list(moving)].min()), None
+        u0, y0 = exp.u[:start].mean(axis=0), exp.y[:start].mean(axis=0)
+    if kind:
         j = moving[0]
-        kind = _one_input_test(exp.u[start:, j] - u0[j], tols[j], N)
-        if kind and _excited_while_held(exp, j, start, start + kind[2]):
+        if _excited_while_held(exp, j, start, start + kind[2]):
             # its variations around the step or pulse drive the outputs: an excitation throughout (a loop's
             # output, a dither), not a held input's sensor noise
-            kind = None
-            x = exp.u[:, j]
-            start = int(np.nonzero(np.abs(x - x[0]) > 1e-9 * max(1.0, float(np.max(np.abs(x)))))[0][0])
+            kind, start = None, _first_change(exp.u[:, j])
             u0, y0 = exp.u[:start].mean(axis=0), exp.y[:start].mean(axis=0)
         if kind:
             amplitude[j] = kind[1]
@@ -684,8 +681,7 @@ def _excited_while_held(exp: Experiment, j: int, start: int, end: int) -> bool:
     if max(start, exp.n_samples - end) < REST_CHECKED:
         return False
     piece = exp.part(0, start) if start >= exp.n_samples - end else exp.part(end)
-    x = piece.u[:, j]
-    if np.ptp(x) <= 1e-9 * max(1.0, float(np.max(np.abs(x)))):
+    if _first_change(piece.u[:, j]) == piece.n_samples:    # held exactly: no wiggle to test
         return False
     return _drives_outputs(piece, j, np.zeros(0, np.int64), unknown=False)
 
@@ -754,9 +750,8 @@ def _first_moves(exp: Experiment) -> tuple[NDArray[np.int64], NDArray[np.float64
         moved = np.nonzero(np.abs(x - x[0]) > math.sqrt(2) * tols[j])[0]
         if moved.size:
             first[j] = moved[0]
-        any_change = np.nonzero(np.abs(x - x[0]) > 1e-9 * max(1.0, float(np.max(np.abs(x)))))[0]
-        if any_change.size:
-            varies[j], changed[j] = True, any_change[0]
+        changed[j] = _first_change(x)
+        varies[j] = changed[j] < N
     stepped = first < N
     # an input that left its noise by a step or a slow swing: its spread well above its sample-to-sample
     # changes, or a move far beyond them (no white signal strays 10 of its stds); a white excitation's
@@ -778,6 +773,12 @@ def _first_moves(exp: Experiment) -> tuple[NDArray[np.int64], NDArray[np.float64
             # the signal itself)
             first[j] = at
     return first, tols, doubtful
+
+
+def _first_change(x: NDArray[np.float64]) -> int:
+    """The first sample where a signal differs from its first (beyond rounding), ``len(x)`` where none does."""
+    changed = np.nonzero(np.abs(x - x[0]) > 1e-9 * max(1.0, float(np.max(np.abs(x)))))[0]
+    return int(changed[0]) if changed.size else x.size
 
 
 #: An input whose largest deviation from its median is this many sample-to-sample noise levels moved

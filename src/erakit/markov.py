@@ -415,16 +415,18 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
     else:
         candidates = [int(observer_order)]
     results = []
+
+    def size(ell: int) -> tuple[int, int]:
+        """The regression's coefficients (per output) and rows for an observer of order ``ell``."""
+        return q + ell * (q + p) + len(exps), sum(max(e.n_samples - ell, 0) for e in exps)
+
     for ell in candidates:
-        n_par = q + ell * (q + p) + len(exps)
-        n_rows = sum(max(e.n_samples - ell, 0) for e in exps)
-        need = 3
+        (n_par, n_rows), need = size(ell), 3
         if n_rows < need * n_par and not results and observer_order is None and ell == 2:
             # a short record of many inputs (a few dozen samples: an environmental or economic series): the
             # smallest observer, where its regression still has twice the rows it has coefficients
             ell, need = 1, 2
-            n_par = q + (q + p) + len(exps)
-            n_rows = sum(max(e.n_samples - 1, 0) for e in exps)
+            n_par, n_rows = size(ell)
         if n_rows < need * n_par:
             if not results:
                 raise ExcitationError(f"too few samples ({n_total} in all) for an observer of order {ell}: it "
