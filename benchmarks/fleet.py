@@ -50,7 +50,7 @@ def main() -> None:
         print(f"generate: {t_gen:.1f} s; fleet end to end: {t_run:.1f} s "
               f"({t_run / args.units * args.workers:.2f} s per unit per worker)")
         print(f"broken units failed with a reason: {caught}/{len(broken)}; good units that failed: {len(false_fail)}")
-        print(f"units with a logging gap identified from their segments, with a warning: {warned}/{len(gapped)}")
+        print(f"units with a logging gap identified (bridged or from segments), with a warning: {warned}/{len(gapped)}")
         for r in res.rows:
             if r["unit"] in broken:
                 print(f"  {r['unit']} ({broken[r['unit']]}): {r['error'][:110]}")

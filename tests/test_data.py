@@ -1,7 +1,14 @@
 import numpy as np
 import pytest
 
-from erakit import DataError, ExcitationError, Experiment, analyze_experiment, load_csv
+from erakit import (
+    DataError,
+    ExcitationError,
+    Experiment,
+    analyze_experiment,
+    load_csv,
+    load_recording,
+)
 
 
 def write(tmp_path, text, name="t.csv"):
@@ -26,9 +33,10 @@ def test_load_good_csv(tmp_path):
      r"no column named 'time'.*did you mean 'timestamp'\? \(name the time column with --time NAME, or time=NAME\)"),
     (GOOD.replace("\n3,", "\n3.7,", 1), r"sampling interval varies by up to 70 % \(0.3 s from row 5"),
     (GOOD.replace("\n3,", "\n1,", 1), "not strictly increasing"),
-    (GOOD.replace(",1500\n", ",nan\n", 1), r"1 row\(s\) from row 2 \(t=0 s\) with empty cells.*gap-free"),
+    (GOOD.replace(",1500\n", ",nan\n", 1), r"1 row\(s\) from row 2 \(t=0 s\) with empty cells.*without gaps it is split at"),
     (GOOD.replace(",1500\n", ",abc\n", 1), "row 2, column 'power' has a non-numeric value 'abc'"),
-    (GOOD.replace("\n30,42,55,5.5,", "\n30,42,55,,", 1), r"a gap after row 31 \(t=29 s\) until row 33 \(t=31 s\)"),
+    (GOOD.replace("\n4,40,55,8.0,1500", "\n4,,55,8.0,1500", 1).replace("\n5,42,", "\n5,,", 1),
+     r"no usable segment between its gaps \(the longest has 54 sample\(s\), 20 are needed, with an input moving\)"),
     (GOOD.replace("\n30,42,55,5.5,1575", "\n30,42,55,5.5", 1), "row 32 has 4 fields but the header has 5"),
     (GOOD.replace("\n30,42,55,5.5,1575", "\n30,42,55,5,5,1575", 1), "row 32 has 6 fields.*decimal comma"),
     ("time,valve,speed,superheat,power\n0,40,55,8,1500\n", "1 sample"),
@@ -38,6 +46,19 @@ def test_load_good_csv(tmp_path):
 def test_bad_csv(tmp_path, text, match):
     with pytest.raises(DataError, match=match):
         load_csv(write(tmp_path, text), inputs=["valve", "speed"], outputs=["superheat", "power"])
+
+
+def test_an_empty_cell_on_a_step_test_is_bridged(tmp_path):
+    """One superheat cell empty while the valve holds: one record, that sample's outputs not measured (their
+    fill-in the straight line between its neighbours), said once (load_csv refused the record until this
+    session: "this needs one gap-free record")."""
+    p = write(tmp_path, GOOD.replace("\n30,42,55,5.5,", "\n30,42,55,,", 1))
+    e = load_csv(p, inputs=["valve", "speed"], outputs=["superheat", "power"])
+    assert e.n_samples == 60 and np.flatnonzero(e.missing).tolist() == [30]
+    np.testing.assert_allclose(e.y[30], [5.5, 1575.0])
+    rec = load_recording(p, inputs=["valve", "speed"], outputs=["superheat", "power"])
+    assert rec.whole and rec.left_out == rec.warnings and len(rec.warnings) == 1
+    assert "a gap after row 31 (t=29 s) until row 33 (t=31 s)" in rec.warnings[0] and "bridged" in rec.warnings[0]
 
 
 def test_missing_file(tmp_path):
@@ -262,7 +283,7 @@ def test_records_split_and_part():
 @pytest.mark.parametrize("fault,match", [
     ("constant", r"output 'superheat' reads 8 in every sample while the inputs move"),
     ("overflow", r"the outputs hold 1e\+308 at sample 700, beyond what a sensor reads"),
-    ("spike", r"output 'power' has 1 spike\(s\).*row 702 \(t = 700 s: 1e\+06\).*remove those rows"),
+    ("spike", r"output 'power' has 1 spike\(s\).*row 702 \(t = 700 s: 1e\+06\).*mark those samples missing \(Experiment\(..., missing=...\)"),
     ("glitch", r"output 'superheat' has 2 spike\(s\).*row 302 \(t = 300 s.*row 902 \(t = 900 s"),
     ("cut", r"output 'power' reads 156 in its last row \(row 1501, t = 1499 s\) against about 15\d\d"),
 ])

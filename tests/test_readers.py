@@ -79,14 +79,15 @@ def test_iso_timestamps_with_and_without_zone(tests, clean_score, tmp_path, zone
     assert abs(_score(exps) - clean_score) < 1.0
 
 
-def test_one_missing_row_splits_the_record_and_is_named(tests, clean_score, tmp_path):
+def test_one_missing_row_is_bridged_and_named(tests, clean_score, tmp_path):
     paths = _files(tmp_path, tests, step_valve={"stamps": _stamps(tests[0]), "drop": {700}})
     exps, said = _segments(paths)
     # file rows: the header is row 1, so sample 699 is row 701 and sample 701 (now) row 702
     assert "a gap after row 701 (2026-03-01 12:11:39) until row 702 (2026-03-01 12:11:41) (1 s without" in said[0]
-    # after the gap the valve is held: that segment alone says nothing of the inputs (dropped, said)
-    assert "rows 702-1500: no input moves between these gaps, segment dropped" in said[1]
-    assert [e.n_samples for e in exps] == [700, 1500]
+    # the valve is held through it: the record stays whole, sample 700's outputs not measured (until this
+    # session the segment after the gap was dropped: the valve does not move in it)
+    assert len(said) == 1 and "bridged" in said[0]
+    assert [e.n_samples for e in exps] == [1500, 1500] and np.flatnonzero(exps[0].missing).tolist() == [700]
     assert abs(_score(exps) - clean_score) < 1.0
 
 
@@ -96,7 +97,7 @@ def test_ten_minutes_of_empty_cells(tests, clean_score, tmp_path):
     assert "a gap after row 851 (t=849 s) until row 1452 (t=1450 s) (600 s without a complete row)" in said[0]
     assert "rows 1452-1501: no input moves between these gaps, segment dropped" in said[1]
     assert [e.n_samples for e in exps] == [1500, 850]
-    with pytest.raises(DataError, match="gap-free record: split the file at the gap .*erakit.load_recording"):
+    with pytest.raises(DataError, match="without gaps it is split at: split the file at the gap .*erakit.load_recording"):
         load_csv(paths[1], **IO)
     assert abs(_score(exps) - clean_score) < 1.0
 
@@ -189,7 +190,9 @@ def test_parquet_and_dataframe_with_a_datetime_index(tests, clean_score, tmp_pat
         assert a.dt == b.dt == 1.0
     assert abs(_score(from_frames) - clean_score) < 1e-6
     gappy = frames[0].copy()
-    gappy.iloc[300:320] = np.nan
+    gappy.iloc[300:320] = np.nan              # bridged (the valve held through it): one record
+    assert Experiment.from_dataframe(gappy, **IO).missing.sum() == 20
+    gappy.iloc[300:700] = np.nan              # beyond BRIDGE_SHARE of the record: split
     with pytest.raises(DataError, match="erakit.load_recording\\(frame, ...\\) returns its segments"):
         Experiment.from_dataframe(gappy, **IO)
     # load_recording's default time column, absent from a frame: its DatetimeIndex is the time (it was
@@ -265,3 +268,174 @@ def test_compare_scores_a_gapped_log_per_segment_and_over_all(tmp_path, capsys):
     whole = compare(cooling_plant(dt=e.dt), e).fit  # the same log without its gap
     np.testing.assert_allclose(overall, whole, atol=1.0)
     assert len((tmp_path / "fit.csv").read_text().splitlines()) == 1 + keep.size
+
+
+# ------------------------------------------------------------------ gaps bridged
+def test_a_gap_in_a_step_response_is_bridged_and_the_model_is_the_whole_records(tests, clean_score, tmp_path):
+    """A logger that loses a minute in the middle of the valve step's transient (samples 80-139, the step at
+    50 s): the valve is held through it, so the record stays one, the missing outputs are left out of the
+    fit, and the model is the whole records' (split at the gap, the transient after it was dropped with its
+    segment and the model missed the truth by hundreds of points)."""
+    paths = _files(tmp_path, tests, step_valve={"drop": set(range(80, 140))})
+    exps, said = _segments(paths)
+    assert [e.n_samples for e in exps] == [1500, 1500] and len(said) == 1
+    assert "a gap after row 81 (t=79 s) until row 82 (t=140 s)" in said[0]
+    assert "bridged: the inputs are known through it (held at their level on both sides), the outputs of its " \
+           "60 sample(s) left out of the fit" in said[0]
+    assert np.flatnonzero(exps[0].missing).tolist() == list(range(80, 140)) and exps[1].missing is None
+    assert "the outputs of 60 sample(s) not measured (1 gap(s) bridged), left out of the fit" in exps[0].notes[-1]
+    np.testing.assert_array_equal(exps[0].u, tests[0].u)          # the inputs held through the gap, as they were
+    assert abs(_score(exps) - clean_score) < 1.0
+    # load_csv takes a bridged record as one record
+    assert load_csv(paths[0], **IO).missing.sum() == 60
+
+
+def test_what_a_gap_holds_does_not_change_the_model(tests):
+    """Outputs not measured may be given as anything (NaN, garbage): the record fills them in as the straight
+    line between its measured samples, so the identification is the same whatever they were."""
+    miss = np.zeros(1500, bool)
+    miss[200:260] = True
+    models = []
+    for fill in (np.nan, 1e3):
+        y = tests[0].y.copy()
+        y[miss] = fill
+        e = Experiment(tests[0].time, tests[0].u, y, inputs=tests[0].inputs, outputs=tests[0].outputs, missing=miss)
+        np.testing.assert_allclose(e.y[230], (tests[0].y[199] * 30 + tests[0].y[260] * 31) / 61)
+        models.append(identify([e, tests[1]]))
+    a, b = models
+    np.testing.assert_array_equal(a.model.A, b.model.A)
+    np.testing.assert_array_equal(a.fits, b.fits)
+
+
+@pytest.mark.parametrize("domain", ["raw", "differenced"])
+def test_the_fit_weighs_the_measured_samples_only(tests, domain):
+    """The likelihood of a record with a bridged gap is that of its measured samples: the refined model's
+    residual rms per output and its count of residuals are those of its own simulation on the measured
+    samples alone (computed here apart, from the model and its fitted offsets)."""
+    from erakit.data import Records
+    from erakit.refine import FitProblem
+
+    miss = np.zeros(1500, bool)
+    miss[120:200] = True
+    miss[900] = True
+    y = tests[0].y.copy()
+    y[miss] = 0.0
+    holed = Experiment(tests[0].time, tests[0].u, y, inputs=tests[0].inputs, outputs=tests[0].outputs, missing=miss)
+    records = Records.analyze([holed, tests[1]])
+    start = identify(tests, refine=False).model
+    ref = FitProblem(records, domain).fit(start, budget=60)
+    ok = [holed.measured, tests[1].measured]
+    errs = []
+    for k, (e, i) in enumerate(records):
+        sim = ref.model.simulate(e.u - i.u0, deviation=True)
+        r = e.y - sim
+        if domain == "raw":
+            r = (r - ref.y0[k])[ok[k]]
+        else:
+            r = np.diff(r, axis=0)[ok[k][1:] & ok[k][:-1]]
+        errs.append(r)
+    both = np.vstack(errs)
+    assert ref.n_residuals == both.size
+    np.testing.assert_allclose(ref.residual_rms, np.sqrt(np.mean(both ** 2, axis=0)), rtol=1e-6)
+
+
+def test_a_gap_the_input_may_have_moved_in_is_not_bridged(tests, tmp_path):
+    """A gap across a step (the input differs on its two sides: when it moved is unknown) still splits the
+    record; so does one longer than BRIDGE_SHARE of the record."""
+    u = tests[0].u.copy()
+    u[700:, 0] += 1.0                      # a second step on the valve, inside the gap below
+    twice = Experiment(tests[0].time, u, tests[0].y, inputs=tests[0].inputs, outputs=tests[0].outputs,
+                       source="step_valve")
+    paths = _files(tmp_path, [twice, tests[1]], step_valve={"drop": set(range(690, 710))},
+                   step_speed={"blank": slice(300, 700)})
+    exps, said = _segments(paths)
+    assert not any("bridged" in w for w in said)
+    assert sum("the record is identified as separate segments" in w for w in said) == 2
+    assert [e.n_samples for e in exps] == [690, 300]        # after each gap no input moves: dropped
+    assert sum("segment dropped" in w for w in said) == 2
+
+
+def test_a_random_binary_record_with_empty_output_cells_stays_whole(tmp_path):
+    """Sporadic empty output cells on a random binary record (the inputs logged in those rows) are bridged
+    whatever the inputs do; missing rows are bridged only where the inputs hold for longer than the gap
+    everywhere in the record (its shortest hold between changes), else the record is split there."""
+    from erakit.benchmark import simulate_random_binary_test
+    from erakit.data import BRIDGE_SHARE
+
+    assert 0 < BRIDGE_SHARE < 1
+    e = simulate_random_binary_test(level=0.02, seed=1, n_samples=1200, hold_samples=(10, 40))
+    rows = np.column_stack([e.time, e.u, e.y])
+    text = ["time," + ",".join(COLUMNS)]
+    for k, r in enumerate(rows):
+        cells = [f"{v:.10g}" for v in r]
+        if k % 97 == 5:
+            cells[4] = ""            # power lost in a few rows: inputs logged
+        if 600 <= k < 606 or 900 <= k < 950:
+            continue                 # rows lost: 6 (shorter than every hold) and 50 (longer than some)
+        text.append(",".join(cells))
+    p = tmp_path / "rbs.csv"
+    p.write_text("\n".join(text) + "\n")
+    rec = load_recording(p, **IO)
+    assert [s.n_samples for s in rec.segments] == [900, 250]
+    first = rec.segments[0]
+    assert first.missing.sum() == len([k for k in range(900) if k % 97 == 5]) + 6
+    np.testing.assert_array_equal(first.u, e.u[:900])
+    assert rec.segments[1].missing.sum() == len([k for k in range(950, 1200) if k % 97 == 5])
+    assert len(rec.left_out) == len([k for k in range(1200) if k % 97 == 5 and not 900 <= k < 950]) + 1
+    assert sum("identified as separate segments" in w for w in rec.warnings) == 1
+
+
+def test_missing_samples_travel_with_the_record(tests, tmp_path):
+    miss = np.zeros(1500, bool)
+    miss[[3, 700, 701]] = True
+    e = Experiment(tests[0].time, tests[0].u, tests[0].y, inputs=tests[0].inputs, outputs=tests[0].outputs,
+                   missing=miss)
+    head, tail = e.split(0.4)
+    assert np.flatnonzero(head.missing).tolist() == [3] and np.flatnonzero(tail.missing).tolist() == [100, 101]
+    assert e.part(10, 600).missing is None
+    # written with empty output cells, read back with the same samples missing
+    p = e.to_csv(tmp_path / "holes.csv")
+    back = load_csv(p, **IO)
+    np.testing.assert_array_equal(back.missing, miss)
+    np.testing.assert_array_equal(back.u, e.u)
+    with pytest.raises(DataError, match="missing must be one bool per sample"):
+        Experiment(tests[0].time, tests[0].u, tests[0].y, missing=miss[:-1])
+    with pytest.raises(DataError, match="at most 1498 of its 1500 samples may be missing"):
+        Experiment(tests[0].time, tests[0].u, tests[0].y, missing=np.ones(1500, bool))
+
+
+def test_compare_leaves_out_what_was_not_measured(tests):
+    from erakit.validation import compare
+
+    model = identify(tests).model
+    y = tests[0].y.copy()
+    miss = np.zeros(1500, bool)
+    miss[400:450] = True
+    y[miss] += 50.0                       # garbage where nothing was measured
+    holed = Experiment(tests[0].time, tests[0].u, y, inputs=tests[0].inputs, outputs=tests[0].outputs, missing=miss)
+    got = compare(model, holed).fit
+    clean = compare(model, tests[0])
+    want = 100 * (1 - np.linalg.norm((tests[0].y - clean.simulated)[~miss], axis=0)
+                  / np.linalg.norm(tests[0].y[~miss] - tests[0].y[~miss].mean(axis=0), axis=0))
+    np.testing.assert_allclose(got, want, atol=0.05)
+
+
+def test_a_logger_glitch_is_left_out_and_said(tests, clean_score, tmp_path):
+    """A spike (a bit error) and a last row cut off mid-number: load_recording leaves those samples out of
+    the fit, with a warning naming them (an Experiment built with them is refused, the fix named:
+    mark them missing); the model is the clean records'."""
+    e = tests[0]
+    y = e.y.copy()
+    y[700, 1] = 1e6
+    y[-1, 1] = 156.0
+    glitchy = Experiment(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs, source="step_valve")
+    with pytest.raises(DataError, match=r"spike.*mark those samples missing \(Experiment\(..., missing=...\)"):
+        analyze_experiment(glitchy)
+    paths = _files(tmp_path, [glitchy, tests[1]])
+    exps, said = _segments(paths)
+    assert len(said) == 1 and "output 'power' has 2 glitch(es)" in said[0]
+    assert "at t = 700 s (1e+06), t = 1499 s (156): those samples are left out of the fit" in said[0]
+    assert np.flatnonzero(exps[0].missing).tolist() == [700, 1499]
+    assert "the outputs of 2 sample(s) not measured (2 glitch(es))" in exps[0].notes[-1]
+    assert abs(_score(exps) - clean_score) < 1.0
+    assert load_csv(paths[0], **IO).missing.sum() == 2

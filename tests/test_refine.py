@@ -393,9 +393,10 @@ def _closed_loop_truth():
     return plant, e, K, np.sqrt(np.diag(plant.C @ P @ plant.C.T + R))
 
 
+@pytest.mark.parametrize("gap", [False, True])
 @pytest.mark.parametrize("path", ["modal", "direct"])
 @pytest.mark.parametrize("modes", ["real", "with a pair"])
-def test_predictor_jacobian_matches_central_differences(path, modes, monkeypatch):
+def test_predictor_jacobian_matches_central_differences(path, modes, gap, monkeypatch):
     import erakit._predictor as predictor
     from erakit._modal import layout_from
     from erakit._predictor import Predictor
@@ -407,11 +408,16 @@ def test_predictor_jacobian_matches_central_differences(path, modes, monkeypatch
         [[1.0, 0.5, -0.3], [0.2, 1.0, 0.7]], np.zeros((2, 2)), dt=2.0)
     lay, th, fixed = layout_from(plant, np.zeros((2, 2), bool), 2, initial_states=True, trend=True)
     rng = np.random.default_rng(0)
+    # with a bridged gap in the first record: its samples' errors count zero, in the errors and the Jacobian
+    measured = [np.r_[np.ones(50, bool), np.zeros(20, bool), np.ones(130, bool)], None] if gap else None
     pr = Predictor(lay, [rng.standard_normal((200, 2)) for _ in range(2)],
-                   [rng.standard_normal((200, 2)) for _ in range(2)], [1, 0], [0, 2], True)
+                   [rng.standard_normal((200, 2)) for _ in range(2)], [1, 0], [0, 2], True, measured)
     theta = np.concatenate([th, 0.01 * rng.standard_normal(pr.n_params - th.size)])
     cols = np.flatnonzero(np.r_[~fixed, np.ones(pr.n_params - th.size, bool)])
     J = pr.jacobian(theta, cols)
+    if gap:   # output 1 is compared 2 samples late: its rows 48..67 are the gap's samples 50..69
+        assert np.all(J[0, 50:70] == 0) and np.all(J[1, 48:68] == 0) and np.all(pr.residuals(theta)[1, 48:68] == 0)
+        assert np.any(J[0, 70] != 0) and pr.counts.tolist() == [2 * 198 - 20, 2 * 198 - 20]
     for s, k in enumerate(cols):
         h = 1e-6 * max(1.0, abs(theta[k]))
         tp, tm = theta.copy(), theta.copy()

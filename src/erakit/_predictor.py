@@ -41,9 +41,14 @@ class Predictor:
 
     Dead times shift each record: input j by ``din[j]`` samples, output a is compared ``dout[a]``
     samples late; rows are the samples every output has (``N - max(dout)`` per record).
+
+    ``measured`` (records with a bridged gap): per record which samples' outputs were measured. The
+    prediction errors of the others count zero (in the criterion and the Jacobian); the predictor
+    runs through them on the records' fill-ins (the straight line across the gap), an
+    approximation of skipping its correction there that a short gap hardly shows.
     """
 
-    def __init__(self, lay: Layout, dus, ys, din, dout, trend: bool):
+    def __init__(self, lay: Layout, dus, ys, din, dout, trend: bool, measured=None):
         self.lay, self.trend = lay, trend
         p, q = lay.p, lay.q
         self.n = sum(1 if k == "real" else 2 for k in lay.kinds)
@@ -61,6 +66,13 @@ class Predictor:
             # a drift's time from the record's middle, in record lengths (as the output-error fit's)
             self.tau.append(np.column_stack([(np.arange(T) + dout[a] - (N - 1) / 2) / N for a in range(p)]))
         self.sizes = [v.shape[0] for v in self.v]
+        # per record the weight of every prediction error (p, T): output a's row t is its sample dout[a] + t
+        self.mask = None if measured is None else [
+            np.ones((p, T)) if m is None else np.array([m[dout[a]: dout[a] + T] for a in range(p)], float)
+            for m, T in zip(measured, self.sizes)]
+        # the prediction errors each record counts, per output (p,) summed over records
+        self.counts = np.full(p, float(sum(self.sizes))) if self.mask is None else \
+            np.sum([m.sum(axis=1) for m in self.mask], axis=0)
         self.n_d = int(lay.d_mask.sum())
         self.i_k = lay.n_modal + self.n_d
         self.i_off = self.i_k + self.n * p
@@ -130,7 +142,8 @@ class Predictor:
         return ((V * w if C is None else (C @ V) * w) @ xi).real
 
     def predict(self, th, m=None):
-        """Per record: the states ``x^`` (n, T), the prediction errors (p, T); None for an unstable predictor.
+        """Per record: the states ``x^`` (n, T), the prediction errors (p, T; also where an output was not
+        measured: the recursion's own); None for an unstable predictor.
         ``m``: the predictor's :meth:`_modes` where the caller has them already."""
         A, B, C, D, K, off, drift, x0 = self.unpack(th)
         m = self._modes(A - K @ C) if m is None else m
@@ -157,7 +170,9 @@ class Predictor:
             return np.zeros((n, p))
         w = 1.0 / np.maximum(np.sqrt(np.mean(np.concatenate([r for _, r in pred], axis=1) ** 2, axis=1)), 1e-300)
         rows, target = [], []
-        for _, r in pred:
+        for e, (_, r) in enumerate(pred):
+            if self.mask is not None:      # an error not measured drives nothing and is no target
+                r = r * self.mask[e]
             T = r.shape[1]
             # the state response to e_i r_a for every state i and output a: (n p, n, T)
             G = np.zeros((n * p, n, T))
@@ -183,6 +198,8 @@ class Predictor:
         pred = self.predict(th)
         if pred is None:
             return np.full((self.lay.p, sum(self.sizes)), np.inf)
+        if self.mask is not None:   # the errors of outputs not measured count zero (the predictor ran through)
+            return np.concatenate([err * m for (_, err), m in zip(pred, self.mask)], axis=1)
         return np.concatenate([err for _, err in pred], axis=1)
 
     def split(self, r: NDArray[np.float64]) -> list[NDArray[np.float64]]:
@@ -264,6 +281,8 @@ class Predictor:
                             dx0[s_, i] = 1.0
                 force += K @ delta
                 J[:, rows, at_rest[c0: c0 + S]] = (delta - self._filter(m, force, dx0, C)).transpose(1, 2, 0)
+            if self.mask is not None:
+                J[:, rows] *= self.mask[e][:, :, None]
         return J
 
     def _gain_columns(self, m, C, err, flat) -> NDArray[np.float64]:

@@ -147,11 +147,18 @@ class Simulator:
     record's ``log det`` of that covariance (``ar_start``'s, which BIC adds) is the exact Gaussian
     likelihood of an output-error plant with that noise. Not with compressed tails (a filtered tail
     is no longer one row).
+
+    ``measured`` (records with a bridged gap, :attr:`~erakit.data.Experiment.missing`): per record
+    which samples' outputs were measured. Every fitted row that involves an output not measured
+    (a difference across it, a whitening filter's window over it) has weight zero in data and
+    regressors alike, and the rows each record stands for are those left; the simulation runs
+    through the gap on the inputs, so the state carries across it. Not with compressed tails.
     """
 
     def __init__(self, lay: Layout, dus, ys, din, dout, raw: bool,
                  tails: Sequence[tuple[int, NDArray[np.float64]]] | None = None, window: int | None = None,
-                 white: Sequence[NDArray[np.float64]] | None = None):
+                 white: Sequence[NDArray[np.float64]] | None = None,
+                 measured: Sequence[NDArray[np.bool_] | None] | None = None):
         self.lay, self.raw, self.window = lay, raw, window if tails is not None else None
         p, q = lay.p, lay.q
         self.responses = [Response(du) for du in dus]
@@ -160,6 +167,10 @@ class Simulator:
             raise ValueError("settled tails are compressed in the raw records only")
         if tails is not None and white is not None:
             raise ValueError("settled tails are not compressed where the noise is whitened")
+        if measured is not None and all(m is None or m.all() for m in measured):
+            measured = None
+        if tails is not None and measured is not None:
+            raise ValueError("settled tails are not compressed in records with outputs not measured")
         # only filters that do something (an empty autoregression leaves its output as it is)
         self.white = None if white is None or all(len(c) <= 1 for c in white) else [np.asarray(c, float) for c in white]
         mult = [1 if tails is None else int(tails[e][0]) for e in range(len(dus))]
@@ -206,6 +217,14 @@ class Simulator:
             self.Y = np.array([self.whiten(self.Y[a], a) for a in range(p)])
         if not raw:
             self.full_sizes, self.n_full = self.sizes, int(sum(self.sizes))
+        self.mask = None if measured is None else self._mask(measured, sizes)
+        if self.mask is not None:
+            self.Y = self.Y * self.mask
+            # the rows each record stands for: those its measured outputs leave (before a whitening filter's
+            # window, which drops a few more per gap)
+            base = self._mask(measured, sizes, whitened=False)[0]
+            self.full_sizes = [int(x.sum()) for x in self.split(base)]
+            self.n_full = int(sum(self.full_sizes))
         self.lin_cols = linear_columns(lay, len(dus) if raw else 0)
         self.lin = np.zeros(self.n_params, bool)
         for cols in self.lin_cols:
@@ -220,7 +239,8 @@ class Simulator:
             if lay.trend:   # a drift per record: its time from the record's middle, in record lengths
                 cols += [np.concatenate([(np.arange(n) - (n - 1) / 2) / n if e == f else np.zeros(n)
                                          for f, n in enumerate(sizes)]) for e in range(len(dus))]
-            self.const.append(self.whiten(self.fitted(np.array(cols).reshape(-1, self.n_rows)), a))
+            const = self.whiten(self.fitted(np.array(cols).reshape(-1, self.n_rows)), a)
+            self.const.append(const if self.mask is None else const * self.mask[a])
         real = [i for i, k in enumerate(lay.kinds) if k == "real"]
         pair = [i for i, k in enumerate(lay.kinds) if k == "pair"]
         seq = np.cumsum([0] + [2 if k == "real" else 4 for k in lay.kinds])[:-1]
@@ -240,6 +260,22 @@ class Simulator:
         self.piecewise = all(resp.changes is not None for resp in self.responses)
         self._key: tuple | None = None
         self._cache = np.zeros(0)
+
+    def _mask(self, measured, sizes, whitened: bool = True) -> NDArray[np.float64]:
+        """Per output the fitted rows' weights (p, fitted rows): 1 where every sample a row involves was
+        measured, else 0 (``whitened``: over the whitening filter's window too)."""
+        ok = np.concatenate([np.ones(n, bool) if m is None else np.asarray(m, bool) for m, n in zip(measured, sizes)])
+        if not self.raw:
+            ok = (ok[1:] & ok[:-1])[self.keep]          # a difference needs both its samples
+        out = np.repeat(ok[None].astype(float), self.lay.p, axis=0)
+        if whitened and self.white is not None:
+            for a, c in enumerate(self.white):
+                k = c.size - 1
+                if k:   # a row whitened by a filter over k rows before it: each of them measured
+                    for s0, s1 in zip(self.fit_starts[:-1], self.fit_starts[1:]):
+                        bad = np.convolve(~ok[s0:s1], np.ones(k + 1), mode="full")[: s1 - s0] > 0
+                        out[a, s0:s1] = ~bad
+        return out
 
     def fitted(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         """Stacked raw rows (last axis) -> the fitted rows (a settled tail's row scaled by its sqrt(m))."""
@@ -412,8 +448,10 @@ class Simulator:
             M[:, self.p_pos] = 2 * w.real
             M[:, self.p_pos + 1] = -2 * w.imag
         M = self.fitted(M)
-        return [np.vstack([self.whiten(M[min(a, M.shape[0] - 1), self.lin_rows[a]], a), self.const[a]])
-                for a in range(p)]
+        out = [self.whiten(M[min(a, M.shape[0] - 1), self.lin_rows[a]], a) for a in range(p)]
+        if self.mask is not None:
+            out = [x * m for x, m in zip(out, self.mask)]
+        return [np.vstack([x, c]) for x, c in zip(out, self.const)]
 
     def nonlinear(self, th, cols: NDArray[np.int64]) -> NDArray[np.float64]:
         """``d model / d theta[cols]`` for modal columns ``cols`` (poles, input vectors): (len(cols), p, rows)."""
@@ -454,8 +492,8 @@ class Simulator:
                 G[jb + q] = -2 * cx.imag
         out = self.fitted(G.rows)
         if self.white is not None:
-            return np.stack([self.whiten(out[:, a], a) for a in range(p)], axis=1)
-        return out
+            out = np.stack([self.whiten(out[:, a], a) for a in range(p)], axis=1)
+        return out if self.mask is None else out * self.mask[None]
 
     def _x0_columns(self, G, c, seq, off, pair) -> None:
         """``d model / d x0`` into ``G``: the mode's output vector ``c`` (modes, p) times its free response
@@ -486,6 +524,14 @@ class Simulator:
     def split(self, r: NDArray[np.float64]) -> list[NDArray[np.float64]]:
         """Stacked rows (last axis) -> one array per record."""
         return np.split(r, np.cumsum(self.sizes)[:-1], axis=-1)
+
+    def measured_rows(self, r: NDArray[np.float64]) -> list[NDArray[np.float64]]:
+        """Fitted rows (p, rows) -> one array per record of the rows that count fully: neither a settled
+        tail's row nor one that involves an output not measured (for noise estimates from them)."""
+        parts = self.split(r)
+        if self.mask is not None:
+            return [x[:, m[0] > 0] for x, m in zip(parts, self.split(self.mask))]
+        return parts if self.row_scale is None else [x[:, :-1] for x in parts]
 
 
 def ar_covariance(c: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -592,7 +638,7 @@ def start_states(sim: Simulator, theta: NDArray[np.float64], steps: int = 3) -> 
     cols = sim.x0_base + np.arange(sim.lay.n_x0)
     for _ in range(steps):
         th, _, _, r = project(sim, theta)
-        w = 1.0 / np.maximum(diff_noise_std(sim.Y, axis=1), 1e-300)          # each output in its noise units
+        w = 1.0 / np.maximum(diff_noise_std(np.concatenate(sim.measured_rows(sim.Y), axis=1), axis=1), 1e-300)
         G = sim.nonlinear(th, cols) * w[None, :, None]                         # d model / d x0, (n_x0, p, rows)
         step = np.linalg.lstsq(G.reshape(cols.size, -1).T, (r * w[:, None]).ravel(), rcond=None)[0]
         theta = th.copy()

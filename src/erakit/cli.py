@@ -302,10 +302,11 @@ def _compare(args: argparse.Namespace) -> int:
         if cmp.horizon is not None:
             src = "through the noise gain K" if model.noise_gain is not None else "no noise model: the simulation"
             lines.append(scored(f"{exp.source}: {cmp.horizon}-step prediction fit ({src})", cmp.prediction_fit))
-    y_all = np.vstack([e.y for e in segments])
     if len(segments) > 1:
+        # over the samples measured (a bridged gap's fill-in is none)
+        y_all = np.vstack([e.y[e.measured] for e in segments])
         lines.append(scored(f"{args.file}: simulation fit over its {len(segments)} segments",
-                            fit_percent(y_all, np.vstack([c.simulated for c in cmps]))))
+                            fit_percent(y_all, np.vstack([c.simulated[e.measured] for e, c in zip(segments, cmps)]))))
         if rep is not None:
             lines.append(f"the report shows the longest segment, {segments[longest].source}")
     lines += [f"warning: {w}" for w in said]

@@ -4,7 +4,7 @@ An :class:`Experiment` holds one uniformly sampled record (time, inputs,
 outputs, names). :func:`load_recording` reads what plant loggers write (CSV with
 timestamps or seconds, ``;`` and decimal commas, Parquet, a pandas DataFrame; gaps
 split it into segments, jitter is resampled), validating everything a real file can
-get wrong; :func:`load_csv` reads one gap-free record. :func:`analyze_experiment`
+get wrong; :func:`load_csv` reads one record (gaps bridged at most). :func:`analyze_experiment`
 recognises what kind of test a record is (a step on one input, a pulse on one
 input, or a general record) and measures its operating point: the mean of the
 inputs and outputs over the rest period before the first input change.
@@ -57,6 +57,12 @@ class Experiment:
         Where the record came from (a file name), used in messages.
     notes : sequence of str
         How the record was read (resampled, when it starts), shown in summaries.
+    missing : array_like of bool, shape (N,), optional
+        Samples whose outputs were not measured (a logger's short gap or empty cells, bridged
+        by :func:`load_recording`); their ``y`` may be given as anything (NaN included) and is
+        replaced by a fill-in, the straight line between the measured samples around, that the
+        model's fit, its residuals and its fit percentages leave out. The inputs there must be
+        known (logged, or held across the gap). None: every sample measured.
 
     Examples
     --------
@@ -76,12 +82,29 @@ class Experiment:
     outputs: tuple[str, ...] = field(default=())
     source: str = "data"
     notes: tuple[str, ...] = ()
+    missing: NDArray[np.bool_] | None = None
 
     def __init__(self, time: ArrayLike, u: ArrayLike, y: ArrayLike, *,
                  inputs: Sequence[str] | None = None, outputs: Sequence[str] | None = None,
-                 source: str = "data", notes: Sequence[str] = ()) -> None:
+                 source: str = "data", notes: Sequence[str] = (), missing: ArrayLike | None = None) -> None:
         t = np.ravel(np.asarray(time, dtype=float))
         u = as_matrix(u, f"{source}: inputs", shape=(t.size, None))
+        if missing is not None:
+            m = np.asarray(missing)
+            if m.shape != t.shape or m.dtype != bool:
+                raise DataError(f"{source}: missing must be one bool per sample ({t.size}); got "
+                                f"{m.dtype} of shape {m.shape}")
+            if m.sum() > t.size - 2:
+                raise DataError(f"{source}: at most {t.size - 2} of its {t.size} samples may be missing; got "
+                                f"{int(m.sum())}")
+            try:   # outputs not measured may be given as anything, NaN included: they are filled in below
+                y = np.array(y, dtype=float)
+            except (TypeError, ValueError):
+                pass
+            else:
+                if y.ndim == 2 and y.shape[0] == t.size:
+                    y[m] = 0.0
+            missing = m.copy() if m.any() else None
         y = as_matrix(y, f"{source}: outputs", shape=(t.size, None))
         if not np.all(np.isfinite(t)):
             raise DataError(f"{source}: the time column contains NaN or infinite values")
@@ -110,8 +133,29 @@ class Experiment:
         object.__setattr__(self, "outputs", check_names(outputs, y.shape[1], "y"))
         object.__setattr__(self, "source", str(source))
         object.__setattr__(self, "notes", tuple(str(n) for n in notes))
-        for a in (t, u, y):
+        if missing is not None:
+            # the fill-in is the straight line between the measured samples around: whatever was given, so
+            # that nothing downstream (the Markov parameters' start, noise estimates) depends on it
+            ok = ~missing
+            y = y.copy()
+            for a in range(y.shape[1]):
+                y[missing, a] = np.interp(t[missing], t[ok], y[ok, a])
+            object.__setattr__(self, "y", y)
+        object.__setattr__(self, "missing", missing)
+        for a in (t, u, y) + ((missing,) if missing is not None else ()):
             a.setflags(write=False)
+
+    @property
+    def measured(self) -> NDArray[np.bool_]:
+        """Which samples' outputs were measured (all but :attr:`missing`), shape (N,)."""
+        return np.ones(self.n_samples, bool) if self.missing is None else ~self.missing
+
+    @property
+    def y_measured(self) -> NDArray[np.float64]:
+        """The outputs with NaN where they were not measured (plots then show the gap as one)."""
+        if self.missing is None:
+            return self.y
+        return np.where(self.missing[:, None], np.nan, self.y)
 
     @property
     def dt(self) -> float:
@@ -155,16 +199,18 @@ class Experiment:
         (5.0, ('starts 2026-03-01 11:00:00 UTC',))
         """
         rec = load_recording(frame, inputs=inputs, outputs=outputs, time=time)
-        if len(rec.segments) > 1 or rec.warnings:
-            raise DataError(f"{rec.warnings[0]}; this needs one gap-free record: erakit.load_recording(frame, ...) "
-                            "returns its segments")
+        if not rec.whole:
+            said = [w for w in rec.warnings if w not in rec.left_out]
+            raise DataError(f"{said[0]}; this needs one record without gaps it is split at: "
+                            "erakit.load_recording(frame, ...) returns its segments")
         return rec.segments[0]
 
     def part(self, start: int, stop: int | None = None) -> Experiment:
         """Samples ``start .. stop-1`` as a record of their own (e.g. an identification / validation split)."""
         stop = self.n_samples if stop is None else stop
         return Experiment(self.time[start:stop], self.u[start:stop], self.y[start:stop], inputs=self.inputs,
-                          outputs=self.outputs, source=f"{self.source}[{start}:{stop}]", notes=self.notes)
+                          outputs=self.outputs, source=f"{self.source}[{start}:{stop}]", notes=self.notes,
+                          missing=None if self.missing is None else self.missing[start:stop])
 
     def split(self, fraction: float) -> tuple[Experiment, Experiment]:
         """The first ``floor(fraction N)`` samples and the rest (the convention of a validation split)."""
@@ -180,7 +226,10 @@ class Experiment:
         """The record as CSV text (header row, time column first, 12 significant digits)."""
         header = [time_column, *self.inputs, *self.outputs]
         rows = np.column_stack([self.time, self.u, self.y])
-        lines = [",".join(header)] + [",".join(f"{v:.12g}" for v in r) for r in rows]
+        q = 1 + self.u.shape[1]
+        # outputs not measured stay empty cells (load_recording bridges them again)
+        lines = [",".join(header)] + [",".join(f"{v:.12g}" if k < q or ok else "" for k, v in enumerate(r))
+                                      for r, ok in zip(rows, self.measured)]
         return "\n".join(lines) + "\n"
 
     def to_csv(self, path: str | os.PathLike[str], *, time_column: str = "time") -> Path:
@@ -199,21 +248,32 @@ MIN_SEGMENT = 20
 
 @dataclass(frozen=True, eq=False)
 class Recording:
-    """What one file (or frame) held: its gap-free segments, each an :class:`Experiment`.
+    """What one file (or frame) held: its segments between the gaps it was split at, each an
+    :class:`Experiment`.
 
     Attributes
     ----------
     segments : tuple of Experiment
-        The usable parts between gaps, in time order (one for a gap-free record).
+        The usable parts between gaps, in time order (one for a record without gaps, or whose gaps
+        were all bridged).
     warnings : tuple of str
-        The gaps, and the segments dropped (too short, or no input moving in them).
+        The gaps (bridged or split at), and the segments dropped (too short, or no input moving in them).
     source : str
         The file name (or ``"DataFrame"``).
+    left_out : tuple of str
+        Those of the ``warnings`` that tell of outputs left out of a record kept whole: a gap
+        bridged, a glitch (an isolated spike, a last row cut off).
     """
 
     segments: tuple[Experiment, ...]
     warnings: tuple[str, ...]
     source: str
+    left_out: tuple[str, ...] = ()
+
+    @property
+    def whole(self) -> bool:
+        """One segment, and nothing split off, dropped or left unused (outputs left out at most)."""
+        return len(self.segments) == 1 and set(self.warnings) <= set(self.left_out)
 
 
 def load_recording(source: str | os.PathLike[str] | Any, *, inputs: Sequence[str], outputs: Sequence[str],
@@ -225,9 +285,14 @@ def load_recording(source: str | os.PathLike[str] | Any, *, inputs: Sequence[str
     a zone such as ``+01:00`` or ``Z``), or ``01.03.2026 12:00:05`` or ``2026/03/01 12:00:05``
     (forms that cannot mix up day and month); the sample time is the typical interval. Rows
     with an empty or NaN cell among the named columns, and intervals longer than
-    ``GAP_FACTOR`` typical ones (missing rows), are gaps: they split the record into
-    segments, identified as separate experiments of the same plant (each with its own
-    offsets and initial state). Sampling jitter up to ``MAX_JITTER`` is resampled onto a
+    ``GAP_FACTOR`` typical ones (missing rows), are gaps. A gap whose inputs are known through
+    it is bridged: the inputs logged in its rows, or held where an input reads the same on both
+    sides and never held a level for less than the gap anywhere in the record (a step test's
+    held input; not a random binary input that switches faster); the gap is then no longer than
+    ``BRIDGE_SHARE`` of the record, which stays one record with the outputs there
+    :attr:`~Experiment.missing` (left out of the fit, the state carried through on the inputs).
+    Any other gap splits the record into segments, identified as separate experiments of the
+    same plant (each with its own offsets and initial state). Sampling jitter up to ``MAX_JITTER`` is resampled onto a
     uniform grid, the inputs taken from the nearest sample (commands, piecewise constant as
     the discrete model takes them: a step stays a step where it was logged) and the outputs
     interpolated linearly (each segment's ``notes`` say so); more is refused.
@@ -265,14 +330,12 @@ def load_recording(source: str | os.PathLike[str] | Any, *, inputs: Sequence[str
     >>> t = pd.date_range("2026-03-01 12:00", periods=200, freq="2s")
     >>> u = (np.arange(200) >= 50).astype(float)
     >>> df = pd.DataFrame({"valve": u, "temp": 0.5 * u}, index=t)
-    >>> df.iloc[120:130] = np.nan  # the logger lost 20 s
+    >>> df.iloc[120:130] = np.nan  # the logger lost 20 s while the valve was held
     >>> rec = load_recording(df, inputs=["valve"], outputs=["temp"], time=None)
-    >>> [e.n_samples for e in rec.segments], rec.segments[0].dt
-    ([120], 2.0)
+    >>> [e.n_samples for e in rec.segments], rec.segments[0].dt, int(rec.segments[0].missing.sum())
+    ([200], 2.0, 10)
     >>> print(rec.warnings[0])  # doctest: +ELLIPSIS
-    DataFrame: a gap after row 119 (2026-03-01 12:03:58) until row 130 (2026-03-01 12:04:20) (20 s without ...
-    >>> print(rec.warnings[1])  # doctest: +ELLIPSIS
-    DataFrame rows 130-199: no input moves between these gaps, segment dropped ...
+    DataFrame: a gap after row 119 (2026-03-01 12:03:58) until row 130 (2026-03-01 12:04:20) (20 s without a complete row) bridged: ...
     """
     from ._tables import from_frame, is_parquet, read_csv, read_parquet
 
@@ -309,11 +372,12 @@ def load_recordings(sources: Sequence[str | os.PathLike[str] | Any], *, inputs: 
     recs = [load_recording(s, inputs=inputs, outputs=outputs, time=time, delimiter=delimiter, decimal=decimal)
             for s in sources]
     return Recording(tuple(e for r in recs for e in r.segments), tuple(w for r in recs for w in r.warnings),
-                     ", ".join(r.source for r in recs))
+                     ", ".join(r.source for r in recs), tuple(w for r in recs for w in r.left_out))
 
 
 def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
-    """Split a table at its gaps, resample jitter, and build one Experiment per segment."""
+    """Split a table at its gaps, bridge the short ones its inputs are known through, resample jitter,
+    and build one Experiment per segment."""
     t, src, q = table.seconds, table.source, len(inputs)
     if t.size < 2:
         raise DataError(f"{src}: the record has {t.size} sample(s); at least 2 are needed to know the sample "
@@ -353,37 +417,83 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
         if hi > lo:
             warnings.append(f"{src}: {hi - lo} row(s) from {table.when(lo)} with empty cells {where} complete row, "
                             "not used")
+    # the gaps: bridged where every input is known through them (the record stays one, the outputs there
+    # left out of the fit), else the record is split there
+    pieces, holds, left_out = [[(bounds[0], None)]], _held_inputs(table.values[kept, :q]), []
     for a, b in zip(bounds[:-1], bounds[1:]):
         i, j = int(a[-1]), int(b[0])
+        fill = _bridge(table, i, j, dt, q, holds)
+        if fill is not None:
+            n_out = int(fill[2].sum())
+            left_out.append(f"{src}: a gap after {table.when(i)} until {table.when(j)} ({t[j] - t[i] - dt:.6g} s "
+                            f"without a complete row) bridged: the inputs are known through it ("
+                            f"{'logged' if fill[3] else 'held at their level on both sides'})"
+                            + (f", the outputs of its {n_out} sample(s) left out of the fit" if n_out else
+                               ", and so are the outputs"))
+            warnings.append(left_out[-1])
+            pieces[-1].append((b, fill))
+            continue
         warnings.append(f"{src}: a gap after {table.when(i)} until {table.when(j)} ({t[j] - t[i] - dt:.6g} s "
                         "without a complete row): the record is identified as separate segments, each with its "
                         "own offsets and initial state")
+        pieces.append([(b, None)])
     segments = []
-    for seg in bounds:
-        label = f"{src} rows {table.first_row + seg[0]}-{table.first_row + seg[-1]}" if len(bounds) > 1 else src
-        if seg.size < MIN_SEGMENT and len(bounds) > 1:
-            warnings.append(f"{label}: a segment of {seg.size} sample(s) between gaps, dropped (fewer than "
+    for piece in pieces:
+        first, last = int(piece[0][0][0]), int(piece[-1][0][-1])
+        n_rows = sum(seg.size + (fill[0].size if fill is not None else 0) for seg, fill in piece)
+        label = f"{src} rows {table.first_row + first}-{table.first_row + last}" if len(pieces) > 1 else src
+        if n_rows < MIN_SEGMENT and len(pieces) > 1:
+            warnings.append(f"{label}: a segment of {n_rows} sample(s) between gaps, dropped (fewer than "
                             f"{MIN_SEGMENT}: it could only fit its own initial state)")
             continue
-        whole = slice(seg[0], seg[-1] + 1)  # a segment is whole rows between gaps: a view, not a copy
-        ts, vals = t[whole], table.values[whole]
+        parts_t, parts_v, parts_m = [], [], []
+        for seg, fill in piece:
+            if fill is not None:
+                parts_t.append(fill[0])
+                parts_v.append(fill[1])
+                parts_m.append(fill[2])
+            whole = slice(seg[0], seg[-1] + 1)  # whole rows between gaps
+            parts_t.append(t[whole])
+            parts_v.append(table.values[whole])
+            parts_m.append(np.zeros(seg[-1] + 1 - seg[0], bool))
+        ts, vals, miss = (x[0] if len(x) == 1 else np.concatenate(x) for x in (parts_t, parts_v, parts_m))
         notes: tuple[str, ...] = ()
         if resample:
             grid = ts[0] + dt * np.arange(int(np.floor((ts[-1] - ts[0]) / dt + 1e-9)) + 1)
             # inputs are commands, piecewise constant as the discrete model takes them: each grid point takes
             # the nearest logged sample (with jitter under half a sample, the same sample), so a step stays a
-            # step where it was logged; outputs are measurements, interpolated to the grid's instants
+            # step where it was logged; outputs are measurements, interpolated to the grid's instants (and
+            # not measured where either sample they come from was not)
             after = np.clip(np.searchsorted(ts, grid), 1, ts.size - 1)
             nearest = np.where(grid - ts[after - 1] <= ts[after] - grid, after - 1, after)
             vals = np.column_stack([vals[nearest, :q], *(np.interp(grid, ts, v) for v in vals[:, q:].T)])
+            miss = miss[after - 1] | miss[after]
             ts = grid
             notes = (f"resampled onto a uniform {dt:g} s grid (sampling intervals varied by up to "
                      f"{100 * resample:.1f} %): inputs from the nearest sample, outputs interpolated linearly",)
         if table.stamps is not None:
-            notes += (f"starts {str(table.stamps[seg[0]].astype('datetime64[s]')).replace('T', ' ')}{table.zone}",)
-        exp = Experiment(ts, vals[:, :q], vals[:, q:],
-                         inputs=inputs, outputs=outputs, source=label, notes=notes)
-        if len(bounds) > 1 and outputs:
+            notes += (f"starts {str(table.stamps[first].astype('datetime64[s]')).replace('T', ' ')}{table.zone}",)
+        exp = Experiment(ts, vals[:, :q], vals[:, q:], inputs=inputs, outputs=outputs, source=label, notes=notes,
+                         missing=miss if outputs else None)
+        # a logger's glitches (an isolated spike, a last row cut off) are no measurement: left out, said
+        lost = np.zeros(ts.size, bool)
+        for i, bad, cut in _glitches(exp) if outputs else []:
+            lost[bad] = True
+            lost[-1] |= cut
+            at = [f"t = {ts[k] - t[0]:g} s ({vals[k, q + i]:.6g})" for k in (list(bad) + ([ts.size - 1] if cut else []))]
+            left_out.append(f"{label}: output {outputs[i]!r} has {len(at)} glitch(es) far out of its neighbours (more "
+                           f"than {SPIKE_FACTOR:g} x its noise: a spike or a last row cut off) at "
+                           f"{', '.join(at[:3])}{f' and {len(at) - 3} more' if len(at) > 3 else ''}: those samples are "
+                           "left out of the fit")
+            warnings.append(left_out[-1])
+        if miss.any() or lost.any():
+            gaps = len([f for _, f in piece if f is not None and f[2].any()])
+            why = [f"{gaps} gap(s) bridged"] * bool(gaps) + [f"{int(lost.sum())} glitch(es)"] * bool(lost.any())
+            notes += ((f"the outputs of {int((miss | lost).sum())} sample(s) not measured ({', '.join(why)}), left "
+                       "out of the fit"),)
+            exp = Experiment(ts, vals[:, :q], vals[:, q:], inputs=inputs, outputs=outputs, source=label, notes=notes,
+                             missing=miss | lost)
+        if len(pieces) > 1 and outputs:
             try:
                 analyze_experiment(exp)
             except ExcitationError:
@@ -395,7 +505,59 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
         longest = max(b.size for b in bounds)
         raise DataError(f"{src}: no usable segment between its gaps (the longest has {longest} sample(s), "
                         f"{MIN_SEGMENT} are needed, with an input moving); fill in the gaps or record again")
-    return Recording(tuple(segments), tuple(warnings), src)
+    return Recording(tuple(segments), tuple(warnings), src, tuple(left_out))
+
+
+#: A gap is bridged (the record kept whole, the outputs there left out of the fit) where its inputs are known
+#: through it and it is at most this share of the record's rows; longer, the record is split there.
+BRIDGE_SHARE = 0.2
+
+
+def _held_inputs(u: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per input, the most samples a gap may last for the input to count as held through it when it reads
+    the same on both sides: its shortest hold between two changes in the complete rows (unbounded where
+    it changes at most once, as on a step test; 1 where it is noisy or moves at every sample)."""
+    out = np.full(u.shape[1], np.inf)
+    for c in range(u.shape[1]):
+        change = np.flatnonzero(np.diff(u[:, c]) != 0)
+        if change.size >= 2:
+            out[c] = float(np.min(np.diff(change)))
+    return out
+
+
+def _bridge(table: Any, i: int, j: int, dt: float, q: int, holds: NDArray[np.float64]):
+    """The fill-in of the gap between complete rows ``i`` and ``j``, or None where it is not bridged:
+    ``(times, values, missing, logged)`` for the grid samples between them, the inputs from rows logged
+    there (within half a sample) or held (the same on both sides, for no longer than the input's shortest
+    hold), the outputs measured where such a row has them all, else the straight line between the two
+    rows (and missing); ``logged``: no input had to be taken as held."""
+    t, v = table.seconds, table.values
+    m = int(np.rint((t[j] - t[i]) / dt)) - 1
+    if m < 1 or m > BRIDGE_SHARE * t.size:
+        return None
+    times = t[i] + dt * np.arange(1, m + 1)
+    rows = np.full(m, -1)
+    if j > i + 1:       # the incomplete rows inside the gap, on the grid point nearest to each
+        between = np.arange(i + 1, j)
+        at = np.rint((t[between] - t[i]) / dt).astype(int) - 1
+        ok = (at >= 0) & (at < m) & (np.abs(t[between] - times[np.clip(at, 0, m - 1)]) <= dt / 2)
+        rows[at[ok]] = between[ok]
+    vals = np.empty((m, v.shape[1]))
+    logged = True
+    for c in range(q):
+        col = np.where(rows >= 0, v[np.maximum(rows, 0), c], np.nan)
+        unknown = ~np.isfinite(col)
+        if unknown.any():
+            if v[i, c] != v[j, c] or m > holds[c]:
+                return None
+            col[unknown] = v[i, c]
+            logged = False
+        vals[:, c] = col
+    frac = (times - t[i]) / (t[j] - t[i])
+    vals[:, q:] = v[i, q:] + frac[:, None] * (v[j, q:] - v[i, q:])
+    measured = (rows >= 0) & np.all(np.isfinite(v[np.maximum(rows, 0), q:]), axis=1)
+    vals[measured, q:] = v[rows[measured], q:]
+    return times, vals, ~measured, logged
 
 
 def load_csv(path: str | os.PathLike[str], *, inputs: Sequence[str], outputs: Sequence[str],
@@ -423,9 +585,10 @@ def load_csv(path: str | os.PathLike[str], *, inputs: Sequence[str], outputs: Se
         As :func:`load_recording`; also for a record with gaps (with the fix).
     """
     rec = load_recording(path, inputs=inputs, outputs=outputs, time=time, delimiter=delimiter, decimal=decimal)
-    if len(rec.segments) > 1 or rec.warnings:
-        raise DataError(f"{rec.warnings[0]}; this needs one gap-free record: split the file at the gap (in "
-                        "Python, erakit.load_recording returns the segments)")
+    if not rec.whole:
+        said = [w for w in rec.warnings if w not in rec.left_out]
+        raise DataError(f"{said[0]}; this needs one record without gaps it is split at: split the file at the gap "
+                        "(in Python, erakit.load_recording returns the segments)")
     return rec.segments[0]
 
 
@@ -502,19 +665,20 @@ def _input_tolerance(x: NDArray[np.float64]) -> float:
 SPIKE_FACTOR = 30.0
 
 
-def _check_outputs(exp: Experiment) -> None:
-    """Refuse an output that is constant throughout, one with isolated spikes or a cut-off last
-    row (named by row and time), and one that freezes (:func:`_check_frozen_outputs`)."""
+def _glitches(exp: Experiment) -> list[tuple[int, NDArray[np.int64], bool]]:
+    """Per output with a glitch: its index, the samples that are isolated spikes (``SPIKE_FACTOR``
+    noise levels out of six neighbours that agree, not next to an input change) and whether its last
+    sample is cut off (far out of the three before it)."""
     N = exp.n_samples
+    out: list[tuple[int, NDArray[np.int64], bool]] = []
+    if N < 8:
+        return out
     change = np.r_[False, np.any(np.diff(exp.u, axis=0) != 0, axis=1)]  # an input differs from the sample before
     # within two samples of an input change an output may jump by itself (a pulse through D): no spike there
     near_move = np.convolve(change, np.ones(5), mode="same") > 0
-    for i, name in enumerate(exp.outputs):
+    for i in range(exp.y.shape[1]):
         y = exp.y[:, i]
         if np.ptp(y) == 0:
-            raise DataError(f"{exp.source}: output {name!r} reads {y[0]:.6g} in every sample while the inputs move: a "
-                            "dead or disconnected sensor; repair it, or leave that output out (--outputs)")
-        if N < 8:
             continue
         d = np.diff(y)
         d = d[d != 0] if np.count_nonzero(d) >= 8 else d  # the noise where the sensor is live (not clipped, held)
@@ -527,12 +691,29 @@ def _check_outputs(exp: Experiment) -> None:
         tail = y[-4:-1]
         cut = abs(y[-1] - np.median(tail)) > limit and np.ptp(tail) < abs(y[-1] - np.median(tail)) / 4 \
             and not near_move[-1]
+        if bad.size or cut:
+            out.append((i, bad, bool(cut)))
+    return out
+
+
+def _check_outputs(exp: Experiment) -> None:
+    """Refuse an output that is constant throughout, one with isolated spikes or a cut-off last
+    row (named by row and time), and one that freezes (:func:`_check_frozen_outputs`)."""
+    N = exp.n_samples
+    for name, y in zip(exp.outputs, exp.y.T):
+        if np.ptp(y) == 0:
+            raise DataError(f"{exp.source}: output {name!r} reads {y[0]:.6g} in every sample while the inputs move: a "
+                            "dead or disconnected sensor; repair it, or leave that output out (--outputs)")
+    for i, bad, cut in _glitches(exp):
+        name, y = exp.outputs[i], exp.y[:, i]
+        tail = y[-4:-1]
         if bad.size:
             rows = ", ".join(f"row {k + 2} (t = {exp.time[k]:g} s: {y[k]:.6g})" for k in bad[:3])
             more = f" and {bad.size - 3} more" if bad.size > 3 else ""
             raise DataError(f"{exp.source}: output {name!r} has {bad.size} spike(s) far out of its neighbours "
-                            f"(more than {SPIKE_FACTOR:g} x its noise): {rows}{more}; a logger glitch? remove those "
-                            "rows (the record is then split at them) or repair them")
+                            f"(more than {SPIKE_FACTOR:g} x its noise): {rows}{more}; a logger glitch? mark those "
+                            "samples missing (Experiment(..., missing=...), or blank the cells and read the file with "
+                            "load_recording: the record stays whole, those samples left out of the fit) or repair them")
         if cut:
             raise DataError(f"{exp.source}: output {name!r} reads {y[-1]:.6g} in its last row (row {N + 1}, "
                             f"t = {exp.time[-1]:g} s) against about {np.median(tail):.6g} before it: a record cut off "
@@ -553,9 +734,10 @@ def _check_frozen_outputs(exp: Experiment) -> None:
     """
     N = exp.n_samples
     min_run = max(20, N // 20)
+    ok = exp.measured
     for i, name in enumerate(exp.outputs):
         y = exp.y[:, i]
-        same = np.diff(y) == 0
+        same = (np.diff(y) == 0) & ok[1:] & ok[:-1]     # a gap's fill-in reads nothing
         if same.sum() < min_run:
             continue
         edges = np.diff(np.concatenate([[0], same.astype(np.int8), [0]]))
@@ -915,6 +1097,13 @@ class Records:
     def outputs(self) -> list[NDArray[np.float64]]:
         """Each record's outputs as measured."""
         return [np.asarray(e.y, dtype=float) for e in self.experiments]
+
+    def measured(self) -> list[NDArray[np.bool_] | None] | None:
+        """Per record which samples' outputs were measured (None for a record measured throughout);
+        None where every record was (see :attr:`Experiment.missing`)."""
+        if all(e.missing is None for e in self.experiments):
+            return None
+        return [None if e.missing is None else ~e.missing for e in self.experiments]
 
 
 def _impulse_baseline(y: NDArray[np.float64], start: int, y_rest: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -103,7 +103,7 @@ def identify_unit(unit: FleetUnit, options: IdentifyOptions | Mapping[str, Any] 
     row: dict[str, Any] = {"unit": unit.unit, "status": "failed", "order": None, "fit_min_percent": None,
                            "time_constants_s": [], "error": "", "seconds": 0.0}
     try:
-        # a logging gap splits a test into segments, and is counted as a warning
+        # a logging gap is bridged or splits a test into segments; either is counted as a warning
         rec = load_recordings(unit.files, inputs=unit.inputs, outputs=unit.outputs, time=unit.time)
         said = list(rec.warnings)
         ident = identify(list(rec.segments), options)

@@ -33,7 +33,7 @@ from .models import StateSpaceModel
 from .refine import (AR_MAX_ORDER, AR_MIN_GAIN, FitProblem, Refinement, noise_autoregression, record_residuals,
                      unit_root_t)
 from .search import SearchPolicy, compete_channels, fit_noise_model, fold_fast_mode, scan_orders, walk_dead_times
-from .validation import ResidualTests, compare, fit_percent, residual_tests
+from .validation import ResidualTests, compare, measured_fit, residual_tests
 
 __all__ = ["DETRENDS", "Detrend", "Identification", "IdentifyOptions", "METHODS", "Method", "NOISE_MODELS",
            "NoiseModel", "STRUCTURES", "Structure", "SVD_METHODS", "identify"]
@@ -420,7 +420,7 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
         res, refinement, notes = _refined(problem, real, opts, general=general, search_delays=walk, closed=closed)
     model = refinement.model if refinement is not None else res.model
     stage("fits and residual tests")
-    fits = np.array([fit_percent(e.y, _record_simulation(model, e, i, refinement, k))
+    fits = np.array([measured_fit(e, _record_simulation(model, e, i, refinement, k))
                      for k, (e, i) in enumerate(records)])
     # the residuals of the fit: each record from its fitted level, and from its estimated state where the
     # fit estimated one (as the fits above)
@@ -964,7 +964,7 @@ def _validation(model: StateSpaceModel, e: Experiment) -> tuple[Experiment, Test
         raise DataError(f"validation record {e.source} must have the signals {list(model.inputs)} -> "
                         f"{list(model.outputs)} and dt={model.dt:g} s of the identification records")
     vi = analyze_experiment(e)
-    return e, vi, fit_percent(e.y, _held_out_simulation(model, e, vi))
+    return e, vi, measured_fit(e, _held_out_simulation(model, e, vi))
 
 
 def _held_out_simulation(model: StateSpaceModel, e: Experiment, vi: TestInfo) -> NDArray[np.float64]:

@@ -371,8 +371,16 @@ def _okid_regression(exps, u0s, ell, trend=False):
             ramp = np.zeros((rows, n_exp))
             ramp[:, e_idx] = (np.arange(ell, N) - (N - 1) / 2) / N
             cols.append(ramp)
-        blocks.append(np.hstack(cols))
-        targets.append(y[ell:])
+        block, target = np.hstack(cols), y[ell:]
+        if e.missing is not None:
+            # a row whose target or lagged outputs were not measured (a bridged gap's fill-in) is left out
+            ok = e.measured
+            valid = ok[ell:].copy()
+            for i in range(1, ell + 1):
+                valid &= ok[ell - i: N - i]
+            block, target = block[valid], target[valid]
+        blocks.append(block)
+        targets.append(target)
     return np.vstack(blocks), np.vstack(targets), q, p
 
 

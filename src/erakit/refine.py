@@ -479,12 +479,14 @@ class FitProblem:
         raw = self.domain == "raw" if raw is None else raw
         dus, ys, tails, window = self.records.input_deviations(), self.records.outputs(), None, None
         tests = all(t.kind != "general" for t in self.records.tests)
-        if settle is not None and raw and not self.trend and settle > 0 and tests and self.whitening is None:
+        measured = self.records.measured()
+        if settle is not None and raw and not self.trend and settle > 0 and tests and self.whitening is None \
+                and measured is None:
             window = int(min(math.ceil(math.log(1 / SETTLE_TOL) / settle), 2 ** 40)) if math.isfinite(settle) else 1
             delay = int(np.max(model.input_delay, initial=0) + np.max(model.output_delay, initial=0))
             dus, ys, tails = settled_tails(dus, ys, delay, window)
         return Simulator(layout, dus, ys, model.input_delay, model.output_delay, raw, tails, window,
-                         white=self.whitening)
+                         white=self.whitening, measured=measured)
 
     def fit(self, model: StateSpaceModel, *, budget: int = 100, covariance: bool = False,
             warm: bool = False) -> Refinement:
@@ -780,7 +782,7 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
     else:
         # first-pass weights: each output's noise std from its sample-to-sample changes (robust,
         # the steps themselves are outliers to the median); equal where that shows no noise
-        heads = [y if sim.row_scale is None else y[:, :-1] for y in sim.split(sim.Y)]   # not a tail's row
+        heads = sim.measured_rows(sim.Y)
         est = diff_noise_std(np.concatenate(heads, axis=1), axis=1)
         per_record = np.array([diff_noise_std(y, axis=1) for y in heads])
         pooled = alike(per_record, HOMOGENEOUS)
@@ -845,7 +847,7 @@ def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, g
     n_lin = lay.n_modal + int(lay.d_mask.sum())
     th_modal = start.parameters[:n_lin]
     n = model.n_states
-    pred = Predictor(lay, dus, ys, model.input_delay, model.output_delay, lay.trend)
+    pred = Predictor(lay, dus, ys, model.input_delay, model.output_delay, lay.trend, recs.measured())
     if start.noise_gain is not None and lay.trend == lay0.trend and gain is None:
         theta0 = start.parameters.copy()           # a prediction-error fit, warm
     else:
@@ -896,11 +898,14 @@ def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, g
         theta, nfev = solve_pass(theta, scale, max(2, budget // 3) if not first else budget)
         n_eval += nfev
         R = pred.residuals(theta)
-        rms = np.sqrt(np.mean(R ** 2, axis=1))
+        rms = np.sqrt(np.sum(R ** 2, axis=1) / pred.counts)
         if first:
             scale = np.where(rms > 0, rms, 1.0)
     converged = nfev < max(2, budget // 3)
-    rec_rms = np.array([np.sqrt(np.mean(r ** 2, axis=1)) for r in pred.split(R)])
+    # per record over the errors it counts (outputs not measured count none)
+    rows = [np.full(R.shape[0], float(n)) for n in pred.sizes] if pred.mask is None else \
+        [m.sum(axis=1) for m in pred.mask]
+    rec_rms = np.array([np.sqrt(np.sum(r ** 2, axis=1) / np.maximum(n, 1.0)) for r, n in zip(pred.split(R), rows)])
     r0 = (pred.residuals(theta0) / scale[:, None]).ravel()
     r_final = (R / scale[:, None]).ravel()
     if covariance:
@@ -914,14 +919,14 @@ def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, g
     null[cols] = null_free
     cov = cov_sqrt @ cov_sqrt.T if covariance else np.full((theta.size, theta.size), np.nan)
     K = theta[pred.i_k: pred.i_off].reshape(n, p)
-    sigma = R @ R.T / R.shape[1]
+    sigma = R @ R.T / float(np.min(pred.counts))
     y0s = theta[pred.i_off: pred.i_drift].reshape(n_exp, p)
     prov = {**model.provenance, "refinement": f"prediction-error (innovations form, raw records), {n_eval} evaluations"}
     refined = to_model(theta, lay, model, y0=y0s.mean(axis=0), provenance=prov, noise_gain=K,
                        innovations_covariance=sigma)
     return Refinement(refined, float(r0 @ r0), float(r_final @ r_final), "raw", rms, cov, y0s, n_eval,
-                      int(r_final.size), rms, converged, np.broadcast_to(scale, (n_exp, p)).copy(), rec_rms, theta,
-                      lay, tuple(pred.sizes), null, cov_sqrt, K, sigma)
+                      int(pred.counts.sum()), rms, converged, np.broadcast_to(scale, (n_exp, p)).copy(), rec_rms,
+                      theta, lay, tuple(int(n.min()) for n in rows), null, cov_sqrt, K, sigma)
 
 
 def _basis_change(old: StateSpaceModel, new: StateSpaceModel) -> NDArray[np.float64]:

@@ -201,7 +201,7 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
     mv = []
     for k, (e, t, fits) in enumerate(zip(ident.experiments, ident.tests, ident.fits)):
         y_hat = ident.simulated(k)
-        fig = plot_experiment(e.time, e.u, e.y, y_hat, e.inputs, e.outputs, title=f"{e.source}: model against data",
+        fig = plot_experiment(e.time, e.u, e.y_measured, y_hat, e.inputs, e.outputs, title=f"{e.source}: model against data",
                               fits=fits, units=units)
         mv.append(_img(fig, f"model against {e.source}"))
     mv.append("<p class=\"note\">Simulation from rest at each record's fitted operating point, or, where the "
@@ -211,7 +211,7 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
     val = []
     for k, (e, vi, fits) in enumerate(ident.validation):
         y_hat = ident.held_out_simulated(k)
-        val.append(_img(plot_experiment(e.time, e.u, e.y, y_hat, e.inputs, e.outputs, units=units, fits=fits,
+        val.append(_img(plot_experiment(e.time, e.u, e.y_measured, y_hat, e.inputs, e.outputs, units=units, fits=fits,
                                         title=f"held-out {e.source}: model against data"), f"validation {e.source}"))
     if not val:
         val.append("<p class=\"note\">No held-out record was given (use --validate FILE).</p>")
@@ -452,7 +452,7 @@ def comparison_report(model: StateSpaceModel, experiment: Any, comparison: Any, 
     if getattr(comparison, "predicted", None) is not None:
         head.append(f"{comparison.horizon}-step prediction fit [%]")
         rows = [r + [f"{f:.2f}"] for r, f in zip(rows, comparison.prediction_fit)]
-    fig = plot_experiment(experiment.time, experiment.u, experiment.y, comparison.simulated, experiment.inputs,
+    fig = plot_experiment(experiment.time, experiment.u, experiment.y_measured, comparison.simulated, experiment.inputs,
                           experiment.outputs, title=f"{experiment.source}: model against data",
                           fits=comparison.fit, units=units)
     note = ("<p class=\"note\">Simulation of the model on the record's inputs from an initial state estimated by "

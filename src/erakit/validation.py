@@ -21,7 +21,7 @@ from .data import Experiment
 from .exceptions import DataError
 from .models import StateSpaceModel
 
-__all__ = ["Comparison", "ResidualTests", "compare", "fit_percent", "free_response", "residual_tests",
+__all__ = ["Comparison", "ResidualTests", "compare", "fit_percent", "free_response", "measured_fit", "residual_tests",
            "simulation_fit", "step_fit"]
 
 
@@ -45,6 +45,16 @@ def fit_percent(y: ArrayLike, yhat: ArrayLike) -> NDArray[np.float64]:
         out = 100.0 * (1.0 - e / d)
     out = np.where(d > 0, out, np.where(e == 0, 100.0, -np.inf))
     return out.reshape(y.shape[1:]) if y.ndim > 1 else out
+
+
+def measured_fit(experiment: Experiment, yhat: ArrayLike) -> NDArray[np.float64]:
+    """:func:`fit_percent` of ``yhat`` (N, p) against a record's outputs over the samples measured (a bridged
+    gap's fill-in, :attr:`~erakit.data.Experiment.missing`, is no measurement)."""
+    yhat = np.asarray(yhat, dtype=float)
+    if experiment.missing is None or yhat.shape != experiment.y.shape:
+        return fit_percent(experiment.y, yhat)
+    ok = experiment.measured
+    return fit_percent(experiment.y[ok], yhat[ok])
 
 
 def step_fit(model: StateSpaceModel, truth: StateSpaceModel, *, duration_s: float = 1000.0) -> NDArray[np.float64]:
@@ -72,7 +82,7 @@ def simulation_fit(model: StateSpaceModel, experiment: Experiment, *, u0: ArrayL
     u0 = model.u0 if u0 is None else np.asarray(u0, dtype=float)
     y0 = model.y0 if y0 is None else np.asarray(y0, dtype=float)
     y = model.simulate(experiment.u - u0, deviation=True) + y0
-    return fit_percent(experiment.y, y)
+    return measured_fit(experiment, y)
 
 
 def free_response(model: StateSpaceModel, n: int) -> NDArray[np.float64]:
@@ -152,18 +162,19 @@ def compare(model: StateSpaceModel, experiment: Experiment, *, initial_state: st
     x0 = np.zeros(model.n_states)
     if initial_state == "estimate" and model.n_states:
         O = free_response(model, experiment.n_samples)
-        rest = experiment.y - model.y0 - forced
+        ok = experiment.measured          # the state from what was measured, not from a gap's fill-in
+        rest = (experiment.y - model.y0 - forced)[ok]
         # each output weighed by its own spread, so that units do not decide which output the state fits
-        w = 1.0 / np.maximum(np.std(experiment.y, axis=0), 1e-300)
-        N, p, n = O.shape
-        x0 = np.linalg.lstsq((O * w[None, :, None]).reshape(N * p, n), (rest * w).reshape(N * p), rcond=None)[0]
+        w = 1.0 / np.maximum(np.std(experiment.y[ok], axis=0), 1e-300)
+        N, p, n = O[ok].shape
+        x0 = np.linalg.lstsq((O[ok] * w[None, :, None]).reshape(N * p, n), (rest * w).reshape(N * p), rcond=None)[0]
         forced = forced + O @ x0
     sim = forced + model.y0
     if horizon is None:
-        return Comparison(fit_percent(experiment.y, sim), sim, x0)
+        return Comparison(measured_fit(experiment, sim), sim, x0)
     k = check_int(horizon, "horizon", minimum=1)
     pred = sim if model.noise_gain is None else _predictions(model, experiment, x0, k)
-    return Comparison(fit_percent(experiment.y, sim), sim, x0, k, pred, fit_percent(experiment.y, pred))
+    return Comparison(measured_fit(experiment, sim), sim, x0, k, pred, measured_fit(experiment, pred))
 
 
 def _predictions(model: StateSpaceModel, e: Experiment, x0: NDArray[np.float64], k: int) -> NDArray[np.float64]:
@@ -270,13 +281,19 @@ def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
             r = e.y - compare(model.replace(u0=u0, y0=y0), e).simulated
         else:
             r = e.y - (model.simulate(du, deviation=True) + np.asarray(y0, dtype=float))
+        ok = e.measured
         if domain == "differenced":
-            r, du = np.diff(r, axis=0), np.diff(du, axis=0)
-        r = r - r.mean(axis=0)
+            r, du, ok = np.diff(r, axis=0), np.diff(du, axis=0), ok[1:] & ok[:-1]
+        r = r - r[ok].mean(axis=0)
         if whitening is not None:
             r = np.column_stack([lfilter(np.asarray(c, float), [1.0], r[:, a]) for a, c in enumerate(whitening)])
+            # a filtered residual is no measurement where its window reaches a sample not measured
+            k = max(len(c) for c in whitening) - 1
+            ok = ~(np.convolve(~ok, np.ones(k + 1))[: ok.size] > 0)
+        # a sample not measured counts nowhere (its products are zero, and it is not counted)
+        r = r * ok[:, None]
         n = r.shape[0]
-        N += n
+        N += int(ok.sum())
         ee += np.sum(r * r, axis=0)
         uu += np.sum(du * du, axis=0)
         for k in range(lags + 1):

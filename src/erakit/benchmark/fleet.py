@@ -6,8 +6,8 @@ factor in ``1 +- spread`` (default 30 %), sensor dead times of 0-8 s (superheat)
 unit in 25 is broken on purpose, in one of three ways a building operator meets:
 
 * ``frozen-sensor``: the superheat reading sticks at one value from 40 % to 75 % of a test (it fails);
-* ``nan-gap``: a logging gap leaves 30 empty cells in a test (it is identified from the segments
-  before and after the gap, with a warning);
+* ``nan-gap``: a logging gap leaves 30 empty cells in a test (the valve is held through it: the gap is
+  bridged, the record identified whole with those samples left out, with a warning);
 * ``no-step``: the valve test never stepped (the input stays at rest; it fails).
 
 ``truth.json`` says per unit what is broken and what a correct run does with it (``expected``:
