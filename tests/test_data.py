@@ -331,3 +331,24 @@ def test_a_poor_fit_on_an_identification_record_is_warned_about():
     assert any(w.startswith("the model explains only") and "of superheat on drifty" in w
                and "buried in the noise" in w for w in ident.warnings)
     assert not any("of power on" in w and w.startswith("the model explains only") for w in ident.warnings)
+
+
+def test_a_row_written_twice_is_dropped_and_said(tmp_path):
+    """An export that repeats a row (the same time and values) loses nothing by dropping it: said, and the
+    rows after it keep their numbers in messages; the same time with other values is refused (which
+    one is right cannot be told)."""
+    lines = GOOD.splitlines()
+    twice = "\n".join(lines[:11] + [lines[10]] + lines[11:]) + "\n"          # the row of t = 9 s twice
+    io = dict(inputs=["valve", "speed"], outputs=["superheat", "power"])
+    rec = load_recording(write(tmp_path, twice), **io)
+    assert rec.whole and rec.segments[0].n_samples == 60
+    assert rec.warnings == (f"{tmp_path / 't.csv'}: 1 row(s) repeat the row before them (the same time and values, "
+                            "first row 12 (t=9 s)): dropped",)
+    e = load_csv(write(tmp_path, twice), **io)
+    np.testing.assert_array_equal(e.y, load_csv(write(tmp_path, GOOD, "g.csv"), **io).y)
+    # and a gap after it is named by the file's own row numbers
+    gap = twice.replace("\n30,42,55,5.5,", "\n30,42,55,,", 1)
+    assert "a gap after row 32 (t=29 s) until row 34 (t=31 s)" in load_recording(write(tmp_path, gap), **io).warnings[1]
+    other = "\n".join(lines[:11] + [lines[10].replace(",7.6,", ",7.7,")] + lines[11:]) + "\n"
+    with pytest.raises(DataError, match="time is not strictly increasing"):
+        load_recording(write(tmp_path, other), **io)

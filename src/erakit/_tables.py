@@ -15,7 +15,7 @@ import os
 import re
 import stat
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +48,8 @@ class Table:
     ``seconds`` is the time since the first row; ``stamps`` the absolute times
     (``datetime64[ns]``, UTC where the source had a zone) or None where time was given in
     seconds; ``values[:, j]`` is column ``names[j]`` (NaN where empty); row ``i`` is
-    ``first_row + i`` in the source's own numbering (the header is row 1 of a CSV file).
+    ``first_row + i`` in the source's own numbering (the header is row 1 of a CSV file), or
+    ``row_numbers[i]`` where rows were dropped (:meth:`without`).
     """
 
     seconds: NDArray[np.float64]
@@ -58,12 +59,24 @@ class Table:
     source: str
     first_row: int
     zone: str = ""  # " UTC" where the times carried a zone (converted to UTC), for messages
+    row_numbers: NDArray[np.int64] | None = None
+
+    def row(self, i: int) -> int:
+        """Row ``i``'s number in the source."""
+        return int(self.row_numbers[i]) if self.row_numbers is not None else self.first_row + int(i)
 
     def when(self, i: int) -> str:
         """Row ``i`` for a message: its number and its time."""
         at = (str(self.stamps[i].astype("datetime64[ms]")).replace("T", " ").removesuffix(".000") + self.zone
               if self.stamps is not None else f"t={self.seconds[i]:g} s")
-        return f"row {self.first_row + i} ({at})"
+        return f"row {self.row(i)} ({at})"
+
+    def without(self, drop: NDArray[np.int64]) -> Table:
+        """The table without rows ``drop``, every other row keeping its number in the source."""
+        keep = np.setdiff1d(np.arange(self.seconds.size), drop)
+        numbers = np.array([self.row(i) for i in keep], dtype=np.int64)
+        return replace(self, seconds=self.seconds[keep], values=self.values[keep], row_numbers=numbers,
+                       stamps=None if self.stamps is None else self.stamps[keep])
 
 
 def _missing(name: str, available: Sequence[str], source: str, what: str = "") -> DataError:

@@ -261,8 +261,8 @@ class Recording:
     source : str
         The file name (or ``"DataFrame"``).
     left_out : tuple of str
-        Those of the ``warnings`` that tell of outputs left out of a record kept whole: a gap
-        bridged, a glitch (an isolated spike, a last row cut off).
+        Those of the ``warnings`` that leave the record whole: a gap bridged, a glitch left out (an
+        isolated spike, a last row cut off), a row written twice dropped.
     """
 
     segments: tuple[Experiment, ...]
@@ -383,6 +383,24 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
         raise DataError(f"{src}: the record has {t.size} sample(s); at least 2 are needed to know the sample "
                         "time (and many more to identify a model)")
     d = np.diff(t)
+    warnings: list[str] = []
+    left_out: list[str] = []       # the warnings that leave the record whole
+    again = np.flatnonzero(d == 0) + 1
+    if again.size:
+        # a row written twice (an export's overlap, a logger's retry): the same time and the same values as
+        # the row before say nothing new; the same time with other values is refused below (which is right?)
+        v = table.values
+        same = (v[again] == v[again - 1]) | (np.isnan(v[again]) & np.isnan(v[again - 1]))
+        if same.all():
+            left_out.append(f"{src}: {again.size} row(s) repeat the row before them (the same time and values, "
+                            f"first {table.when(int(again[0]))}): dropped")
+            warnings.append(left_out[-1])
+            table = table.without(again)
+            t = table.seconds
+            d = np.diff(t)
+    if t.size < 2:
+        raise DataError(f"{src}: the record has {t.size} distinct sample(s); at least 2 are needed to know the "
+                        "sample time (and many more to identify a model)")
     if np.any(d <= 0):
         k = int(np.argmax(d <= 0))
         raise DataError(f"{src}: time is not strictly increasing ({table.when(k)} is followed by "
@@ -396,7 +414,7 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
     # a missing row (a long interval) or a run of empty cells: either ends a segment
     breaks = np.flatnonzero((np.diff(t[kept]) > GAP_FACTOR * dt) | (np.diff(kept) > 1))
     bounds = np.split(kept, breaks + 1)
-    warnings, resample, worst = [], 0.0, (0.0, 0)
+    resample, worst = 0.0, (0.0, 0)
     for seg in bounds:
         if seg.size >= 2:
             dev = np.abs(np.diff(t[seg]) / dt - 1.0)
@@ -419,7 +437,7 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
                             "not used")
     # the gaps: bridged where every input is known through them (the record stays one, the outputs there
     # left out of the fit), else the record is split there
-    pieces, holds, left_out = [[(bounds[0], None)]], _held_inputs(table.values[kept, :q]), []
+    pieces, holds = [[(bounds[0], None)]], _held_inputs(table.values[kept, :q])
     for a, b in zip(bounds[:-1], bounds[1:]):
         i, j = int(a[-1]), int(b[0])
         fill = _bridge(table, i, j, dt, q, holds)
@@ -441,7 +459,7 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
     for piece in pieces:
         first, last = int(piece[0][0][0]), int(piece[-1][0][-1])
         n_rows = sum(seg.size + (fill[0].size if fill is not None else 0) for seg, fill in piece)
-        label = f"{src} rows {table.first_row + first}-{table.first_row + last}" if len(pieces) > 1 else src
+        label = f"{src} rows {table.row(first)}-{table.row(last)}" if len(pieces) > 1 else src
         if n_rows < MIN_SEGMENT and len(pieces) > 1:
             warnings.append(f"{label}: a segment of {n_rows} sample(s) between gaps, dropped (fewer than "
                             f"{MIN_SEGMENT}: it could only fit its own initial state)")
