@@ -339,11 +339,11 @@ def test_a_row_written_twice_is_dropped_and_said(tmp_path):
     one is right cannot be told)."""
     lines = GOOD.splitlines()
     twice = "\n".join(lines[:11] + [lines[10]] + lines[11:]) + "\n"          # the row of t = 9 s twice
-    io = dict(inputs=["valve", "speed"], outputs=["superheat", "power"])
+    io = {"inputs": ["valve", "speed"], "outputs": ["superheat", "power"]}
     rec = load_recording(write(tmp_path, twice), **io)
     assert rec.whole and rec.segments[0].n_samples == 60
-    assert rec.warnings == (f"{tmp_path / 't.csv'}: 1 row(s) repeat the row before them (the same time and values, "
-                            "first row 12 (t=9 s)): dropped",)
+    said = f"{tmp_path / 't.csv'}: 1 row(s) repeat the row before them (the same time and values, first row 12 (t=9 s)): dropped"
+    assert rec.warnings == (said,)
     e = load_csv(write(tmp_path, twice), **io)
     np.testing.assert_array_equal(e.y, load_csv(write(tmp_path, GOOD, "g.csv"), **io).y)
     # and a gap after it is named by the file's own row numbers
