@@ -439,3 +439,22 @@ def test_a_logger_glitch_is_left_out_and_said(tests, clean_score, tmp_path):
     assert "the outputs of 2 sample(s) not measured (2 glitch(es))" in exps[0].notes[-1]
     assert abs(_score(exps) - clean_score) < 1.0
     assert load_csv(paths[0], **IO).missing.sum() == 2
+
+
+@pytest.mark.parametrize("change", ["ends", "begins"])
+def test_a_local_clock_through_daylight_saving_time_is_named(tests, tmp_path, change):
+    """Local timestamps without a zone repeat an hour when daylight saving time ends (refused: the order is
+    lost) and skip one when it begins (split, never bridged: the plant saw no such hour); both name the
+    cause and the fix (a log in UTC, or with its zone)."""
+    shift = np.where(np.arange(1500) >= 800, 3600.0 if change == "begins" else -3600.0, 0.0)
+    e = tests[0]
+    t = START + ((e.time + shift) * 1000).astype("timedelta64[ms]")
+    stamps = [str(v).replace("T", " ") for v in t.astype("datetime64[s]")]
+    paths = _files(tmp_path, [e], step_valve={"stamps": stamps})
+    if change == "ends":
+        with pytest.raises(DataError, match=r"the clock went back an hour \(daylight saving time ended\?\): export"):
+            load_recording(paths[0], **IO)
+        return
+    rec = load_recording(paths[0], **IO)
+    assert "an hour exactly: daylight saving time began? A log exported in UTC" in rec.warnings[0]
+    assert not rec.left_out and [s.n_samples for s in rec.segments] == [800]

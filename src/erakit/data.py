@@ -403,8 +403,12 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
                         "sample time (and many more to identify a model)")
     if np.any(d <= 0):
         k = int(np.argmax(d <= 0))
+        # local timestamps through the end of daylight saving time repeat an hour
+        dst = table.stamps is not None and not table.zone and abs(d[k] + 3600 - float(np.median(d))) < 60
         raise DataError(f"{src}: time is not strictly increasing ({table.when(k)} is followed by "
-                        f"{table.when(k + 1)}); sort the record or remove repeated rows")
+                        f"{table.when(k + 1)}); " + ("the clock went back an hour (daylight saving time ended?): "
+                                                     "export the log in UTC or with its zone (+01:00)" if dst else
+                                                     "sort the record or remove repeated rows"))
     present = np.all(np.isfinite(table.values), axis=1)
     kept = np.flatnonzero(present)
     if kept.size < 2:
@@ -440,7 +444,10 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
     pieces, holds = [[(bounds[0], None)]], _held_inputs(table.values[kept, :q])
     for a, b in zip(bounds[:-1], bounds[1:]):
         i, j = int(a[-1]), int(b[0])
-        fill = _bridge(table, i, j, dt, q, holds)
+        # local timestamps through the start of daylight saving time skip an hour the logger did not miss:
+        # not bridged (an hour the plant never saw), split and said
+        dst = table.stamps is not None and not table.zone and abs(t[j] - t[i] - dt - 3600) < max(dt, 60)
+        fill = None if dst else _bridge(table, i, j, dt, q, holds)
         if fill is not None:
             n_out = int(fill[2].sum())
             left_out.append(f"{src}: a gap after {table.when(i)} until {table.when(j)} ({t[j] - t[i] - dt:.6g} s "
@@ -453,7 +460,9 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
             continue
         warnings.append(f"{src}: a gap after {table.when(i)} until {table.when(j)} ({t[j] - t[i] - dt:.6g} s "
                         "without a complete row): the record is identified as separate segments, each with its "
-                        "own offsets and initial state")
+                        "own offsets and initial state" + ("; an hour exactly: daylight saving time began? A log "
+                                                           "exported in UTC (or with its zone) shows no gap there"
+                                                           if dst else ""))
         pieces.append([(b, None)])
     segments = []
     for piece in pieces:
