@@ -352,3 +352,14 @@ def test_a_row_written_twice_is_dropped_and_said(tmp_path):
     other = "\n".join(lines[:11] + [lines[10].replace(",7.6,", ",7.7,")] + lines[11:]) + "\n"
     with pytest.raises(DataError, match="time is not strictly increasing"):
         load_recording(write(tmp_path, other), **io)
+
+
+def test_nan_outputs_name_the_fix():
+    t = np.arange(50.0)
+    y = np.ones((50, 2))
+    y[[7, 9], 1] = np.nan
+    with pytest.raises(DataError, match=r"outputs are NaN at 2 sample\(s\) \(first at sample 7\): pass "
+                                        r"missing=np.isnan\(y\).any\(axis=1\)"):
+        Experiment(t, (t > 10).astype(float), y)
+    e = Experiment(t, (t > 10).astype(float), y, missing=np.isnan(y).any(axis=1))
+    assert e.missing.sum() == 2 and np.all(np.isfinite(e.y))

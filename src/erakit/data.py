@@ -105,6 +105,16 @@ class Experiment:
                 if y.ndim == 2 and y.shape[0] == t.size:
                     y[m] = 0.0
             missing = m.copy() if m.any() else None
+        else:
+            try:
+                holes = np.isnan(np.asarray(y, dtype=float))
+            except (TypeError, ValueError):
+                holes = np.zeros(0, bool)
+            if holes.ndim == 2 and holes.shape[0] == t.size and holes.any():
+                k = np.flatnonzero(holes.any(axis=1))
+                raise DataError(f"{source}: the outputs are NaN at {k.size} sample(s) (first at sample {k[0]}): pass "
+                                "missing=np.isnan(y).any(axis=1) to leave those samples out of the fit (their inputs "
+                                "known), or repair them")
         y = as_matrix(y, f"{source}: outputs", shape=(t.size, None))
         if not np.all(np.isfinite(t)):
             raise DataError(f"{source}: the time column contains NaN or infinite values")
