@@ -517,7 +517,8 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
         for i, bad, cut in _glitches(exp) if outputs else []:
             lost[bad] = True
             lost[-1] |= cut
-            at = [f"t = {ts[k] - t[0]:g} s ({vals[k, q + i]:.6g})" for k in (list(bad) + ([ts.size - 1] if cut else []))]
+            where = list(bad) + ([ts.size - 1] if cut else [])
+            at = [f"t = {ts[k] - t[0]:g} s ({vals[k, q + i]:.6g})" for k in where]
             left_out.append(f"{label}: output {outputs[i]!r} has {len(at)} glitch(es) far out of its neighbours (more "
                            f"than {SPIKE_FACTOR:g} x its noise: a spike or a last row cut off) at "
                            f"{', '.join(at[:3])}{f' and {len(at) - 3} more' if len(at) > 3 else ''}: those samples are "

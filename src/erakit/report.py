@@ -201,8 +201,8 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
     mv = []
     for k, (e, t, fits) in enumerate(zip(ident.experiments, ident.tests, ident.fits)):
         y_hat = ident.simulated(k)
-        fig = plot_experiment(e.time, e.u, e.y_measured, y_hat, e.inputs, e.outputs, title=f"{e.source}: model against data",
-                              fits=fits, units=units)
+        fig = plot_experiment(e.time, e.u, e.y_measured, y_hat, e.inputs, e.outputs,
+                              title=f"{e.source}: model against data", fits=fits, units=units)
         mv.append(_img(fig, f"model against {e.source}"))
     mv.append("<p class=\"note\">Simulation from rest at each record's fitted operating point, or, where the "
               "records' initial states were estimated (records that start anywhere), from the record's initial "

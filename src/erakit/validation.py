@@ -162,12 +162,14 @@ def compare(model: StateSpaceModel, experiment: Experiment, *, initial_state: st
     x0 = np.zeros(model.n_states)
     if initial_state == "estimate" and model.n_states:
         O = free_response(model, experiment.n_samples)
-        ok = experiment.measured          # the state from what was measured, not from a gap's fill-in
+        # the state from what was measured, not from a gap's fill-in (every sample: a view, no copy)
+        ok = slice(None) if experiment.missing is None else experiment.measured
         rest = (experiment.y - model.y0 - forced)[ok]
         # each output weighed by its own spread, so that units do not decide which output the state fits
         w = 1.0 / np.maximum(np.std(experiment.y[ok], axis=0), 1e-300)
-        N, p, n = O[ok].shape
-        x0 = np.linalg.lstsq((O[ok] * w[None, :, None]).reshape(N * p, n), (rest * w).reshape(N * p), rcond=None)[0]
+        Os = O[ok]
+        N, p, n = Os.shape
+        x0 = np.linalg.lstsq((Os * w[None, :, None]).reshape(N * p, n), (rest * w).reshape(N * p), rcond=None)[0]
         forced = forced + O @ x0
     sim = forced + model.y0
     if horizon is None:
