@@ -73,6 +73,14 @@ class Experiment:
     >>> e = Experiment(t, u, 0.5 * u, inputs=["valve"], outputs=["temp"])
     >>> e.dt, e.n_samples
     (1.0, 100)
+
+    Samples whose outputs were lost (the valve known throughout) are marked, not invented:
+
+    >>> y = 0.5 * u
+    >>> y[40:45] = np.nan
+    >>> holed = Experiment(t, u, y, missing=np.isnan(y))      # y of one output: one flag per sample
+    >>> int(holed.missing.sum()), float(holed.y[42, 0])     # the fill-in, left out of every fit
+    (5, 0.5)
     """
 
     time: NDArray[np.float64]
@@ -102,7 +110,7 @@ class Experiment:
             except (TypeError, ValueError):
                 pass
             else:
-                if y.ndim == 2 and y.shape[0] == t.size:
+                if y.ndim in (1, 2) and y.shape[0] == t.size:
                     y[m] = 0.0
             missing = m.copy() if m.any() else None
         else:
@@ -110,8 +118,8 @@ class Experiment:
                 holes = np.isnan(np.asarray(y, dtype=float))
             except (TypeError, ValueError):
                 holes = np.zeros(0, bool)
-            if holes.ndim == 2 and holes.shape[0] == t.size and holes.any():
-                k = np.flatnonzero(holes.any(axis=1))
+            if holes.ndim in (1, 2) and holes.shape[0] == t.size and holes.any():
+                k = np.flatnonzero(holes.reshape(t.size, -1).any(axis=1))
                 raise DataError(f"{source}: the outputs are NaN at {k.size} sample(s) (first at sample {k[0]}): pass "
                                 "missing=np.isnan(y).any(axis=1) to leave those samples out of the fit (their inputs "
                                 "known), or repair them")
