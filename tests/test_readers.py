@@ -458,3 +458,14 @@ def test_a_local_clock_through_daylight_saving_time_is_named(tests, tmp_path, ch
     rec = load_recording(paths[0], **IO)
     assert "an hour exactly: daylight saving time began? A log exported in UTC" in rec.warnings[0]
     assert not rec.left_out and [s.n_samples for s in rec.segments] == [800]
+
+
+def test_a_gap_of_no_whole_number_of_samples_splits(tests, tmp_path):
+    """A gap of 1.6 sample times (a logger whose clock jumped) cannot be bridged on the record's grid: it
+    splits the record as before bridging existed (it must not end in a refusal of the whole file)."""
+    e = tests[0]
+    t = e.time + np.where(np.arange(1500) >= 700, 0.6, 0.0)
+    paths = _files(tmp_path, [e], step_valve={"stamps": [f"{v:.6g}" for v in t]})
+    rec = load_recording(paths[0], **IO)
+    assert not rec.left_out and "(0.6 s without a complete row): the record is identified as separate" in rec.warnings[0]
+    assert [s.n_samples for s in rec.segments] == [700]

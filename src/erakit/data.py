@@ -465,7 +465,8 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
         # local timestamps through the start of daylight saving time skip an hour the logger did not miss:
         # not bridged (an hour the plant never saw), split and said
         dst = table.stamps is not None and not table.zone and abs(t[j] - t[i] - dt - 3600) < max(dt, 60)
-        fill = None if dst else _bridge(table, i, j, dt, q, holds)
+        # the gap's grid must meet the row after it (within the jitter resampled, or exactly)
+        fill = None if dst else _bridge(table, i, j, dt, q, holds, MAX_JITTER if resample else UNIFORM_RTOL)
         if fill is not None:
             n_out = int(fill[2].sum())
             left_out.append(f"{src}: a gap after {table.when(i)} until {table.when(j)} ({t[j] - t[i] - dt:.6g} s "
@@ -571,15 +572,17 @@ def _held_inputs(u: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
-def _bridge(table: Any, i: int, j: int, dt: float, q: int, holds: NDArray[np.float64]):
+def _bridge(table: Any, i: int, j: int, dt: float, q: int, holds: NDArray[np.float64], tol: float):
     """The fill-in of the gap between complete rows ``i`` and ``j``, or None where it is not bridged:
     ``(times, values, missing, logged)`` for the grid samples between them, the inputs from rows logged
     there (within half a sample) or held (the same on both sides, for no longer than the input's shortest
     hold), the outputs measured where such a row has them all, else the straight line between the two
-    rows (and missing); ``logged``: no input had to be taken as held."""
+    rows (and missing); ``logged``: no input had to be taken as held. Not bridged either where the gap
+    is no whole number of samples (within ``tol`` of one): the grid would not meet the row after it."""
     t, v = table.seconds, table.values
-    m = int(np.rint((t[j] - t[i]) / dt)) - 1
-    if m < 1 or m > BRIDGE_SHARE * t.size:
+    steps = (t[j] - t[i]) / dt
+    m = int(np.rint(steps)) - 1
+    if m < 1 or m > BRIDGE_SHARE * t.size or abs(steps - (m + 1)) > tol * (m + 1):
         return None
     times = t[i] + dt * np.arange(1, m + 1)
     rows = np.full(m, -1)
