@@ -578,11 +578,12 @@ def _bridge(table: Any, i: int, j: int, dt: float, q: int, holds: NDArray[np.flo
     there (within half a sample) or held (the same on both sides, for no longer than the input's shortest
     hold), the outputs measured where such a row has them all, else the straight line between the two
     rows (and missing); ``logged``: no input had to be taken as held. Not bridged either where the gap
-    is no whole number of samples (within ``tol`` of one): the grid would not meet the row after it."""
+    is no whole number of samples (within ``tol`` of a sample time): the grid would not meet the row
+    after it."""
     t, v = table.seconds, table.values
     steps = (t[j] - t[i]) / dt
     m = int(np.rint(steps)) - 1
-    if m < 1 or m > BRIDGE_SHARE * t.size or abs(steps - (m + 1)) > tol * (m + 1):
+    if m < 1 or m > BRIDGE_SHARE * t.size or abs(steps - (m + 1)) > tol:
         return None
     times = t[i] + dt * np.arange(1, m + 1)
     rows = np.full(m, -1)
