@@ -469,3 +469,22 @@ def test_a_gap_of_no_whole_number_of_samples_splits(tests, tmp_path):
     rec = load_recording(paths[0], **IO)
     assert not rec.left_out and "(0.6 s without a complete row): the record is identified as separate" in rec.warnings[0]
     assert [s.n_samples for s in rec.segments] == [700]
+
+
+def test_a_gap_in_a_jittered_log_is_bridged_on_the_resampled_grid(tests, clean_score, tmp_path):
+    """4 % jitter and 40 rows lost in the valve step's transient: resampled and bridged, one record whose
+    samples not measured are the gap's (and the one the interpolation reaches across its edge); the model
+    is the clean records'."""
+    paths = []
+    for k, (e, (t, u, y)) in enumerate(zip(tests, _jittered(tests, 0.04))):
+        p = tmp_path / f"{e.source}.csv"
+        p.write_text(_text(Experiment(np.arange(t.size), u, y), stamps=[f"{v:.4f}" for v in t],
+                           drop=set(range(90, 130)) if k == 0 else ()))
+        paths.append(p)
+    exps, said = _segments(paths)
+    # (the resampled grid ends within a sample of the last jittered time)
+    assert all(abs(e.n_samples - 1500) <= 1 for e in exps) and len(said) == 1 and "bridged" in said[0]
+    lost = np.flatnonzero(exps[0].missing)
+    assert 40 <= lost.size <= 42 and lost[0] >= 89 and lost[-1] <= 130
+    assert "resampled onto a uniform 1 s grid" in exps[0].notes[0]
+    assert abs(_score(exps) - clean_score) < 1.0
