@@ -451,8 +451,12 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
                         "sample time first")
     if worst[0] > UNIFORM_RTOL:
         resample = worst[0]
-        # the logger's period (3 digits: records resampled apart share it); any grid is exact in time
-        dt = float(f"{np.median(np.concatenate([np.diff(t[seg]) for seg in bounds])):.3g}")
+        # the logger's period (3 digits: records resampled apart share it); any grid is exact in time. The
+        # mean interval over the segments, not the median: jitter moves each instant, not the clock, so
+        # the mean is off by jitter / N where the median is off by jitter / sqrt(N), enough to round a 1 s
+        # logger's 0.9995 s down to 0.999 s in one file of a test and up to 1 s in the next
+        span = sum(float(t[seg[-1]] - t[seg[0]]) for seg in bounds)
+        dt = float(f"{span / sum(seg.size - 1 for seg in bounds):.3g}")     # a segment has no gap inside
     for lo, hi, where in ((0, kept[0], "before the first"), (kept[-1] + 1, t.size, "after the last")):
         if hi > lo:
             warnings.append(f"{src}: {hi - lo} row(s) from {table.when(lo)} with empty cells {where} complete row, "
