@@ -738,10 +738,16 @@ def _glitches(exp: Experiment) -> list[tuple[int, NDArray[np.int64], bool]]:
         d = d[d != 0] if np.count_nonzero(d) >= 8 else d  # the noise where the sensor is live (not clipped, held)
         level = MAD_TO_STD * float(np.median(np.abs(d - np.median(d))))
         limit = SPIKE_FACTOR * max(level, 1e-12 * float(np.max(np.abs(y))))
-        win = np.lib.stride_tricks.sliding_window_view(y, 7)
-        nb = np.delete(win, 3, axis=1)
-        dev = np.abs(win[:, 3] - np.median(nb, axis=1))
-        bad = np.flatnonzero((dev > limit) & (np.ptp(nb, axis=1) < dev / 4) & ~near_move[3:N - 3]) + 3
+        # a spike stands dev > limit out of the median of its six neighbours, which agree within dev / 4: so
+        # it differs from each next sample by more than 3/4 limit. Only such samples are tested (a long
+        # record's windows are never all formed: the reader's memory and time stay those of the data)
+        jump = np.abs(np.diff(y))
+        cand = np.flatnonzero((jump[2:N - 4] > 0.75 * limit) & (jump[3:N - 3] > 0.75 * limit)) + 3
+        bad = np.zeros(0, np.int64)
+        if cand.size:
+            nb = y[cand[:, None] + np.array([-3, -2, -1, 1, 2, 3])]
+            dev = np.abs(y[cand] - np.median(nb, axis=1))
+            bad = cand[(dev > limit) & (np.ptp(nb, axis=1) < dev / 4) & ~near_move[cand]]
         tail = y[-4:-1]
         cut = abs(y[-1] - np.median(tail)) > limit and np.ptp(tail) < abs(y[-1] - np.median(tail)) / 4 \
             and not near_move[-1]
