@@ -239,7 +239,19 @@ def _identify(args: argparse.Namespace) -> int:
     exps, said = _read(args.files, inputs, outputs, args)
     held, said_held = _read(args.validate, inputs, outputs, args)
     if args.split is not None:
+        from .data import analyze_experiment
+        from .exceptions import ExcitationError
+
         parts = [e.split(args.split) for e in exps]
+        for _, rest in parts:
+            try:
+                analyze_experiment(rest)
+            except ExcitationError:
+                # a step test's last part holds its settled tail: its fit would score the noise, not the model
+                raise ParameterError(f"--split {args.split:g}: the part held out of {rest.source} has no input "
+                                     "change (a step test's settled tail: nothing to score a model on); score step "
+                                     "tests with --validate and another test, and use --split on records excited "
+                                     "throughout") from None
         exps, held = [a for a, _ in parts], held + [b for _, b in parts]
     # long identifications report their stage: redrawn on a terminal, a line every few seconds in a log
     with _progress(args.progress):
