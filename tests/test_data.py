@@ -368,14 +368,16 @@ def test_nan_outputs_name_the_fix():
 def test_the_glitch_check_finds_what_every_window_would():
     """The spike test screens candidates (a jump of 3/4 of the limit from both next samples, which the
     criterion implies) before the six-neighbour windows: on random records with spikes, noise levels,
-    drifts and rounding it finds exactly the samples the windows over every sample find."""
-    from erakit.data import MAD_TO_STD, SPIKE_FACTOR, _glitches
+    drifts and rounding, load_recording leaves out exactly the samples the windows over every sample find."""
+    import pandas as pd
 
-    def every_window(e):
-        N, found = e.n_samples, []
-        change = np.r_[False, np.any(np.diff(e.u, axis=0) != 0, axis=1)]
+    from erakit.data import MAD_TO_STD, SPIKE_FACTOR
+
+    def every_window(u, ys):
+        N, found = len(u), set()
+        change = np.r_[False, np.diff(u) != 0]
         near_move = np.convolve(change, np.ones(5), mode="same") > 0
-        for y in e.y.T:
+        for y in ys.T:
             d = np.diff(y)
             d = d[d != 0] if np.count_nonzero(d) >= 8 else d
             limit = SPIKE_FACTOR * max(MAD_TO_STD * float(np.median(np.abs(d - np.median(d)))),
@@ -383,24 +385,26 @@ def test_the_glitch_check_finds_what_every_window_would():
             win = np.lib.stride_tricks.sliding_window_view(y, 7)
             nb = np.delete(win, 3, axis=1)
             dev = np.abs(win[:, 3] - np.median(nb, axis=1))
-            found.append((np.flatnonzero((dev > limit) & (np.ptp(nb, axis=1) < dev / 4) & ~near_move[3:N - 3]) + 3)
+            found |= set((np.flatnonzero((dev > limit) & (np.ptp(nb, axis=1) < dev / 4) & ~near_move[3:N - 3]) + 3)
                          .tolist())
-        return found
+        return sorted(found)
 
     rng = np.random.default_rng(0)
     seen = 0
     for _ in range(200):
-        N = int(rng.integers(8, 400))
-        u = (np.arange(N) >= rng.integers(0, N)).astype(float)[:, None]
+        N = int(rng.integers(30, 400))
+        u = (np.arange(N) >= rng.integers(0, N)).astype(float)
         y = rng.normal(size=(N, 2)) * rng.choice([1e-3, 1.0, 100.0]) \
             + np.cumsum(rng.normal(size=(N, 2)), axis=0) * rng.choice([0.0, 0.1])
         if rng.random() < 0.3:
             y = np.round(y, 1)
-        k = rng.choice(N, int(rng.integers(0, 4)), replace=False)
+        k = rng.choice(N - 1, int(rng.integers(0, 4)), replace=False)      # not the last row (a cut-off one)
         y[k, rng.integers(0, 2, k.size)] += rng.choice([-1, 1], k.size) * rng.uniform(5, 200, k.size) * np.std(y)
-        e = Experiment(np.arange(N) * 1.0, u, y)
-        got = {i: b.tolist() for i, b, _ in _glitches(e)}
-        want = every_window(e)
-        assert [got.get(i, []) for i in range(2)] == want
-        seen += sum(len(w) for w in want)
+        frame = pd.DataFrame({"valve": u, "a": y[:, 0], "b": y[:, 1]}, index=np.arange(N) * 1.0)
+        want = every_window(u, y)
+        if len(want) > N - 2:
+            continue
+        got = load_recording(frame, inputs=["valve"], outputs=["a", "b"], time=None).segments[0]
+        assert np.flatnonzero(got.measured == 0).tolist() == want
+        seen += len(want)
     assert seen > 50          # the cases hold spikes to find

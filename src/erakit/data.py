@@ -490,10 +490,11 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
     segments = []
     for piece in pieces:
         first, last = int(piece[0][0][0]), int(piece[-1][0][-1])
-        n_rows = sum(seg.size + (fill[0].size if fill is not None else 0) for seg, fill in piece)
+        # the samples it measured (a bridged gap's are none)
+        n_rows = sum(seg.size + (int((~fill[2]).sum()) if fill is not None else 0) for seg, fill in piece)
         label = f"{src} rows {table.row(first)}-{table.row(last)}" if len(pieces) > 1 else src
         if n_rows < MIN_SEGMENT and len(pieces) > 1:
-            warnings.append(f"{label}: a segment of {n_rows} sample(s) between gaps, dropped (fewer than "
+            warnings.append(f"{label}: a segment of {n_rows} measured sample(s) between gaps, dropped (fewer than "
                             f"{MIN_SEGMENT}: it could only fit its own initial state)")
             continue
         parts_t, parts_v, parts_m = [], [], []
