@@ -303,8 +303,8 @@ def test_compare_scores_a_record_that_starts_anywhere(tmp_path, capsys):
     (["--split", "0.001"], "fewer than 2 samples"),
     # a step test's last third is its settled tail (it was refused as "no input moves in this record", a
     # record the user never made)
-    (["--split", "0.67"], "step_valve.csv[1005:1500] has no input change (a step test's settled tail: nothing "
-                          "to score a model on); score step tests with --validate"),
+    (["--split", "0.67"], ("step_valve.csv[1005:1500] has no input change (a step test's settled tail: nothing "
+                           "to score a model on); score step tests with --validate")),
 ])
 def test_split_bad_values(step_files, tmp_path, capsys, args, match):
     code, _, err = run(["identify", *step_files, *IO, "-o", str(tmp_path / "m.json"), *args], capsys)
