@@ -20,7 +20,7 @@ from scipy.linalg import solve_triangular
 from ._progress import tick
 
 __all__ = ["MAD_TO_STD", "diff_noise_std", "inverse_normal", "least_squares_rows", "levenberg_marquardt",
-           "robust_std"]
+           "reached", "robust_std"]
 
 #: The median absolute deviation of Gaussian noise times this is its standard deviation.
 MAD_TO_STD = 1.4826
@@ -40,6 +40,13 @@ def diff_noise_std(x: ArrayLike, axis: int = 0) -> NDArray[np.float64]:
     median, so neither counts as noise.
     """
     return robust_std(np.diff(np.asarray(x, dtype=float), axis=axis), axis=axis) / math.sqrt(2)
+
+
+def reached(flags: NDArray[np.bool_], k: int) -> NDArray[np.bool_]:
+    """The samples a causal filter over each sample and the ``k`` before it takes a flagged one into:
+    ``flags`` spread ``k`` samples on (a residual whitened across a sample not measured is no measurement)."""
+    flags = np.asarray(flags, bool)
+    return np.convolve(flags, np.ones(k + 1))[: flags.size] > 0 if k > 0 else flags.copy()
 
 
 def least_squares_rows(Phi: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[NDArray[np.float64],

@@ -70,9 +70,10 @@ class Predictor:
         self.mask = None if measured is None else [
             np.ones((p, T)) if m is None else np.array([m[dout[a]: dout[a] + T] for a in range(p)], float)
             for m, T in zip(measured, self.sizes)]
-        # the prediction errors each record counts, per output (p,) summed over records
-        self.counts = np.full(p, float(sum(self.sizes))) if self.mask is None else \
-            np.sum([m.sum(axis=1) for m in self.mask], axis=0)
+        # the prediction errors each record counts per output (p,), and all records together
+        self.record_counts = [np.full(p, float(T)) for T in self.sizes] if self.mask is None else \
+            [m.sum(axis=1) for m in self.mask]
+        self.counts = np.sum(self.record_counts, axis=0)
         self.n_d = int(lay.d_mask.sum())
         self.i_k = lay.n_modal + self.n_d
         self.i_off = self.i_k + self.n * p

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from scipy import linalg, signal
 
 from ._modal import Layout, modes
-from ._numerics import diff_noise_std, inverse_normal, least_squares_rows, levenberg_marquardt
+from ._numerics import diff_noise_std, inverse_normal, least_squares_rows, levenberg_marquardt, reached
 
 __all__ = ["Response", "SETTLE_TOL", "Simulator", "alike", "ar_covariance", "ar_start", "input_changes", "linear_columns",
            "parameter_covariance", "pooled_weights", "project", "record_rms", "rest_states", "row_weights",
@@ -217,13 +217,14 @@ class Simulator:
             self.Y = np.array([self.whiten(self.Y[a], a) for a in range(p)])
         if not raw:
             self.full_sizes, self.n_full = self.sizes, int(sum(self.sizes))
-        self.mask = None if measured is None else self._mask(measured, sizes)
-        if self.mask is not None:
+        self.mask = None
+        if measured is not None:
+            ok = self._measured(measured, sizes)
+            self.mask = self._whitened_mask(ok)
             self.Y = self.Y * self.mask
             # the rows each record stands for: those its measured outputs leave (before a whitening filter's
             # window, which drops a few more per gap)
-            base = self._mask(measured, sizes, whitened=False)[0]
-            self.full_sizes = [int(x.sum()) for x in self.split(base)]
+            self.full_sizes = [int(x.sum()) for x in self.split(ok)]
             self.n_full = int(sum(self.full_sizes))
         self.lin_cols = linear_columns(lay, len(dus) if raw else 0)
         self.lin = np.zeros(self.n_params, bool)
@@ -261,20 +262,18 @@ class Simulator:
         self._key: tuple | None = None
         self._cache = np.zeros(0)
 
-    def _mask(self, measured, sizes, whitened: bool = True) -> NDArray[np.float64]:
-        """Per output the fitted rows' weights (p, fitted rows): 1 where every sample a row involves was
-        measured, else 0 (``whitened``: over the whitening filter's window too)."""
+    def _measured(self, measured, sizes) -> NDArray[np.bool_]:
+        """The fitted rows whose samples were all measured (a difference needs both of its own)."""
         ok = np.concatenate([np.ones(n, bool) if m is None else np.asarray(m, bool) for m, n in zip(measured, sizes)])
-        if not self.raw:
-            ok = (ok[1:] & ok[:-1])[self.keep]          # a difference needs both its samples
+        return ok if self.raw else (ok[1:] & ok[:-1])[self.keep]
+
+    def _whitened_mask(self, ok: NDArray[np.bool_]) -> NDArray[np.float64]:
+        """Per output the fitted rows' weights (p, fitted rows): 1 where the row and, through the output's
+        whitening filter, the rows it takes in within the record were measured, else 0."""
         out = np.repeat(ok[None].astype(float), self.lay.p, axis=0)
-        if whitened and self.white is not None:
-            for a, c in enumerate(self.white):
-                k = c.size - 1
-                if k:   # a row whitened by a filter over k rows before it: each of them measured
-                    for s0, s1 in zip(self.fit_starts[:-1], self.fit_starts[1:]):
-                        bad = np.convolve(~ok[s0:s1], np.ones(k + 1), mode="full")[: s1 - s0] > 0
-                        out[a, s0:s1] = ~bad
+        for a, c in enumerate(self.white or []):
+            for s0, s1 in zip(self.fit_starts[:-1], self.fit_starts[1:]):
+                out[a, s0:s1] = ~reached(~ok[s0:s1], c.size - 1)
         return out
 
     def fitted(self, x: NDArray[np.float64]) -> NDArray[np.float64]:

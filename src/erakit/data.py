@@ -97,6 +97,11 @@ class Experiment:
                  source: str = "data", notes: Sequence[str] = (), missing: ArrayLike | None = None) -> None:
         t = np.ravel(np.asarray(time, dtype=float))
         u = as_matrix(u, f"{source}: inputs", shape=(t.size, None))
+        try:
+            ys = np.asarray(y, dtype=float)
+        except (TypeError, ValueError):
+            ys = None                       # as_matrix below names the problem
+        rows = ys is not None and ys.ndim in (1, 2) and ys.shape[0] == t.size
         if missing is not None:
             m = np.asarray(missing)
             if m.shape != t.shape or m.dtype != bool:
@@ -105,24 +110,16 @@ class Experiment:
             if m.sum() > t.size - 2:
                 raise DataError(f"{source}: at most {t.size - 2} of its {t.size} samples may be missing; got "
                                 f"{int(m.sum())}")
-            try:   # outputs not measured may be given as anything, NaN included: they are filled in below
-                y = np.array(y, dtype=float)
-            except (TypeError, ValueError):
-                pass
-            else:
-                if y.ndim in (1, 2) and y.shape[0] == t.size:
-                    y[m] = 0.0
             missing = m.copy() if m.any() else None
-        else:
-            try:
-                holes = np.isnan(np.asarray(y, dtype=float))
-            except (TypeError, ValueError):
-                holes = np.zeros(0, bool)
-            if holes.ndim in (1, 2) and holes.shape[0] == t.size and holes.any():
-                k = np.flatnonzero(holes.reshape(t.size, -1).any(axis=1))
-                raise DataError(f"{source}: the outputs are NaN at {k.size} sample(s) (first at sample {k[0]}): pass "
-                                "missing=np.isnan(y).any(axis=1) to leave those samples out of the fit (their inputs "
-                                "known), or repair them")
+            if missing is not None and rows:
+                # outputs not measured may be given as anything, NaN included: the fill-in replaces them, so
+                # nothing downstream (the Markov parameters' start, noise estimates) depends on them
+                y = _fill_missing(t, ys.reshape(t.size, -1), missing)
+        elif rows and np.isnan(ys).any():
+            k = np.flatnonzero(np.isnan(ys.reshape(t.size, -1)).any(axis=1))
+            raise DataError(f"{source}: the outputs are NaN at {k.size} sample(s) (first at sample {k[0]}): pass "
+                            "missing=np.isnan(y).any(axis=1) to leave those samples out of the fit (their inputs "
+                            "known), or repair them")
         y = as_matrix(y, f"{source}: outputs", shape=(t.size, None))
         if not np.all(np.isfinite(t)):
             raise DataError(f"{source}: the time column contains NaN or infinite values")
@@ -151,14 +148,6 @@ class Experiment:
         object.__setattr__(self, "outputs", check_names(outputs, y.shape[1], "y"))
         object.__setattr__(self, "source", str(source))
         object.__setattr__(self, "notes", tuple(str(n) for n in notes))
-        if missing is not None:
-            # the fill-in is the straight line between the measured samples around: whatever was given, so
-            # that nothing downstream (the Markov parameters' start, noise estimates) depends on it
-            ok = ~missing
-            y = y.copy()
-            for a in range(y.shape[1]):
-                y[missing, a] = np.interp(t[missing], t[ok], y[ok, a])
-            object.__setattr__(self, "y", y)
         object.__setattr__(self, "missing", missing)
         for a in (t, u, y) + ((missing,) if missing is not None else ()):
             a.setflags(write=False)
@@ -253,6 +242,17 @@ class Experiment:
     def to_csv(self, path: str | os.PathLike[str], *, time_column: str = "time") -> Path:
         """Write the record as CSV (header row, time column first), atomically."""
         return write_atomic(path, self.csv_text(time_column=time_column))
+
+
+def _fill_missing(t: NDArray[np.float64], y: NDArray[np.float64], missing: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """``y`` (N, p) with its samples ``missing`` replaced by the straight line between the measured
+    samples around (the nearest measured value before the first or after the last), a copy."""
+    y = np.array(y, dtype=float)
+    ok = ~missing
+    if ok.sum() >= 1:
+        for a in range(y.shape[1]):
+            y[missing, a] = np.interp(t[missing], t[ok], y[ok, a])
+    return y
 
 
 #: Largest sampling interval, in typical intervals, that is still the same sampling: a longer one is a gap.
@@ -524,11 +524,11 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
                      f"{100 * resample:.1f} %): inputs from the nearest sample, outputs interpolated linearly",)
         if table.stamps is not None:
             notes += (f"starts {str(table.stamps[first].astype('datetime64[s]')).replace('T', ' ')}{table.zone}",)
-        exp = Experiment(ts, vals[:, :q], vals[:, q:], inputs=inputs, outputs=outputs, source=label, notes=notes,
-                         missing=miss if outputs else None)
+        if miss.any():      # what a record of these samples holds there (the gaps' outputs are NaN so far)
+            vals = np.concatenate([vals[:, :q], _fill_missing(ts, vals[:, q:], miss)], axis=1)
         # a logger's glitches (an isolated spike, a last row cut off) are no measurement: left out, said
         lost = np.zeros(ts.size, bool)
-        for i, bad, cut in _glitches(exp) if outputs else []:
+        for i, bad, cut in _glitches(vals[:, :q], vals[:, q:]) if outputs else []:
             lost[bad] = True
             lost[-1] |= cut
             where = list(bad) + ([ts.size - 1] if cut else [])
@@ -543,8 +543,8 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
             why = [f"{gaps} gap(s) bridged"] * bool(gaps) + [f"{int(lost.sum())} glitch(es)"] * bool(lost.any())
             notes += ((f"the outputs of {int((miss | lost).sum())} sample(s) not measured ({', '.join(why)}), left "
                        "out of the fit"),)
-            exp = Experiment(ts, vals[:, :q], vals[:, q:], inputs=inputs, outputs=outputs, source=label, notes=notes,
-                             missing=miss | lost)
+        exp = Experiment(ts, vals[:, :q], vals[:, q:], inputs=inputs, outputs=outputs, source=label, notes=notes,
+                         missing=(miss | lost) if outputs else None)
         if len(pieces) > 1 and outputs:
             try:
                 analyze_experiment(exp)
@@ -581,8 +581,8 @@ def _bridge(table: Any, i: int, j: int, dt: float, q: int, holds: NDArray[np.flo
     """The fill-in of the gap between complete rows ``i`` and ``j``, or None where it is not bridged:
     ``(times, values, missing, logged)`` for the grid samples between them, the inputs from rows logged
     there (within half a sample) or held (the same on both sides, for no longer than the input's shortest
-    hold), the outputs measured where such a row has them all, else the straight line between the two
-    rows (and missing); ``logged``: no input had to be taken as held. Not bridged either where the gap
+    hold), the outputs measured where such a row has them all, else NaN (and missing: the record fills
+    them in, :func:`_fill_missing`); ``logged``: no input had to be taken as held. Not bridged either where the gap
     is no whole number of samples (within ``tol`` of a sample time): the grid would not meet the row
     after it."""
     t, v = table.seconds, table.values
@@ -608,9 +608,8 @@ def _bridge(table: Any, i: int, j: int, dt: float, q: int, holds: NDArray[np.flo
             col[unknown] = v[i, c]
             logged = False
         vals[:, c] = col
-    frac = (times - t[i]) / (t[j] - t[i])
-    vals[:, q:] = v[i, q:] + frac[:, None] * (v[j, q:] - v[i, q:])
     measured = (rows >= 0) & np.all(np.isfinite(v[np.maximum(rows, 0), q:]), axis=1)
+    vals[:, q:] = np.nan
     vals[measured, q:] = v[rows[measured], q:]
     return times, vals, ~measured, logged
 
@@ -720,19 +719,19 @@ def _input_tolerance(x: NDArray[np.float64]) -> float:
 SPIKE_FACTOR = 30.0
 
 
-def _glitches(exp: Experiment) -> list[tuple[int, NDArray[np.int64], bool]]:
-    """Per output with a glitch: its index, the samples that are isolated spikes (``SPIKE_FACTOR``
-    noise levels out of six neighbours that agree, not next to an input change) and whether its last
-    sample is cut off (far out of the three before it)."""
-    N = exp.n_samples
+def _glitches(u: NDArray[np.float64], ys: NDArray[np.float64]) -> list[tuple[int, NDArray[np.int64], bool]]:
+    """Per output of a record's outputs ``ys`` (N, p) with a glitch: its index, the samples that are
+    isolated spikes (``SPIKE_FACTOR`` noise levels out of six neighbours that agree, not next to a change
+    of the inputs ``u``) and whether its last sample is cut off (far out of the three before it)."""
+    N = ys.shape[0]
     out: list[tuple[int, NDArray[np.int64], bool]] = []
     if N < 8:
         return out
-    change = np.r_[False, np.any(np.diff(exp.u, axis=0) != 0, axis=1)]  # an input differs from the sample before
+    change = np.r_[False, np.any(np.diff(u, axis=0) != 0, axis=1)]  # an input differs from the sample before
     # within two samples of an input change an output may jump by itself (a pulse through D): no spike there
     near_move = np.convolve(change, np.ones(5), mode="same") > 0
-    for i in range(exp.y.shape[1]):
-        y = exp.y[:, i]
+    for i in range(ys.shape[1]):
+        y = ys[:, i]
         if np.ptp(y) == 0:
             continue
         d = np.diff(y)
@@ -765,7 +764,7 @@ def _check_outputs(exp: Experiment) -> None:
         if np.ptp(y) == 0:
             raise DataError(f"{exp.source}: output {name!r} reads {y[0]:.6g} in every sample while the inputs move: a "
                             "dead or disconnected sensor; repair it, or leave that output out (--outputs)")
-    for i, bad, cut in _glitches(exp):
+    for i, bad, cut in _glitches(exp.u, exp.y):
         name, y = exp.outputs[i], exp.y[:, i]
         tail = y[-4:-1]
         if bad.size:

@@ -903,9 +903,8 @@ def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, g
             scale = np.where(rms > 0, rms, 1.0)
     converged = nfev < max(2, budget // 3)
     # per record over the errors it counts (outputs not measured count none)
-    rows = [np.full(R.shape[0], float(n)) for n in pred.sizes] if pred.mask is None else \
-        [m.sum(axis=1) for m in pred.mask]
-    rec_rms = np.array([np.sqrt(np.sum(r ** 2, axis=1) / np.maximum(n, 1.0)) for r, n in zip(pred.split(R), rows)])
+    rec_rms = np.array([np.sqrt(np.sum(r ** 2, axis=1) / np.maximum(n, 1.0))
+                        for r, n in zip(pred.split(R), pred.record_counts)])
     r0 = (pred.residuals(theta0) / scale[:, None]).ravel()
     r_final = (R / scale[:, None]).ravel()
     if covariance:
@@ -926,7 +925,7 @@ def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, g
                        innovations_covariance=sigma)
     return Refinement(refined, float(r0 @ r0), float(r_final @ r_final), "raw", rms, cov, y0s, n_eval,
                       int(pred.counts.sum()), rms, converged, np.broadcast_to(scale, (n_exp, p)).copy(), rec_rms,
-                      theta, lay, tuple(int(n.min()) for n in rows), null, cov_sqrt, K, sigma)
+                      theta, lay, tuple(int(n.min()) for n in pred.record_counts), null, cov_sqrt, K, sigma)
 
 
 def _basis_change(old: StateSpaceModel, new: StateSpaceModel) -> NDArray[np.float64]:

@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.signal import lfilter
 
+from ._numerics import reached
 from ._validation import check_int
 from .data import Experiment
 from .exceptions import DataError
@@ -290,8 +291,7 @@ def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
         if whitening is not None:
             r = np.column_stack([lfilter(np.asarray(c, float), [1.0], r[:, a]) for a, c in enumerate(whitening)])
             # a filtered residual is no measurement where its window reaches a sample not measured
-            k = max(len(c) for c in whitening) - 1
-            ok = ~(np.convolve(~ok, np.ones(k + 1))[: ok.size] > 0)
+            ok = ~reached(~ok, max(len(c) for c in whitening) - 1)
         # a sample not measured counts nowhere (its products are zero, and it is not counted)
         r = r * ok[:, None]
         n = r.shape[0]
