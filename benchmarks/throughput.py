@@ -4,14 +4,15 @@ baseline release in the same run.
 Each case runs in a fresh single-threaded process (``OMP_NUM_THREADS=1``) and reports its wall time and
 the growth of its peak resident memory; with ``--baseline SRC`` (the ``src`` folder of another checkout,
 e.g. ``git worktree add /tmp/base <commit>`` then ``--baseline /tmp/base/src``) every case also runs on
-that code, alternating, and the ratio is printed. Cases and targets:
+that code, alternating, and the ratio is printed; each code runs ``--repeat`` times (3) and its median run
+is printed. Cases and targets:
 
 * ``steps``: the benchmark's L = 2 % step tests, 10 seeds, seconds per identification (target 0.1 s);
 * ``long``: two step tests of 200,001 samples, dt 1 s, 1 % noise (target 15 s, 1 GiB);
 * ``general``: a 4x4 record of 6,400 samples from an 8-state plant (4 real modes, 2 lightly damped
   pairs), random binary inputs, coloured noise (target 10 s).
 
-    python benchmarks/throughput.py [--cases steps,general] [--baseline /tmp/base/src]
+    python benchmarks/throughput.py [--cases steps,general] [--baseline /tmp/base/src] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -76,17 +77,32 @@ def run(case: str, src: str | None) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _median(runs: list[dict]) -> dict:
+    """The run of median seconds (the first error, if any run failed)."""
+    bad = [r for r in runs if "error" in r]
+    if bad:
+        return bad[0]
+    return sorted(runs, key=lambda r: r["seconds"])[len(runs) // 2]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cases", default="steps,long,general")
     ap.add_argument("--baseline", help="the src folder of a baseline checkout to run beside this one")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each case per code, alternating (median printed)")
     args = ap.parse_args()
     print(f"{'case':10s} {'this: s':>9s} {'MiB':>7s} {'fit %':>7s}" + (f" {'base: s':>9s} {'MiB':>7s} {'fit %':>7s}"
                                                                       f" {'ratio':>6s}" if args.baseline else "")
           + "  target")
     for case in args.cases.split(","):
-        new = run(case, None)
-        old = run(case, args.baseline) if args.baseline else None
+        # this code and the baseline alternate, ``--repeat`` times each: the median of each is printed, so a
+        # burst of load on the shared machine lands on both or on neither
+        news, olds = [], []
+        for _ in range(args.repeat):
+            news.append(run(case, None))
+            if args.baseline:
+                olds.append(run(case, args.baseline))
+        new, old = _median(news), (_median(olds) if args.baseline else None)
         if "error" in new:
             print(f"{case:10s} failed: {new['error']}")
             continue

@@ -59,19 +59,20 @@ def least_squares_rows(Phi: NDArray[np.float64], y: NDArray[np.float64]) -> tupl
     k = Phi.shape[0]
     if k == 0:
         return np.zeros(0), np.zeros((0, Phi.shape[1]))
-    if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(y))):
+    # finite: a product with zeros is 0 unless an entry is inf or NaN (no boolean arrays, no overflow)
+    if not (math.isfinite(float(Phi.ravel() @ np.zeros(Phi.size))) and math.isfinite(float(y @ np.zeros(y.size)))):
         # a trial step that overflowed: no solution, and a non-finite cost the solver rejects
         return np.full(k, np.nan), np.linalg.qr(np.nan_to_num(Phi.T, nan=0.0, posinf=0.0, neginf=0.0))[0].T
     # LAPACK directly (geqrf on the Fortran-ordered Phi^T, orgqr): this runs at every evaluation,
     # and scipy.linalg.qr's checks and wrapping cost more than the factorization of k x N
     qr, tau, _, info = la.lapack.dgeqrf(Phi.T)
-    R = np.triu(qr[:k])
+    R = qr[:k].copy()       # its upper triangle; the triangular solve reads nothing below
     d = np.abs(np.diag(R))
     if info == 0 and d.min() > 1e-10 * d.max():
         Q, _, info = la.lapack.dorgqr(qr, tau, overwrite_a=1)
         if info == 0:
             Qt = Q.T
-            return la.lapack.dtrtrs(R, Qt @ y)[0], Qt
+            return la.lapack.dtrtrs(R, Qt @ y, lower=0)[0], Qt
     W, sv, Vt = np.linalg.svd(Phi, full_matrices=False)
     keep = sv > sv[0] * 1e-10 if sv[0] > 0 else np.zeros(sv.size, bool)
     W, sv, Vt = W[:, keep], sv[keep], Vt[keep]

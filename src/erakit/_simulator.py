@@ -198,7 +198,7 @@ class Simulator:
         # dead times: output a sees input j's response d = din[j] + dout[a] samples late, within
         # each record (zero before): one slice copy per (output, input, record)
         d = np.asarray(din, dtype=np.int64)[None, :] + np.asarray(dout, dtype=np.int64)[:, None]   # (p, q)
-        self.shifts = None
+        self.shifts, self.delays = None, d
         if d.any():
             # an input that does not move in a record has no response there: nothing to copy
             self.shifts = [[(j, int(s0), int(s1), int(min(d[a, j], s1 - s0))) for j in range(q)
@@ -257,6 +257,15 @@ class Simulator:
         self.lin_rows = [np.concatenate([pos[m] + np.arange(width[m]) for m in range(len(lay.kinds))
                                          if lay.outs[m, a]] + [np.zeros(0, np.int64)]) for a in range(p)]
         self.rows = {w: sequence_rows(self.r_seq, self.p_seq, w) for w in ("values", "derivatives", "all")}
+        # where the modes' output and input vectors sit in theta (real modes; a pair's real and imaginary parts)
+        ro, po = self.r_off[:, None], self.p_off[:, None]
+        self._vector_index = (ro + 1 + np.arange(p), ro + 1 + p + np.arange(q),
+                              (po + 2 + np.arange(p), po + 2 + p + np.arange(p)),
+                              (po + 2 + 2 * p + np.arange(q), po + 2 + 2 * p + q + np.arange(q)))
+        # the parameters that are free entries of an input vector (a single-channel mode has none)
+        self._real_b, self._pair_b = np.zeros(self.n_params, bool), np.zeros(self.n_params, bool)
+        self._real_b[self._vector_index[1]] = True
+        self._pair_b[self._vector_index[3][0]] = self._pair_b[self._vector_index[3][1]] = True
         # every record a step or staircase: its responses are cumulative sums, all rows in one pass
         self.piecewise = all(resp.changes is not None for resp in self.responses)
         self._key: tuple | None = None
@@ -344,19 +353,17 @@ class Simulator:
                 dz = k[1:] * zk[:, :-1]
                 seqs[self.p_seq + 2, 2:], seqs[self.p_seq + 3, 2:] = dz.real, dz.imag
             # steps: one cumulative sum gives every row at once; recursions: the derivatives when asked
-            first = "all" if self.piecewise else "values"
-            if first == "values" and self.shifts is None:
+            if self.piecewise:
+                cache = self._piecewise_responses(seqs)
+            elif self.shifts is None:
                 # every output sees the same: each record's recursions straight into the cache's rows
                 cache = np.zeros((1, seqs.shape[0], self.lay.q, self.n_rows))
                 self._record_responses(cache, seqs, zr, zp, "values")
             else:
-                values = self._responses(seqs, zr, zp, first)
-                if first == "all":
-                    cache = values
-                else:
-                    cache = np.zeros((values.shape[0], seqs.shape[0], *values.shape[2:]))
-                    cache[:, self.rows["values"]] = values
-            self._key, self._cache, self._seqs, self._poles, self._derived = key, cache, seqs, (zr, zp), first == "all"
+                values = self._responses(seqs, zr, zp, "values")
+                cache = np.zeros((values.shape[0], seqs.shape[0], *values.shape[2:]))
+                cache[:, self.rows["values"]] = values
+            self._key, self._cache, self._seqs, self._poles, self._derived = key, cache, seqs, (zr, zp), self.piecewise
         if derivatives and not self._derived:
             if self.shifts is None:
                 self._record_responses(self._cache, self._seqs, *self._poles, "derivatives")
@@ -364,6 +371,33 @@ class Simulator:
                 self._cache[:, self.rows["derivatives"]] = self._responses(self._seqs, *self._poles, "derivatives")
             self._derived = True
         return self._cache
+
+    def _piecewise_responses(self, seqs: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Every row's responses on records whose inputs change a few times (all step or staircase
+        records), as the outputs see them (p or 1, S, q, rows): a change ``jump`` at sample k adds
+        ``jump * S[m - k - d]`` from sample ``k + d`` on, with ``S`` the sequences' cumulative sums (once
+        for every record) and d the channel's dead time. The same sums as :class:`Response` and
+        :meth:`seen` in turn, without the undelayed responses in between."""
+        S = np.cumsum(seqs[:, : max(r.N for r in self.responses)], axis=1)
+        n_out = 1 if self.shifts is None else self.lay.p
+        out = np.zeros((n_out, seqs.shape[0], self.lay.q, self.n_rows))
+        for resp, s0, s1 in zip(self.responses, self.starts[:-1], self.starts[1:]):
+            n = int(s1 - s0)
+            for a in range(n_out):
+                for j in resp.moving:
+                    d = int(self.delays[a, j]) if self.shifts is not None else 0
+                    first = True
+                    for k, jump in resp.changes:
+                        k0 = k + d
+                        if not jump[j] or k0 >= n:
+                            continue
+                        view = out[a, :, j, s0 + k0: s1]
+                        if first:   # the zeros before a first change: written, not added to
+                            np.multiply(S[:, : n - k0], jump[j], out=view)
+                            first = False
+                        else:
+                            view += jump[j] * S[:, : n - k0]
+        return out
 
     def _record_responses(self, cache, seqs, zr, zp, which: str) -> None:
         """Every record's responses of ``which`` rows written into ``cache`` (1, S, q, rows) in place."""
@@ -420,12 +454,11 @@ class Simulator:
         return X.reshape(X.shape[0], z.size, 2, *X.shape[2:])
 
     def _vectors(self, th):
-        p, q = self.lay.p, self.lay.q
-        ro, po = self.r_off, self.p_off
-        cr = th[ro[:, None] + 1 + np.arange(p)].T                                   # (p, R)
-        br = th[ro[:, None] + 1 + p + np.arange(q)]                                 # (R, q)
-        cp = (th[po[:, None] + 2 + np.arange(p)] + 1j * th[po[:, None] + 2 + p + np.arange(p)]).T
-        bp = th[po[:, None] + 2 + 2 * p + np.arange(q)] + 1j * th[po[:, None] + 2 + 2 * p + q + np.arange(q)]
+        cr_i, br_i, cp_i, bp_i = self._vector_index
+        cr = th[cr_i].T                                                              # (p, R)
+        br = th[br_i]                                                                # (R, q)
+        cp = (th[cp_i[0]] + 1j * th[cp_i[1]]).T
+        bp = th[bp_i[0]] + 1j * th[bp_i[1]]
         return cr, br, cp, bp
 
     def linear(self, th) -> list[NDArray[np.float64]]:
@@ -454,7 +487,7 @@ class Simulator:
 
     def nonlinear(self, th, cols: NDArray[np.int64]) -> NDArray[np.float64]:
         """``d model / d theta[cols]`` for modal columns ``cols`` (poles, input vectors): (len(cols), p, rows)."""
-        lay, p, q = self.lay, self.lay.p, self.lay.q
+        lay, p = self.lay, self.lay.p
         X = self._basis(th)
         cr, br, cp, bp = self._vectors(th)
         x0 = lay.initial_states
@@ -469,9 +502,8 @@ class Simulator:
             G[ro] = (cr.T * (rate * np.exp(rate) * lay.inside(th[ro]))[:, None])[:, :, None] * forced
             if x0:
                 self._x0_columns(G, cr.T, self.r_seq, self.r_x0, None)
-            jb = ro[:, None] + 1 + p + np.arange(q)
-            if np.isin(jb, cols).any():  # single-channel modes have no free input-vector entry
-                G[jb] = cr.T[:, None, :, None] * X[:, self.r_seq].transpose(1, 2, 0, 3)
+            if self._real_b[cols].any():  # single-channel modes have no free input-vector entry
+                G[self._vector_index[1]] = cr.T[:, None, :, None] * X[:, self.r_seq].transpose(1, 2, 0, 3)
         if po.size:
             rate = -np.exp(lay.clamp(th[po]))
             zp = np.exp(rate + 1j * th[po + 1])
@@ -484,11 +516,10 @@ class Simulator:
             dp = (cp.T * zp[:, None])[:, :, None] * forced
             G[po] = 2 * ((rate * lay.inside(th[po]))[:, None, None] * dp).real
             G[po + 1] = -2 * dp.imag
-            jb = po[:, None] + 2 + 2 * p + np.arange(q)
-            if np.isin(np.concatenate([jb, jb + q]), cols).any():
+            if self._pair_b[cols].any():
                 cx = cp.T[:, None, :, None] * (X[:, self.p_seq] + 1j * X[:, self.p_seq + 1]).transpose(1, 2, 0, 3)
-                G[jb] = 2 * cx.real
-                G[jb + q] = -2 * cx.imag
+                G[self._vector_index[3][0]] = 2 * cx.real
+                G[self._vector_index[3][1]] = -2 * cx.imag
         out = self.fitted(G.rows)
         if self.white is not None:
             out = np.stack([self.whiten(out[:, a], a) for a in range(p)], axis=1)

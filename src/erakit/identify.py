@@ -32,7 +32,8 @@ from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, fit_doma
 from .models import StateSpaceModel
 from .refine import (AR_MAX_ORDER, AR_MIN_GAIN, FitProblem, Refinement, noise_autoregression, record_residuals,
                      unit_root_t)
-from .search import SearchPolicy, compete_channels, fit_noise_model, fold_fast_mode, scan_orders, walk_dead_times
+from .search import (SearchPolicy, compete_channels, dead_times_located, fit_noise_model, fold_fast_mode, scan_orders,
+                     walk_dead_times)
 from .validation import ResidualTests, compare, measured_fit, residual_tests
 
 __all__ = ["DETRENDS", "Detrend", "Identification", "IdentifyOptions", "METHODS", "Method", "NOISE_MODELS",
@@ -608,9 +609,11 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
         # a slow start (several lags, a lightly damped pair) reads as a dead time, and a state more fits it:
         # the walk compares dead times at one order and cannot leave that pairing (nor, where it walked them
         # to zero, the order chosen with them). Wherever the scan had dead times, the orders are scanned once
-        # more without them, the lower BIC kept
+        # more without them, the lower BIC kept; not where the likelihood locates every dead time to the sample
+        # (a kink, not a slow start: no such scan was seen to win, and it costs as much as the first scan)
         undelayed = real.undelayed() if undelay and not general and (ref.model.has_delays or
-                                                                      real.first.model.has_delays) else None
+                                                                      real.first.model.has_delays) \
+            and not dead_times_located(problem, ref, policy=policy) else None
         if undelayed is not None:
             stage("orders without dead times", "evaluations")
             plain = scan_orders(problem, undelayed.first, undelayed.at, auto=o.order == "auto", climb=False,

@@ -38,7 +38,8 @@ from .models import StateSpaceModel, coupled_groups
 from .reduction import channel_model
 from .refine import FitProblem, Growth, Refinement
 
-__all__ = ["SearchPolicy", "Selected", "absorbed_dead_times", "compete_channels", "fit_noise_model", "fold_fast_mode",
+__all__ = ["SearchPolicy", "Selected", "absorbed_dead_times", "compete_channels", "dead_times_located",
+           "fit_noise_model", "fold_fast_mode",
            "grow_channels", "scan_orders", "walk_dead_times"]
 
 
@@ -402,6 +403,33 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
     reason = (f"dead times in samples: outputs {m.output_delay.tolist()}, inputs {m.input_delay.tolist()} "
               f"({len(tried)} neighbours tried by likelihood)")
     return Selected(best, best.bic(), tuple(tried), reason, tuple(failures), changed=best is not ref)
+
+
+def dead_times_located(problem: FitProblem, ref: Refinement, *, policy: SearchPolicy = SearchPolicy()) -> bool:
+    """Whether the likelihood locates each of ``ref``'s dead times to the sample: with every one of them
+    in turn a sample shorter, ``ref`` refitted warm (``delay_budget`` evaluations, at its weights, its
+    poles free) costs more than ``delay_lr_margin`` more (a likelihood-ratio test at 1 %). False where
+    ``ref`` has no dead time.
+
+    A dead time the records show as a kink is located sharply; a slow start (several lags, a lightly
+    damped pair) read as one is not: there a state trades for a sample of it and the cost barely moves
+    (measured: shorter by a sample cost at most 2.4 more where a model without dead times then won by
+    BIC, 9.5 to 490 more on 37 of 40 fleet units and the benchmark's 7 s / 3 s sensor delays, where it
+    never did). The caller scans the orders without dead times only where this is False.
+    """
+    m = ref.model
+    if not (m.output_delay.any() or m.input_delay.any()):
+        return False
+    weighted = problem.weighted(ref.weights).with_feedthrough(ref.free_feedthrough)
+    for side, delays in ((0, m.output_delay), (1, m.input_delay)):
+        for i in np.flatnonzero(delays):
+            d = [m.output_delay.copy(), m.input_delay.copy()]
+            d[side][i] -= 1
+            trial = _try_fit(weighted, m.replace(output_delay_s=d[0] * m.dt, input_delay_s=d[1] * m.dt), [],
+                             "a dead time a sample shorter", budget=policy.delay_budget)
+            if trial is None or trial.cost < ref.own_cost + policy.delay_lr_margin:
+                return False
+    return True
 
 
 def fold_fast_mode(problem: FitProblem, ref: Refinement, *, policy: SearchPolicy = SearchPolicy()) -> Selected:
