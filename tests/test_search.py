@@ -15,8 +15,8 @@ from erakit.exceptions import RealizationError
 from erakit.models import coupled_groups
 from erakit.order import OrderChoice
 from erakit.refine import Growth, bic_per_output
-from erakit.search import (SearchPolicy, compete_channels, fit_noise_model, grow_channels, scan_orders,
-                           walk_dead_times)
+from erakit.search import (SearchPolicy, compete_channels, dead_times_located, fit_noise_model, grow_channels,
+                           scan_orders, walk_dead_times)
 
 N_RES = 2000  # residuals of every stub fit
 
@@ -266,6 +266,35 @@ def test_walk_margins_keep_it_off_noise():
     steep = DelayProblem([3, 0], [0, 0], curvature=20.0)
     _, sel = walk_from([5.0, 0.0], [0.0, 0.0], steep)
     assert sel.refinement.model.output_delay.tolist() == [3, 0]
+
+
+def test_dead_times_are_located_where_a_sample_shorter_costs_more_than_the_margin():
+    # at the true dead times of a bowl of curvature k, each one a sample shorter costs k more (the 1 %
+    # likelihood-ratio margin is 6.63): a kink locates them, a slow start read as a dead time does not
+    m = diag_model(2, output_delay_s=[3.0, 0.0], input_delay_s=[0.0, 1.0])
+    ref = StubFit(m, np.ones(2), np.array([5, 5]), cost=N_RES, noise_std=np.array([0.5, 2.0]),
+                  free_feedthrough=np.array([[True, False], [False, False]]))
+    sharp = DelayProblem([3, 0], [0, 1], curvature=7.0)
+    sharp.start = 0.0
+    assert dead_times_located(sharp, ref)
+    # every non-zero dead time a sample shorter, the others held, at the incumbent's weights and D entries,
+    # on the walk's budget
+    assert sorted((a[0], a[1]) for a in sharp.asked) == [([2, 0], [0, 1]), ([3, 0], [0, 0])]
+    assert all(a[2] == 8 and a[3] == [0.5, 2.0] and a[4].tolist() == [[True, False], [False, False]]
+               for a in sharp.asked)
+    flat = DelayProblem([3, 0], [0, 1], curvature=6.0)
+    flat.start = 0.0
+    assert not dead_times_located(flat, ref)
+    # one dead time the likelihood barely locates is enough: the other a sample shorter costs little
+    lopsided = DelayProblem([3, 0], [0, 1], curvature=50.0)
+    lopsided.start = 0.0
+    assert dead_times_located(lopsided, ref)
+    lopsided.true_in = np.array([0, 0])         # its bowl now has the input's minimum at zero
+    lopsided.start = lopsided.f(m)
+    assert not dead_times_located(lopsided, ref)
+    # no dead time: nothing located (the caller's scan without them decides)
+    plain = StubFit(diag_model(2), np.ones(2), np.array([5, 5]), cost=N_RES)
+    assert not dead_times_located(sharp, plain)
 
 
 def test_walk_never_jumps_to_zero_from_a_longer_dead_time():
