@@ -95,7 +95,7 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
     f = float(r @ r)
     nfev = 1
     J = jac(x)
-    d = np.maximum(np.linalg.norm(J, axis=0), 1e-300)
+    d = np.maximum(_column_norms(J), 1e-300)
     lam, nu = None, 2.0
     n_small = 0
     fresh = True
@@ -129,7 +129,7 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
             if n_small >= patience or tiny:
                 break
             J = jac(x)
-            d = np.maximum(d, np.linalg.norm(J, axis=0))
+            d = np.maximum(d, _column_norms(J))
             fresh = True
             lam *= max(1 / 3, 1 - (2 * min(rho, 1.0) - 1) ** 3)  # rho >= 1 gives 1/3 (and never overflows)
             nu = 2.0
@@ -138,6 +138,11 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
         else:
             lam, nu = lam * nu, nu * 2
     return x, nfev
+
+
+def _column_norms(J: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.linalg.norm(J, axis=0)`` to the bit, without its copy of a real J (its ``conj``)."""
+    return np.sqrt(np.add.reduce(J * J, axis=0))
 
 
 def inverse_normal(J: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

@@ -780,21 +780,21 @@ def solve(sim: Simulator, theta: NDArray[np.float64], nonlin: NDArray[np.int64],
     def fun(x):
         return weigh(at(x)["r"], scale, W).ravel()
 
-    # d residual = -d model, in noise units, in place on the fresh derivative array (negation is exact:
-    # the same numbers as negated copies)
+    # d residual = -d model, in noise units, in place on the fresh derivative array. Unweighted, the sign
+    # goes with the division after the projection (one pass fewer): negation passes exactly through the
+    # projection and x / (-s) is -(x / s) to the bit, so the numbers are those of negating first
     minus_w = -W[None] if W is not None else None
+    minus_scale = -scale[0][:, None]
 
     def jac(x):
         proj = at(x)
         Ja = sim.nonlinear(proj["th"], nonlin)               # (n_nonlin, p, rows), ours to overwrite
         if minus_w is not None:
             Ja *= minus_w
-        else:
-            np.negative(Ja, out=Ja)
         for a, Vt in enumerate(proj["bases"]):
             Ja[:, a] -= (Ja[:, a] @ Vt.T) @ Vt   # Kaufman's approximation of the projected Jacobian
         if minus_w is None:
-            Ja /= scale[0][:, None]
+            Ja /= minus_scale
         return Ja.reshape(nonlin.size, -1).T
 
     if not nonlin.size:
