@@ -583,9 +583,10 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
 
     ``undelay`` (step and pulse tests, the first search of an identification): where the first scan had
     dead times, the orders are scanned once more without them (``real.undelayed()``), the winner walked
-    from zero, and the lower BIC kept. On step and pulse tests a fast mode beside the dead times is tried
-    as a sample of dead time (:func:`~erakit.search.fold_fast_mode`). ``inherited``: the structure in ``o`` is an earlier search's choice, not the user's
-    (the summary says so). Returns the realization of the chosen order, the refinement (None where none
+    from zero, and the lower BIC kept; not where the likelihood locates every dead time the walk kept to the
+    sample (:func:`~erakit.search.dead_times_located`). On step and pulse tests a fast mode beside the dead
+    times is tried as a sample of dead time (:func:`~erakit.search.fold_fast_mode`). ``inherited``: the
+    structure in ``o`` is an earlier search's choice, not the user's (the summary says so). Returns the realization of the chosen order, the refinement (None where none
     improved on ERA) and notes for the warnings.
     """
     policy = o.policy
