@@ -295,6 +295,13 @@ def test_dead_times_are_located_where_a_sample_shorter_costs_more_than_the_margi
     # no dead time: nothing located (the caller's scan without them decides)
     plain = StubFit(diag_model(2), np.ones(2), np.array([5, 5]), cost=N_RES)
     assert not dead_times_located(sharp, plain)
+    # the walk's own trials from the chosen fit are not run again: what it ran is what is asked
+    sharp.asked.clear()
+    walk = walk_dead_times(sharp, ref)
+    assert not walk.changed and set(walk.neighbours) >= {((2, 0), (0, 1)), ((3, 0), (0, 0))}
+    sharp.asked.clear()
+    assert dead_times_located(sharp, ref, known=walk.neighbours) and not sharp.asked
+    assert not dead_times_located(sharp, ref, known={((2, 0), (0, 1)): N_RES + 1.0}) and len(sharp.asked) == 0
 
 
 def test_walk_never_jumps_to_zero_from_a_longer_dead_time():

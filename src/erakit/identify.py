@@ -614,7 +614,7 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
         # (a kink, not a slow start: no such scan was seen to win, and it costs as much as the first scan)
         undelayed = real.undelayed() if undelay and not general and (ref.model.has_delays or
                                                                       real.first.model.has_delays) \
-            and not dead_times_located(problem, ref, policy=policy) else None
+            and not dead_times_located(problem, ref, policy=policy, known=walk.neighbours) else None
         if undelayed is not None:
             stage("orders without dead times", "evaluations")
             plain = scan_orders(problem, undelayed.first, undelayed.at, auto=o.order == "auto", climb=False,

@@ -24,7 +24,7 @@ parameters (:func:`erakit.refine.bic_per_output`).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -155,6 +155,9 @@ class Selected:
         :func:`grow_channels`: poles per channel (outputs by rows).
     changed : bool
         The search moved away from the model it started from.
+    neighbours : dict
+        :func:`walk_dead_times`: the costs of the trials it ran from the chosen fit, by dead times
+        ``(output delays, input delays)`` in samples (what :func:`dead_times_located` asks again).
     """
 
     refinement: Refinement | None
@@ -165,6 +168,7 @@ class Selected:
     realization: EraResult | None = None
     channel_orders: NDArray[np.int64] | None = None
     changed: bool = True
+    neighbours: dict[tuple[tuple[int, ...], tuple[int, ...]], float] = field(default_factory=dict)
 
 
 def _try_fit(problem: FitProblem, start: StateSpaceModel, failures: list[str], what: str,
@@ -356,13 +360,18 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
     tried: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
     reach = ref.n_residuals // (4 * model.n_outputs)     # a quarter of the samples: a dead time leaves a response
 
+    runs: list[tuple[Refinement, tuple[tuple[int, ...], tuple[int, ...]], float]] = []
+
     def trial(d: list[NDArray[np.int64]], start: Refinement) -> Refinement | None:
         """``start`` refitted at the dead times ``d`` (None where one is negative or the fit fails)."""
         if min(d[0].min(initial=0), d[1].min(initial=0)) < 0:
             return None
         tried.append((tuple(d[0].tolist()), tuple(d[1].tolist())))
-        return _try_fit(weighted, start.model.replace(output_delay_s=d[0] * model.dt, input_delay_s=d[1] * model.dt),
-                        failures, f"dead times {tried[-1]}", budget=policy.delay_budget)
+        t = _try_fit(weighted, start.model.replace(output_delay_s=d[0] * model.dt, input_delay_s=d[1] * model.dt),
+                     failures, f"dead times {tried[-1]}", budget=policy.delay_budget)
+        if t is not None:
+            runs.append((start, tried[-1], t.cost))
+        return t
 
     def onward(run: Refinement, side: int, i: int, step: int) -> Refinement:
         """From ``run``, on by ``step`` in dead time ``i`` of ``side`` while the cost falls, never to zero
@@ -402,10 +411,12 @@ def walk_dead_times(problem: FitProblem, ref: Refinement, *, policy: SearchPolic
     m = best.model
     reason = (f"dead times in samples: outputs {m.output_delay.tolist()}, inputs {m.input_delay.tolist()} "
               f"({len(tried)} neighbours tried by likelihood)")
-    return Selected(best, best.bic(), tuple(tried), reason, tuple(failures), changed=best is not ref)
+    return Selected(best, best.bic(), tuple(tried), reason, tuple(failures), changed=best is not ref,
+                    neighbours={d: cost for start, d, cost in runs if start is best})
 
 
-def dead_times_located(problem: FitProblem, ref: Refinement, *, policy: SearchPolicy = SearchPolicy()) -> bool:
+def dead_times_located(problem: FitProblem, ref: Refinement, *, policy: SearchPolicy = SearchPolicy(),
+                       known: dict[tuple[tuple[int, ...], tuple[int, ...]], float] | None = None) -> bool:
     """Whether the likelihood locates each of ``ref``'s dead times to the sample: with every one of them
     in turn a sample shorter, ``ref`` refitted warm (``delay_budget`` evaluations, at its weights, its
     poles free) costs more than ``delay_lr_margin`` more (a likelihood-ratio test at 1 %). False where
@@ -415,7 +426,9 @@ def dead_times_located(problem: FitProblem, ref: Refinement, *, policy: SearchPo
     damped pair) read as one is not: there a state trades for a sample of it and the cost barely moves
     (measured: shorter by a sample cost at most 2.4 more where a model without dead times then won by
     BIC, 9.5 to 490 more on 37 of 40 fleet units and the benchmark's 7 s / 3 s sensor delays, where it
-    never did). The caller scans the orders without dead times only where this is False.
+    never did). The caller scans the orders without dead times only where this is False. ``known``: the
+    costs of such trials already run from ``ref`` at its weights (:attr:`Selected.neighbours` of the walk
+    that chose it), by dead times; they are not run again.
     """
     m = ref.model
     if not (m.output_delay.any() or m.input_delay.any()):
@@ -425,9 +438,16 @@ def dead_times_located(problem: FitProblem, ref: Refinement, *, policy: SearchPo
         for i in np.flatnonzero(delays):
             d = [m.output_delay.copy(), m.input_delay.copy()]
             d[side][i] -= 1
-            trial = _try_fit(weighted, m.replace(output_delay_s=d[0] * m.dt, input_delay_s=d[1] * m.dt), [],
-                             "a dead time a sample shorter", budget=policy.delay_budget)
-            if trial is None or trial.cost < ref.own_cost + policy.delay_lr_margin:
+            key = (tuple(d[0].tolist()), tuple(d[1].tolist()))
+            if known is not None and key in known:
+                cost = known[key]
+            else:
+                trial = _try_fit(weighted, m.replace(output_delay_s=d[0] * m.dt, input_delay_s=d[1] * m.dt), [],
+                                 "a dead time a sample shorter", budget=policy.delay_budget)
+                if trial is None:
+                    return False
+                cost = trial.cost
+            if cost < ref.own_cost + policy.delay_lr_margin:
                 return False
     return True
 
