@@ -304,6 +304,18 @@ class Simulator:
             out[..., s0: s0 + k] = x[..., s0: s0 + k] @ start.T
         return out
 
+    def whiten_in_place(self, x: NDArray[np.float64], a: int) -> None:
+        """:meth:`whiten` written into ``x`` itself (a fresh array of the caller's, or a view of one):
+        the same numbers, without the copies."""
+        if self.white is None or self.white[a].size <= 1:
+            return
+        c, (start, _) = self.white[a], self._white_start[a]
+        k = c.size - 1
+        for s0, s1 in zip(self.fit_starts[:-1], self.fit_starts[1:]):
+            head = x[..., s0: s0 + k] @ start.T        # from the unfiltered rows, before they are overwritten
+            x[..., s0:s1] = signal.lfilter(c, [1.0], x[..., s0:s1], axis=-1)
+            x[..., s0: s0 + k] = head
+
     def tail_cost(self, scale: NDArray[np.float64]) -> float:
         """The settled tails' sum of squares about their means, weighted by ``scale`` (n_exp, p): the
         constant the compressed rows leave out of a weighted cost."""
@@ -463,7 +475,6 @@ class Simulator:
 
     def linear(self, th) -> list[NDArray[np.float64]]:
         """Per output a, ``d model_a / d theta[lin_cols[a]]`` transposed: (len(lin_cols[a]), fitted rows)."""
-        p = self.lay.p
         X = self._basis(th, derivatives=False)
         _, br, _, bp = self._vectors(th)
         M = np.empty((X.shape[0], self.n_lin_modal, self.n_rows))
@@ -480,10 +491,18 @@ class Simulator:
             M[:, self.p_pos] = 2 * w.real
             M[:, self.p_pos + 1] = -2 * w.imag
         M = self.fitted(M)
-        out = [self.whiten(M[min(a, M.shape[0] - 1), self.lin_rows[a]], a) for a in range(p)]
-        if self.mask is not None:
-            out = [x * m for x, m in zip(out, self.mask)]
-        return [np.vstack([x, c]) for x, c in zip(out, self.const)]
+        out = []
+        for a, rows in enumerate(self.lin_rows):
+            # each output's rows of the modal block, whitened and masked in place, above its constant columns
+            Phi = np.empty((rows.size + self.const[a].shape[0], M.shape[-1]))
+            modal = Phi[: rows.size]
+            np.take(M[min(a, M.shape[0] - 1)], rows, axis=0, out=modal)
+            self.whiten_in_place(modal, a)
+            if self.mask is not None:
+                modal *= self.mask[a]
+            Phi[rows.size:] = self.const[a]
+            out.append(Phi)
+        return out
 
     def nonlinear(self, th, cols: NDArray[np.int64]) -> NDArray[np.float64]:
         """``d model / d theta[cols]`` for modal columns ``cols`` (poles, input vectors): (len(cols), p, rows)."""
@@ -503,7 +522,8 @@ class Simulator:
             if x0:
                 self._x0_columns(G, cr.T, self.r_seq, self.r_x0, None)
             if self._real_b[cols].any():  # single-channel modes have no free input-vector entry
-                G[self._vector_index[1]] = cr.T[:, None, :, None] * X[:, self.r_seq].transpose(1, 2, 0, 3)
+                for r, jb in enumerate(self._vector_index[1]):        # a mode's entries are consecutive rows
+                    G.multiply(jb, cr.T[r][None, :, None], X[:, self.r_seq[r]].transpose(1, 0, 2))
         if po.size:
             rate = -np.exp(lay.clamp(th[po]))
             zp = np.exp(rate + 1j * th[po + 1])
@@ -520,9 +540,10 @@ class Simulator:
                 cx = cp.T[:, None, :, None] * (X[:, self.p_seq] + 1j * X[:, self.p_seq + 1]).transpose(1, 2, 0, 3)
                 G[self._vector_index[3][0]] = 2 * cx.real
                 G[self._vector_index[3][1]] = -2 * cx.imag
-        out = self.fitted(G.rows)
+        out = self.fitted(G.rows)                      # a fresh array: whitened in place
         if self.white is not None:
-            out = np.stack([self.whiten(out[:, a], a) for a in range(p)], axis=1)
+            for a in range(p):
+                self.whiten_in_place(out[:, a], a)
         return out if self.mask is None else out * self.mask[None]
 
     def _x0_columns(self, G, c, seq, off, pair) -> None:
@@ -598,6 +619,15 @@ class _Rows:
         self.pos = np.full(n_params, -1, dtype=np.int64)
         self.pos[cols] = np.arange(len(cols))
         self.rows = np.zeros((len(cols), *shape))
+
+    def multiply(self, idx: NDArray[np.int64], x: NDArray, y: NDArray) -> None:
+        """``self[idx] = x * y``, the product written straight into the rows where ``idx`` holds
+        consecutive ones (no temporary the size of those rows)."""
+        pos = self.pos[idx].ravel()
+        if pos.size and pos[0] >= 0 and np.all(np.diff(pos) == 1):
+            np.multiply(x, y, out=self.rows[pos[0]: pos[-1] + 1].reshape(np.shape(idx) + self.rows.shape[1:]))
+        else:
+            self[idx] = x * y
 
     def __setitem__(self, idx, value) -> None:
         pos = self.pos[idx]
