@@ -537,9 +537,10 @@ class Simulator:
             G[po] = 2 * ((rate * lay.inside(th[po]))[:, None, None] * dp).real
             G[po + 1] = -2 * dp.imag
             if self._pair_b[cols].any():
-                cx = cp.T[:, None, :, None] * (X[:, self.p_seq] + 1j * X[:, self.p_seq + 1]).transpose(1, 2, 0, 3)
-                G[self._vector_index[3][0]] = 2 * cx.real
-                G[self._vector_index[3][1]] = -2 * cx.imag
+                for r, (jr, ji) in enumerate(zip(*self._vector_index[3])):
+                    cx = cp.T[r][None, :, None] * (X[:, self.p_seq[r]] + 1j * X[:, self.p_seq[r] + 1]).transpose(1, 0, 2)
+                    G.multiply(jr, 2, cx.real)
+                    G.multiply(ji, -2, cx.imag)
         out = self.fitted(G.rows)                      # a fresh array: whitened in place
         if self.white is not None:
             for a in range(p):
@@ -620,14 +621,17 @@ class _Rows:
         self.pos[cols] = np.arange(len(cols))
         self.rows = np.zeros((len(cols), *shape))
 
-    def multiply(self, idx: NDArray[np.int64], x: NDArray, y: NDArray) -> None:
-        """``self[idx] = x * y``, the product written straight into the rows where ``idx`` holds
-        consecutive ones (no temporary the size of those rows)."""
-        pos = self.pos[idx].ravel()
-        if pos.size and pos[0] >= 0 and np.all(np.diff(pos) == 1):
-            np.multiply(x, y, out=self.rows[pos[0]: pos[-1] + 1].reshape(np.shape(idx) + self.rows.shape[1:]))
-        else:
-            self[idx] = x * y
+    def multiply(self, idx: NDArray[np.int64], x: NDArray | float, y: NDArray) -> None:
+        """``self[idx] = x * y`` for parameters ``idx`` (1-D) along the first axis of ``y`` (``x`` broadcasts
+        against each of its rows): each run of them that holds consecutive rows is multiplied straight
+        into those rows (a mode's input vector, less the entry that fixes its scale: one or two runs), with
+        no temporary the size of the rows."""
+        pos = self.pos[idx]
+        keep = np.flatnonzero(pos >= 0)
+        breaks = np.flatnonzero((np.diff(keep) != 1) | (np.diff(pos[keep]) != 1)) + 1
+        for run in np.split(keep, breaks) if keep.size else []:
+            k0, k1 = int(run[0]), int(run[-1]) + 1
+            np.multiply(x, y[k0:k1], out=self.rows[pos[k0]: pos[k0] + k1 - k0])
 
     def __setitem__(self, idx, value) -> None:
         pos = self.pos[idx]
