@@ -187,11 +187,14 @@ def _client(scheduler: str | None, workers: int):
     # 64 KiB, which returns every freed array to the OS and makes the numerical work of each unit
     # page-fault its way through fresh memory (measured 1.6x slower)
     environ = {"OMP_NUM_THREADS": 1, "OPENBLAS_NUM_THREADS": 1, "MKL_NUM_THREADS": 1}
-    # the workers' statistical profiler samples every running task's stack: not wanted here
+    # the workers' statistical profiler samples every running task's stack: not wanted here. The cluster's
+    # logs are silenced up to ERROR: at shutdown a worker may still heartbeat to the closed scheduler and log
+    # that as an ERROR with two tracebacks (seen on a 1000-unit run), where a unit's failure and a lost
+    # worker are the fleet's own rows and progress line
     with dask.config.set({"distributed.nanny.pre-spawn-environ": environ,
                           "distributed.worker.profile.enabled": False}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR)
+                               silence_logs=logging.CRITICAL)
     return Client(cluster), cluster
 
 
