@@ -586,8 +586,9 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
     from zero, and the lower BIC kept; not where the likelihood locates every dead time the walk kept to the
     sample (:func:`~erakit.search.dead_times_located`). On step and pulse tests a fast mode beside the dead
     times is tried as a sample of dead time (:func:`~erakit.search.fold_fast_mode`). ``inherited``: the
-    structure in ``o`` is an earlier search's choice, not the user's (the summary says so). Returns the realization of the chosen order, the refinement (None where none
-    improved on ERA) and notes for the warnings.
+    structure in ``o`` is an earlier search's choice, not the user's (the summary says so). Returns the
+    realization of the chosen order, the refinement (None where none improved on ERA) and notes for the
+    warnings.
     """
     policy = o.policy
     # pairs grown where the residuals are free decays (impulse tests): under steps and operating

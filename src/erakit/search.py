@@ -6,7 +6,9 @@ the records, the fitted domain and the weights, with ``fit``, ``weighted``, ``ex
 ``extend_channels`` and ``response_swing``), so it can be tested on a stub problem:
 
 - :func:`scan_orders`: refined models of the orders at and above ERA's, compared by BIC;
-- :func:`walk_dead_times`: every dead time settled by likelihood, one sample at a time;
+- :func:`walk_dead_times`: every dead time settled by likelihood, one sample at a time, and
+  :func:`dead_times_located`, whether the likelihood locates them to the sample (else a slow start
+  may be reading as one: the caller scans the orders without them);
 - :func:`grow_channels`: a transfer-function-matrix model (poles of its own per channel)
   grown by BIC, and :func:`compete_channels`, which lets it compete with the shared modes;
 - :func:`fit_noise_model`: the innovations form (a noise model, fitted by prediction error)
@@ -39,8 +41,7 @@ from .reduction import channel_model
 from .refine import FitProblem, Growth, Refinement
 
 __all__ = ["SearchPolicy", "Selected", "absorbed_dead_times", "compete_channels", "dead_times_located",
-           "fit_noise_model", "fold_fast_mode",
-           "grow_channels", "scan_orders", "walk_dead_times"]
+           "fit_noise_model", "fold_fast_mode", "grow_channels", "scan_orders", "walk_dead_times"]
 
 
 @dataclass(frozen=True)
