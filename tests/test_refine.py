@@ -88,7 +88,8 @@ def test_measurement_noise_steps_take_the_deficit_path(plant_d):
 
 def _simulator_case(raw, general, delays=True, white=None):
     """Two records of a 2x2 model with a real mode, a pair, D and dead times (step or random inputs;
-    ``general="mixed"``: one of each); ``white``: each output's whitening filter."""
+    ``general="mixed"``: one of each; ``"staircase"``: both inputs moving a few times from a first sample
+    off zero, beside a step); ``white``: each output's whitening filter."""
     from erakit._modal import layout_from
     from erakit._simulator import Simulator
 
@@ -102,6 +103,9 @@ def _simulator_case(raw, general, delays=True, white=None):
     steps = [np.outer(np.arange(n) >= 10, [1.0, 0]), np.outer(np.arange(n - 20) >= 5, [0, 2.0])]
     if general == "mixed":
         us = [rng.standard_normal((n, 2)), steps[1]]
+    elif general == "staircase":      # piecewise constant: each change at its channel's dead time
+        k = np.arange(n)[:, None]
+        us = [0.5 + (k >= 15) * [1.0, 0.0] + (k >= 40) * [-2.0, 1.5] + (k >= 70) * [0.5, -1.0], steps[1]]
     elif general:
         us = [rng.standard_normal((n, 2)), rng.standard_normal((n - 20, 2))]
     else:
@@ -114,7 +118,7 @@ def _simulator_case(raw, general, delays=True, white=None):
 
 
 @pytest.mark.parametrize("raw", [True, False])
-@pytest.mark.parametrize("general", [True, False, "mixed"])
+@pytest.mark.parametrize("general", [True, False, "mixed", "staircase"])
 @pytest.mark.parametrize("delays", [True, False])
 def test_simulator_reproduces_the_model_and_its_jacobian(raw, general, delays):
     sim, th = _simulator_case(raw, general, delays)
