@@ -408,3 +408,17 @@ def test_the_glitch_check_finds_what_every_window_would():
         assert np.flatnonzero(got.measured == 0).tolist() == want
         seen += len(want)
     assert seen > 50          # the cases hold spikes to find
+
+
+def test_a_record_keeps_its_own_arrays_and_leaves_the_callers_writable():
+    """An Experiment is frozen, not the arrays it was built from: the caller may still write theirs, and
+    the record does not change when they do."""
+    t = np.arange(100.0)
+    u = np.where(t >= 10, 1.0, 0.0)[:, None]
+    y = 0.1 * np.cumsum(u, axis=0)
+    e = Experiment(t, u, y)
+    assert y.flags.writeable and u.flags.writeable and t.flags.writeable
+    assert not (e.y.flags.writeable or e.u.flags.writeable or e.time.flags.writeable)
+    y[50] = 99.0
+    u[50] = 99.0
+    assert e.y[50, 0] == pytest.approx(4.1) and e.u[50, 0] == 1.0

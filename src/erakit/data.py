@@ -95,6 +95,7 @@ class Experiment:
     def __init__(self, time: ArrayLike, u: ArrayLike, y: ArrayLike, *,
                  inputs: Sequence[str] | None = None, outputs: Sequence[str] | None = None,
                  source: str = "data", notes: Sequence[str] = (), missing: ArrayLike | None = None) -> None:
+        given = (time, u, y)
         t = np.ravel(np.asarray(time, dtype=float))
         u = as_matrix(u, f"{source}: inputs", shape=(t.size, None))
         try:
@@ -141,6 +142,9 @@ class Experiment:
             k = int(np.argmax(np.abs(dts - dt)))
             raise DataError(f"{source}: time is not uniformly sampled (step {dts[k]:g} s at row {k + 2} "
                             f"against a typical {dt:g} s); resample the record to a fixed sample time")
+        # the record's own arrays, frozen below: np.asarray hands back the caller's own (or a view of a
+        # DataFrame's), which stay theirs to write
+        t, u, y = (a if a.flags.owndata and not any(a is g for g in given) else a.copy() for a in (t, u, y))
         object.__setattr__(self, "time", t)
         object.__setattr__(self, "u", u)
         object.__setattr__(self, "y", y)
