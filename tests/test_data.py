@@ -410,6 +410,43 @@ def test_the_glitch_check_finds_what_every_window_would():
     assert seen > 50          # the cases hold spikes to find
 
 
+def test_resolution_is_the_step_a_quantized_signal_reads_in():
+    """A logger's rounding: the step found on grids offset from zero, where the changes are single steps
+    without spread (their noise level alone is zero) and the noise level is then at least the rounding's
+    (a uniform error over one step); unrounded readings have no step and keep their noise level."""
+    from erakit._numerics import diff_noise_std, measurement_std, resolution
+
+    rng = np.random.default_rng(0)
+    y = np.cumsum(rng.normal(0, 0.01, (2000, 2)), axis=0) + np.linspace(0, 5, 2000)[:, None]
+    assert np.all(resolution(y) == 0)
+    np.testing.assert_array_equal(measurement_std(y), diff_noise_std(y))
+    step = np.array([0.1, 25.0])
+    yq = np.round(y * [1, 250] / step) * step + [8.0, 3000.0]
+    np.testing.assert_allclose(resolution(yq), step, rtol=1e-9)
+    np.testing.assert_allclose(resolution(yq.T, axis=1), step, rtol=1e-9)
+    assert np.all(diff_noise_std(yq) == 0)
+    np.testing.assert_allclose(measurement_std(yq), step / np.sqrt(12), rtol=1e-9)
+    # one change off the grid, smaller than the step (two records' boundary): still the step
+    yq[1000:, 0] += 0.0371
+    assert resolution(yq)[0] == pytest.approx(0.1)
+    assert resolution(np.r_[np.zeros(50), np.ones(50)]) == 0       # one change is no grid
+
+
+def test_a_quantized_record_is_not_refused_for_spikes_but_a_spike_in_it_is():
+    """Outputs rounded to 100 steps over their range with noise below that: a slow rise reads in single
+    steps (no spread at all), which is no reason to call every change a spike; a reading 100 steps out of
+    its neighbours still is one."""
+    from erakit.benchmark import simulate_step_tests
+
+    e = simulate_step_tests(noise="measurement", level=0.005, seed=0, operating_point=([40.0, 50.0], [8.0, 3000.0]))[0]
+    step = np.ptp(e.y, axis=0) / 100
+    y = np.round(e.y / step) * step
+    assert analyze_experiment(Experiment(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs)).kind == "step"
+    y[700, 1] += 100 * step[1]
+    with pytest.raises(DataError, match=r"output 'power' has 1 spike\(s\).*row 702"):
+        analyze_experiment(Experiment(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs))
+
+
 def test_a_record_keeps_its_own_arrays_and_leaves_the_callers_writable():
     """An Experiment is frozen, not the arrays it was built from: the caller may still write theirs, and
     the record does not change when they do."""

@@ -606,3 +606,27 @@ def test_a_fast_mode_beside_a_dead_time_is_taken_for_the_sample_it_stands_for():
         truth = FitProblem(Records.analyze(tests), "raw").fit(plant)
         assert ident.model.n_states == 2 and abs(ident.model.output_delay[0] - 25) <= 3
         assert ident.refinement.bic() <= truth.bic() + tol
+
+
+def test_step_tests_read_in_coarse_steps_are_identified_as_the_data_allow():
+    """Outputs rounded to 30 steps over their range, the noise below that (a slow response reads in single
+    steps, a settled output holds one value, so every noise level measured from the changes is zero): the
+    records are identified, not refused as spikes; ERA's noise floor counts the rounding the settled tails
+    do not show (without it 75 singular values stood above it and the search began at 40 states); the step
+    fit is within 2 points of the output-error fit started from the true plant on the same records, and the
+    warnings name the resolution."""
+    from erakit.data import Records
+    from erakit.refine import FitProblem
+
+    tests = simulate_step_tests(noise="measurement", level=0.005, seed=2, operating_point=([40.0, 50.0], [8.0, 3000.0]))
+    step = np.max([np.ptp(e.y, axis=0) for e in tests], axis=0) / 30
+    rounded = [Experiment(e.time, e.u, np.round(e.y / step) * step, inputs=e.inputs, outputs=e.outputs,
+                          source=e.source) for e in tests]
+    ident = identify(rounded)
+    truth = cooling_plant(dt=1.0)
+    yardstick = FitProblem(Records.analyze(rounded), "raw").fit(truth, budget=100).model
+    assert ident.model.n_states <= 8
+    assert step_fit(ident.model, truth).min() >= step_fit(yardstick, truth).min() - 2.0
+    said = " ".join(ident.warnings)
+    assert f"superheat reads in steps of {step[0]:.3g}" in said and f"power reads in steps of {step[1]:.3g}" in said
+    assert "or a settled reading in steps of" in said

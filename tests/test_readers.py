@@ -441,6 +441,20 @@ def test_a_logger_glitch_is_left_out_and_said(tests, clean_score, tmp_path):
     assert load_csv(paths[0], **IO).missing.sum() == 2
 
 
+def test_a_rounding_logger_loses_no_samples_as_glitches(tmp_path):
+    """A logger that rounds (100 steps over each output's range, the noise below a step: a slow rise reads in
+    single steps, their changes without spread): no sample is taken for a glitch and left out, and the model
+    is the rounded arrays' (read from the file or not)."""
+    recs = simulate_step_tests(noise="measurement", level=0.005, seed=3)
+    step = np.max([np.ptp(e.y, axis=0) for e in recs], axis=0) / 100
+    rounded = [Experiment(e.time, e.u, np.round(e.y / step) * step, inputs=e.inputs, outputs=e.outputs,
+                          source=e.source) for e in recs]
+    exps, said = _segments(_files(tmp_path, rounded))
+    assert not [w for w in said if "glitch" in w]
+    assert all(e.missing is None for e in exps)
+    assert abs(_score(exps) - _score(rounded)) < 0.1
+
+
 @pytest.mark.parametrize("change", ["ends", "begins"])
 def test_a_local_clock_through_daylight_saving_time_is_named(tests, tmp_path, change):
     """Local timestamps without a zone repeat an hour when daylight saving time ends (refused: the order is

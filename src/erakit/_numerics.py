@@ -1,7 +1,9 @@
 """Numerical helpers shared by the estimators: robust noise levels, least squares, the solver.
 
 - :func:`robust_std` and :func:`diff_noise_std`: noise levels that outliers (a step, a
-  pulse, what is left of a response) do not inflate;
+  pulse, what is left of a response) do not inflate; :func:`resolution`,
+  :func:`coarse_resolution` and :func:`measurement_std`: a logger's reading step, where it is
+  coarser than the noise, and the noise level it floors;
 - :func:`least_squares_rows`: the linear solve of every refinement evaluation;
 - :func:`levenberg_marquardt`: the compact solver of the refinement;
 - :func:`inverse_normal`: the square root of the asymptotic covariance.
@@ -19,8 +21,8 @@ from scipy.linalg import solve_triangular
 
 from ._progress import tick
 
-__all__ = ["MAD_TO_STD", "diff_noise_std", "inverse_normal", "least_squares_rows", "levenberg_marquardt",
-           "reached", "robust_std"]
+__all__ = ["MAD_TO_STD", "coarse_resolution", "diff_noise_std", "inverse_normal", "least_squares_rows",
+           "levenberg_marquardt", "measurement_std", "reached", "resolution", "robust_std"]
 
 #: The median absolute deviation of Gaussian noise times this is its standard deviation.
 MAD_TO_STD = 1.4826
@@ -40,6 +42,65 @@ def diff_noise_std(x: ArrayLike, axis: int = 0) -> NDArray[np.float64]:
     median, so neither counts as noise.
     """
     return robust_std(np.diff(np.asarray(x, dtype=float), axis=axis), axis=axis) / math.sqrt(2)
+
+
+#: A signal reads on a grid where this share of its nonzero sample-to-sample changes are whole multiples
+#: of the smallest (a few off it: a record's boundary in a concatenation, a sample filled in): unrounded
+#: readings put about 0.2 % there by chance.
+GRID_SHARE = 0.9
+
+
+def resolution(x: ArrayLike, axis: int = 0) -> NDArray[np.float64]:
+    """The step a quantized signal reads in along ``axis`` (a logger's resolution, a sensor's least count):
+    the smallest of its nonzero sample-to-sample changes (of the three smallest, the first) of which
+    ``GRID_SHARE`` of them are whole multiples (within 0.1 %); 0 where the readings are on no such grid or
+    change fewer than 10 times."""
+    a = np.moveaxis(np.asarray(x, dtype=float), axis, 0)
+    flat = a.reshape(a.shape[0], -1)
+    # the first changes decide unrounded readings at once (the noise level is asked for at every fit);
+    # where they lie on a grid, all of them are checked
+    head = np.diff(flat[: PREFIX + 1], axis=0)
+    out = np.zeros(flat.shape[1])
+    for c in range(flat.shape[1]):
+        step = _grid_step(head[:, c])
+        out[c] = step if step == 0 or flat.shape[0] <= PREFIX + 1 else _grid_step(np.diff(flat[:, c]))
+    return out.reshape(a.shape[1:])
+
+
+#: :func:`resolution` checks this many changes first.
+PREFIX = 512
+
+
+def _grid_step(d: NDArray[np.float64]) -> float:
+    """The grid step of changes ``d`` (:func:`resolution`), 0 where none."""
+    nz = np.abs(d[d != 0])
+    if nz.size < 10:
+        return 0.0
+    # a change off the grid (a boundary between records, a filled-in sample) may be the smallest
+    for q in np.unique(np.partition(nz, 2)[:3]):
+        for part in (nz[:32], nz):          # a few first: unrounded readings fail there
+            k = part / q
+            if np.count_nonzero(np.abs(k - np.round(k)) <= 1e-3) < GRID_SHARE * part.size:
+                break
+        else:
+            return float(q)
+    return 0.0
+
+
+def coarse_resolution(x: ArrayLike, axis: int = 0) -> NDArray[np.float64]:
+    """The :func:`resolution` of a signal that reads in steps coarser than its noise (its changes spread
+    less than a uniform rounding over one step, :func:`diff_noise_std` below the step over sqrt 12); 0
+    elsewhere. There a slow response reads in single steps and mostly holds, and the noise level of its
+    changes is zero or too small; finer steps leave the noise measurable as it is."""
+    step = resolution(x, axis=axis)
+    return np.where(diff_noise_std(x, axis=axis) < step / math.sqrt(12), step, 0.0)
+
+
+def measurement_std(x: ArrayLike, axis: int = 0) -> NDArray[np.float64]:
+    """The error of a reading along ``axis``: :func:`diff_noise_std`, at least the rounding error of a
+    quantized signal (its :func:`resolution` over sqrt 12, a uniform error over one step), which it is below
+    only where the steps are coarser than the noise (:func:`coarse_resolution`)."""
+    return np.maximum(diff_noise_std(x, axis=axis), resolution(x, axis=axis) / math.sqrt(12))
 
 
 def reached(flags: NDArray[np.bool_], k: int) -> NDArray[np.bool_]:

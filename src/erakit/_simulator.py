@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from scipy import linalg, signal
 
 from ._modal import Layout, modes
-from ._numerics import diff_noise_std, inverse_normal, least_squares_rows, levenberg_marquardt, reached
+from ._numerics import inverse_normal, least_squares_rows, levenberg_marquardt, measurement_std, reached
 
 __all__ = ["Response", "SETTLE_TOL", "Simulator", "alike", "ar_covariance", "ar_start", "input_changes", "linear_columns",
            "parameter_covariance", "pooled_weights", "project", "record_rms", "rest_states", "row_weights",
@@ -700,9 +700,9 @@ def start_states(sim: Simulator, theta: NDArray[np.float64], steps: int = 3) -> 
     steps in the initial states alone (the outputs are linear in them once the output vectors are
     solved), so that the solver starts where the records' starts are explained."""
     cols = sim.x0_base + np.arange(sim.lay.n_x0)
+    w = 1.0 / np.maximum(measurement_std(np.concatenate(sim.measured_rows(sim.Y), axis=1), axis=1), 1e-300)
     for _ in range(steps):
         th, _, _, r = project(sim, theta)
-        w = 1.0 / np.maximum(diff_noise_std(np.concatenate(sim.measured_rows(sim.Y), axis=1), axis=1), 1e-300)
         G = sim.nonlinear(th, cols) * w[None, :, None]                         # d model / d x0, (n_x0, p, rows)
         step = np.linalg.lstsq(G.reshape(cols.size, -1).T, (r * w[:, None]).ravel(), rcond=None)[0]
         theta = th.copy()

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._numerics import MAD_TO_STD, diff_noise_std, robust_std
+from ._numerics import MAD_TO_STD, coarse_resolution, diff_noise_std, measurement_std, robust_std
 from ._tables import MAX_VALUE
 from ._validation import as_matrix, check_names, write_atomic
 from .exceptions import DataError, ExcitationError, ParameterError
@@ -741,7 +741,9 @@ def _glitches(u: NDArray[np.float64], ys: NDArray[np.float64]) -> list[tuple[int
         d = np.diff(y)
         d = d[d != 0] if np.count_nonzero(d) >= 8 else d  # the noise where the sensor is live (not clipped, held)
         level = MAD_TO_STD * float(np.median(np.abs(d - np.median(d))))
-        limit = SPIKE_FACTOR * max(level, 1e-12 * float(np.max(np.abs(y))))
+        # a quantized reading whose noise is below its resolution changes by single steps (a slow rise: no
+        # spread at all): a spike stands that many steps out
+        limit = SPIKE_FACTOR * max(level, float(coarse_resolution(y)), 1e-12 * float(np.max(np.abs(y))))
         # a spike stands dev > limit out of the median of its six neighbours, which agree within dev / 4: so
         # it differs from each next sample by more than 3/4 limit. Only such samples are tested (a long
         # record's windows are never all formed: the reader's memory and time stay those of the data)
@@ -946,8 +948,11 @@ def rest_drift(y: NDArray[np.float64], start: int,
     rest = y[:start]
     t = np.arange(start) - (start - 1) / 2
     drift = np.abs((t @ (rest - rest.mean(axis=0))) / (t @ t)) * start
-    limit = 6 * diff_noise_std(y, axis=0) / np.sqrt(start / 12)
-    return drift, limit if colour is None else limit * np.asarray(colour, float)
+    limit = 6 * measurement_std(y, axis=0) / np.sqrt(start / 12)
+    limit = limit if colour is None else limit * np.asarray(colour, float)
+    # a quantized reading that flips by one step within the rest fits a drift of up to 1.5 steps: under two
+    # steps no drift shows at the logger's resolution
+    return drift, np.maximum(limit, 2 * coarse_resolution(y, axis=0))
 
 
 #: A test's rest period is checked for a drift from this many samples on (fewer tell too little).
@@ -1091,7 +1096,7 @@ def _step_at_first_sample(exp: Experiment) -> TestInfo | None:
     if nonzero.size != 1 or exp.n_samples < 10:
         return None
     y = exp.y
-    noise = diff_noise_std(y, axis=0)
+    noise = measurement_std(y, axis=0)
     swing = np.max(np.abs(y - y[0]), axis=0)
     # the outputs must move clearly away from their first sample (a response, not noise)
     if not np.any(swing > 10 * noise + 1e-12 * np.maximum(np.abs(y[0]), 1e-300)):
@@ -1183,7 +1188,7 @@ def _impulse_baseline(y: NDArray[np.float64], start: int, y_rest: NDArray[np.flo
     tail = y[N - max(N // 5, 1):]
     if tail.shape[0] < 10 or N - tail.shape[0] <= start:
         return y_rest
-    noise = diff_noise_std(tail, axis=0)
+    noise = measurement_std(tail, axis=0)
     t_mean = tail.mean(axis=0)
     # the tail must be noise only (its spread no larger than the sample-to-sample noise
     # says) and agree with the pre-pulse mean

@@ -13,7 +13,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from ._numerics import diff_noise_std
+from ._numerics import coarse_resolution, measurement_std, resolution
 from .data import Experiment, Records, TestInfo, rest_moving
 from .era import EraResult
 from .markov import MarkovEstimate
@@ -36,8 +36,13 @@ def identification_warnings(model: StateSpaceModel, res: EraResult, est: MarkovE
     """
     general = all(i.kind == "general" for i in records.tests)
     out = _model_warnings(model, res, est, records.longest * model.dt if general else None, slowest_mode)
+    coarse = _coarse_resolution(records)
+    for k, step in coarse.items():
+        out.append(f"{model.outputs[k]} reads in steps of {step:.3g} (the logger's or sensor's resolution), coarser "
+                   f"than its noise: its rounding, up to {step / 2:.3g}, is in the residuals, and a settled reading "
+                   "holds one value; log it with more digits where the logger allows")
     for e, i in records:
-        out += _record_warnings(model, e, i)
+        out += _record_warnings(model, e, i, coarse)
     out += _gain_warnings(model, records)
     for j, share in feedback_inputs(records) if feedback is None else feedback:
         head = (f"{model.inputs[j]} follows the past outputs ({100 * share:.0f} % of its variance beyond what "
@@ -153,7 +158,18 @@ def _model_warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate,
     return out
 
 
-def _record_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo) -> list[str]:
+def _coarse_resolution(records: Records) -> dict[int, float]:
+    """The outputs that read in steps coarser than their noise in some record (their sample-to-sample changes
+    spread less than a uniform rounding over one step would): output index -> the step."""
+    out: dict[int, float] = {}
+    for e, _ in records:
+        step = coarse_resolution(e.y, axis=0)
+        for k in np.flatnonzero(step):
+            out[int(k)] = max(out.get(int(k), 0.0), float(step[k]))
+    return out
+
+
+def _record_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo, coarse: dict[int, float]) -> list[str]:
     out = []
     rested = i.at_rest and not i.at_first_sample   # otherwise the operating point is estimated
     if rested and i.start < 10:
@@ -163,15 +179,24 @@ def _record_warnings(model: StateSpaceModel, e: Experiment, i: TestInfo) -> list
         out.append(f"{e.source}: the step acts from the first sample, so no rest was recorded; its level before "
                    "the step is taken as 0 for the input and as the first sample for the outputs")
     y = e.y
-    noise = diff_noise_std(y, axis=0)
+    noise = measurement_std(y, axis=0)
     # a fitted noise autoregression: a slow disturbance drifts further than its changes suggest
     colour = noise_colour(model.provenance.get("noise_autoregression"), y.shape[1])
     for k, name in enumerate(e.outputs):
         col = y[:, k]
-        at_edge = max(np.sum(col == col.max()), np.sum(col == col.min()))
+        # read in steps, a noisy output settled near its extreme visits that level less often than the next
+        # one in (the tail of its noise), where a clipped one piles up there
+        step = float(resolution(col))
+        at_edge = 0
+        for edge, inward in ((col.max(), -step), (col.min(), step)):
+            count = int(np.sum(col == edge))
+            if not step or count > np.sum(np.abs(col - edge - inward) < step / 2):
+                at_edge = max(at_edge, count)
         if at_edge >= max(5, 0.05 * col.size) and np.ptp(col) > 0:
+            # read in coarse steps, a settled output holds its last one as a clipped one would
+            settled = f", or a settled reading in steps of {coarse[k]:.3g}" if k in coarse else ""
             out.append(f"{e.source}: {name} sits at its extreme value for {at_edge} samples: saturation or "
-                       "clipping; keep the test inside the sensor's and the plant's range")
+                       f"clipping{settled}; keep the test inside the sensor's and the plant's range")
     if i.kind == "step":
         out += _step_warnings(model, e, i, noise, colour)
     if rested:

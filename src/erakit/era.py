@@ -20,7 +20,7 @@ chosen from the singular values against a measured noise floor
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -117,7 +117,8 @@ def default_hankel_size(h: NDArray[np.float64], noise_std: NDArray[np.float64] |
 def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: int | None = None,
         cols: int | None = None, svd: str = "auto", max_order: int | None = None, dt: float = 1.0,
         inputs: Sequence[str] | None = None, outputs: Sequence[str] | None = None,
-        provenance: Mapping[str, Any] | None = None, svd_cache: SvdCache | None = None) -> EraResult:
+        provenance: Mapping[str, Any] | None = None, svd_cache: SvdCache | None = None,
+        rounding_std: ArrayLike | None = None) -> EraResult:
     """Identify a discrete state-space model from Markov parameters by ERA.
 
     Parameters
@@ -145,6 +146,10 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
     svd_cache : SvdCache, optional
         Share the Hankel SVD with other realizations of the same Markov parameters (an
         order scan); see :class:`erakit.hankel.SvdCache`.
+    rounding_std : array_like, shape (p, q), optional
+        The rounding error of quantized outputs in each Markov parameter (default: the
+        estimate's ``rounding_std``): the noise floor is at least that of white noise of this
+        size, since a settled tail read at a coarse resolution shows no noise at all.
 
     Returns
     -------
@@ -178,6 +183,7 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
         est = markov
         h = est.h
         dt, inputs, outputs, u0, y0, noise = est.dt, est.inputs, est.outputs, est.u0, est.y0, est.noise_std
+        rounding_std = est.rounding_std if rounding_std is None else rounding_std
     else:
         try:
             h = np.asarray(markov, dtype=float)
@@ -197,6 +203,8 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
     check_choice(svd, "svd", ("auto", "dense", "randomized"))
     if noise is None:
         noise = markov_noise_std(h)
+        if rounding_std is not None:     # a quantized record's tail reads no noise (see rounding_std)
+            noise = np.maximum(noise, np.asarray(rounding_std, dtype=float).reshape(p, q))
     # units must not choose the order: the SVD sees every output and input at a comparable size
     # (h_s = Sy^-1 h Su); the realization is scaled back (B = B_s Su^-1, C = Sy C_s)
     raw, (sy, su) = h, _channel_scales(h)
@@ -231,11 +239,28 @@ def era(markov: MarkovEstimate | ArrayLike, *, order: int | str = "auto", rows: 
     sv = hankel_svd(h, rows, cols, min(k_full, AUTO_FIRST) if auto else k_full, method=svd, cache=svd_cache)
     # the floor is what the automatic choice needs; a given order skips its bootstrap
     floor = hankel_noise_floor(h, rows, cols) if auto else float("nan")
+    rounded = False
+    if auto and rounding_std is not None:
+        # quantized outputs: their settled tails read one value, and the rounding of the responses before
+        # shows nowhere in the tail: white noise of its size bounds the floor from below
+        std = np.asarray(rounding_std, dtype=float).reshape(p, q) / sy[:, None] * su[None, :]
+        white = np.random.default_rng(0).standard_normal(h.shape) * std[None]
+        floor = max(floor, hankel_noise_floor(white, rows, cols, tail=1.0))
+        rounded = bool(np.any(std > markov_noise_std(h)))
     choice = select_order(sv.spectrum, noise_floor=floor, max_order=want,
                           order=None if auto else int(order))
     if auto and sv.s.size < k_full and choice.order > sv.s.size - 5:
         sv = hankel_svd(h, rows, cols, k_full, method=svd, cache=svd_cache)
         choice = select_order(sv.spectrum, noise_floor=floor, max_order=want)
+    if rounded and choice.rule == "noise-floor" and choice.gap_order < choice.order:
+        # where the rounding is more than the tail's noise it is no white noise either: a response read in a
+        # few steps rounds in step with itself, and its harmonics stand above any white floor as modes would.
+        # The largest gap starts the search, whose scan tries the next orders (climbing on as far as on general
+        # records buys the rounding's structure: the hammer tests of benchmarks/quantized.py in 50 steps took
+        # 20 states so, against 10 from the gap's 8 and the truth's 8)
+        choice = replace(choice, order=choice.gap_order, rule="largest-gap", reason=(
+            f"{choice.reason}; the outputs read in steps coarser than their noise, whose rounding is no white noise: "
+            f"order {choice.gap_order} by the largest gap"))
     n = choice.order
     if sv.s[n - 1] <= 1e-14 * sv.s[0]:
         raise RealizationError(f"singular value s_{n} of H(0) is zero: the data support at most "
@@ -315,8 +340,10 @@ def era_step_deficit(est: MarkovEstimate, deficit: NDArray[np.float64], *, order
     """
     g = np.array(deficit, dtype=float)
     g[0] = 0.0
+    # a step response's rounding is the differenced one's over sqrt 2 (uniform over a step, not a difference)
+    rounding = None if est.rounding_std is None else est.rounding_std / np.sqrt(2)
     res = era(g, order=order, svd=svd, max_order=max_order, dt=est.dt, inputs=est.inputs, outputs=est.outputs,
-              provenance={**(provenance or {}), "markov": "step deficit"}, svd_cache=svd_cache)
+              provenance={**(provenance or {}), "markov": "step deficit"}, svd_cache=svd_cache, rounding_std=rounding)
     m = res.model
     n = m.n_states
     try:

@@ -24,7 +24,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from ._numerics import diff_noise_std, robust_std
+from ._numerics import coarse_resolution, diff_noise_std, measurement_std, robust_std
 from .data import Experiment, TestInfo, analyze_experiment
 from .exceptions import DataError, ExcitationError
 
@@ -53,6 +53,11 @@ class MarkovEstimate:
         ``"step"``, ``"impulse"`` or ``"step+impulse"``.
     tests : tuple of (source, TestInfo)
         The tests used, in input order.
+    rounding_std : ndarray, shape (p, q), or None
+        Where an output reads in steps (a logger's resolution) coarser than its noise: the
+        standard deviation its rounding adds to each Markov parameter (None where no output
+        is quantized so). A settled tail then reads one value, and the noise measured there
+        misses it.
     """
 
     h: NDArray[np.float64]
@@ -64,6 +69,7 @@ class MarkovEstimate:
     noise_std: NDArray[np.float64]
     method: str
     tests: tuple[tuple[str, TestInfo], ...]
+    rounding_std: NDArray[np.float64] | None = None
 
     @property
     def n_samples(self) -> int:
@@ -133,23 +139,30 @@ def markov_from_experiments(experiments: Sequence[Experiment],
             d = np.diff(s, axis=0, prepend=0.0)
         else:
             d = s
-        per_input[j].append((d, info.amplitude[j]))
+        # an output read in steps coarser than its noise (its changes spread less than a uniform rounding over
+        # one step): its rounding in each d, differenced for a step; the tail of h reads exact zeros there, no
+        # noise at all. Finer steps leave the noise measurable, and its measure as it is
+        rounding = coarse_resolution(e.y, axis=0) / math.sqrt(6 if info.kind == "step" else 12)
+        per_input[j].append((d, info.amplitude[j], rounding))
         kinds.add(info.kind)
     missing = [ref.inputs[j] for j in range(q) if not per_input[j]]
     if missing:
         raise ExcitationError(f"no test moves input(s) {', '.join(missing)}; add a step or impulse test "
                               "for each input")
-    L = min(d.shape[0] for col in per_input for d, _ in col)
+    L = min(d.shape[0] for col in per_input for d, _, _ in col)
     h = np.zeros((L, p, q))
+    floor = np.zeros((p, q))
     for j, col in enumerate(per_input):
         # least squares over repeated tests: sum a_i d_i / sum a_i^2 (d_i = a_i h + noise)
-        num = sum(a * d[:L] for d, a in col)
-        h[:, :, j] = num / sum(a * a for _, a in col)
+        num = sum(a * d[:L] for d, a, _ in col)
+        total = sum(a * a for _, a, _ in col)
+        h[:, :, j] = num / total
+        floor[:, j] = np.sqrt(sum(a * a * r ** 2 for _, a, r in col)) / total
     u0 = np.mean([i.u0 for i in infos], axis=0)
     y0 = np.mean([i.y0 for i in infos], axis=0)
     method = "+".join(k for k in ("step", "impulse") if k in kinds)
-    return MarkovEstimate(h, ref.dt, ref.inputs, ref.outputs, u0, y0, markov_noise_std(h), method,
-                          tuple((e.source, i) for e, i in zip(experiments, infos)))
+    return MarkovEstimate(h, ref.dt, ref.inputs, ref.outputs, u0, y0, np.maximum(markov_noise_std(h), floor), method,
+                          tuple((e.source, i) for e, i in zip(experiments, infos)), floor if floor.any() else None)
 
 
 def step_deficit(est: MarkovEstimate, experiments: Sequence[Experiment]) -> NDArray[np.float64]:
@@ -209,7 +222,7 @@ def _fopdt_delay(s: NDArray[np.float64], max_delay: int, noise: float | None = N
     L = s.size
     tail = max(5, L // 10)
     s_inf = s[-tail:].mean()
-    noise = float(diff_noise_std(s)) if noise is None else float(noise)
+    noise = float(measurement_std(s)) if noise is None else float(noise)
     if abs(s_inf) < 8 * noise / math.sqrt(tail) + 1e-300 or abs(s_inf) < 4 * noise:
         return float("nan")
     frac = s / s_inf

@@ -46,7 +46,9 @@ class OrderChoice:
     order : int
         The order used.
     rule : str
-        ``"user"`` (given explicitly) or ``"noise-floor"``.
+        ``"user"`` (given explicitly), ``"noise-floor"``, or ``"largest-gap"`` (outputs read in
+        steps coarser than their noise, whose rounding stands above any white floor:
+        :func:`~erakit.era.era`).
     reason : str
         A sentence a user can check against the singular-value plot.
     noise_floor : float

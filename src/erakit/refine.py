@@ -42,7 +42,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy import signal
 
 from ._modal import R_MAX, R_MIN, Layout, dc_gain, fixed_entries, layout_from, markov, to_model
-from ._numerics import diff_noise_std, inverse_normal, levenberg_marquardt
+from ._numerics import diff_noise_std, inverse_normal, levenberg_marquardt, measurement_std, resolution
 from ._predictor import Predictor
 from ._simulator import (SETTLE_TOL, Simulator, alike, ar_covariance, ar_start, parameter_covariance, pooled_weights,
                          project, record_rms, rest_states, row_weights, settled_tails, solve, start_states, weigh)
@@ -783,8 +783,10 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
         # first-pass weights: each output's noise std from its sample-to-sample changes (robust,
         # the steps themselves are outliers to the median); equal where that shows no noise
         heads = sim.measured_rows(sim.Y)
-        est = diff_noise_std(np.concatenate(heads, axis=1), axis=1)
-        per_record = np.array([diff_noise_std(y, axis=1) for y in heads])
+        # the rounding of a quantized output is its sensor's, the same in every record
+        rounding = resolution(np.concatenate(heads, axis=1), axis=1) / np.sqrt(12)
+        est = np.maximum(diff_noise_std(np.concatenate(heads, axis=1), axis=1), rounding)
+        per_record = np.array([np.maximum(diff_noise_std(y, axis=1), rounding) for y in heads])
         pooled = alike(per_record, HOMOGENEOUS)
         scale0 = np.where(pooled, np.where(est > 0, est, 1.0), np.where(per_record > 0, per_record, 1.0))
     theta, n_eval, redo = theta0, 0, 0
@@ -837,7 +839,7 @@ def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, g
             gain = _basis_change(start, to_model(th, lay0, start)) @ np.asarray(gain, dtype=float)
         y0 = np.array([i.y0 for i in recs.tests]).ravel()
         start = Refinement(to_model(th, lay0, start), np.nan, np.nan, "raw", np.ones(start.n_outputs), np.zeros(0),
-                           y0.reshape(n_exp, -1), 0, 0, diff_noise_std(np.vstack(ys).T, axis=1), False,
+                           y0.reshape(n_exp, -1), 0, 0, measurement_std(np.vstack(ys).T, axis=1), False,
                            np.ones((n_exp, start.n_outputs)), np.ones((n_exp, start.n_outputs)),
                            np.concatenate([th, y0]), lay0, (), np.zeros((0, 0)), np.zeros((0, 0)))
     model = start.model
