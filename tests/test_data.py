@@ -184,6 +184,10 @@ def test_a_white_dither_beside_a_step_moves_where_the_outputs_answer_it():
         y = plant.simulate(dithered, deviation=True) + 0.01 * rng.standard_normal((800, 2))
         info = analyze_experiment(Experiment(t, dithered + [40, 55], y + [8, 3000]))
         assert (info.kind, info.moving_inputs) == ("general", (0, 1))
+        # the inputs hold within the dither until the step: a record that may start at rest (identify weighs
+        # that against an initial state estimated), its rest the samples before the step (it was 1 sample)
+        assert info.at_rest and info.start == 200
+        np.testing.assert_allclose(info.u0, [40.0, 55.0 + wiggle[:200].mean()])
         y = plant.simulate(u, deviation=True) + 0.01 * rng.standard_normal((800, 2))   # the same wiggle, unseen
         info = analyze_experiment(Experiment(t, dithered + [40, 55], y + [8, 3000]))
         assert (info.kind, info.moving_inputs, info.start) == ("step", (0,), 200)
@@ -201,6 +205,40 @@ def test_step_tests_whose_held_inputs_are_logged_with_sensor_noise_stay_step_tes
             noisy = Experiment(e.time, e.u + rng.normal(size=e.u.shape) * [0.02, 0.05], e.y)
             info = analyze_experiment(noisy)
             assert (info.kind, info.moving_inputs, info.start) == ("step", (k,), 50)
+
+
+def test_a_test_applies_its_levels_where_its_inputs_are_read_back_noisily():
+    # a step or pulse test's held inputs are its levels (their sensor noise drives nothing); a commanded
+    # input is used as logged, the same array, and so is a general record's
+    from erakit.benchmark import simulate_impulse_tests, simulate_random_binary_test, simulate_step_tests
+    from erakit.data import Records
+
+    rng = np.random.default_rng(100)    # the sensor noise of the test above: a step test on every seed
+    e = simulate_step_tests(noise="measurement", level=0.02)[0]
+    info = analyze_experiment(e)
+    assert info.applied_inputs(e) is e.u and "sensor noise" not in info.describe(e)
+    noisy = Experiment(e.time, e.u + rng.normal(size=e.u.shape) * [0.02, 0.05], e.y, inputs=e.inputs)
+    info = analyze_experiment(noisy)
+    applied = info.applied_inputs(noisy)
+    np.testing.assert_allclose(applied[:50], np.tile(info.u0, (50, 1)))
+    np.testing.assert_allclose(applied[50:], np.tile(info.u0 + [info.amplitude[0], 0.0], (len(e.time) - 50, 1)))
+    assert abs(info.amplitude[0] - 2.0) < 0.01 and "std valve 0.02" in info.describe(noisy)
+    # a pulse: its samples as logged, the rest level elsewhere
+    p = simulate_impulse_tests(noise="measurement", level=0.02)[0]
+    noisy = Experiment(p.time, p.u + rng.normal(size=p.u.shape) * 0.01, p.y)
+    info = analyze_experiment(noisy)
+    applied = info.applied_inputs(noisy)
+    pulse = slice(info.start, info.start + info.span)
+    assert info.kind == "impulse" and info.span >= 1
+    np.testing.assert_array_equal(applied[pulse, 0], noisy.u[pulse, 0])
+    outside = np.ones(len(p.time), bool)
+    outside[pulse] = False
+    np.testing.assert_allclose(applied[outside], np.tile(info.u0, (outside.sum(), 1)))
+    records = Records.analyze([noisy, e])
+    assert records.applied().experiments[1] is e
+    np.testing.assert_array_equal(records.input_deviations()[0], applied - info.u0)
+    general = simulate_random_binary_test()
+    assert analyze_experiment(general).applied_inputs(general) is general.u
 
 
 def test_an_input_a_loop_moves_at_every_sample_is_no_pulse_test():

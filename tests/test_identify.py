@@ -286,6 +286,53 @@ def test_a_record_that_starts_mid_sequence_is_identified_as_well_as_one_from_res
 
 
 
+def test_step_tests_on_actuators_that_jitter_are_identified_from_their_rest():
+    # the benchmark's step tests with both actuators jittering by 5 % of the step about their level (logged
+    # as applied): where the outputs answer the jitter a test is a general record; it rests until the step
+    # (its inputs within their jitter), and was read as one that starts mid-excitation (its rest 1 sample,
+    # initial states estimated: step fits 68 % and -460 % on these seeds; on such records the truth-started
+    # output-error fit itself drops from 94 % to 57 % with the initial states free)
+    from erakit import analyze_experiment
+
+    plant = cooling_plant(dt=1.0)
+    amps = np.array([2.0, 5.0])
+    scale = np.max(np.abs(plant.dc_gain() * amps), axis=1)
+    for seed in (1, 3):
+        rng = np.random.default_rng(seed)
+        records = []
+        for j in range(2):
+            u = np.tile(plant.u0, (1500, 1))
+            u[50:, j] += amps[j]
+            u += 0.05 * amps * rng.standard_normal(u.shape)
+            y = plant.simulate(u) + 0.02 * scale * rng.standard_normal((1500, 2))
+            records.append(Experiment(np.arange(1500.0), u, y, inputs=plant.inputs, outputs=plant.outputs))
+        infos = [analyze_experiment(e) for e in records]
+        assert "general" in [i.kind for i in infos] and all(i.at_rest and i.start == 50 for i in infos)
+        assert step_fit(identify(records).model, plant).min() >= 90.0
+
+
+def test_step_tests_whose_inputs_are_read_back_noisily_are_fitted_on_their_steps():
+    # the benchmark's step tests with both inputs logged by noisy position sensors (5 % of the step; the
+    # plant saw clean steps): fitted on the logged inputs, the model was driven by their noise (the errors
+    # coloured, a slow mode, initial states estimated for tests from rest: -295 % on this seed); the tests'
+    # levels are the inputs, and the summary says so
+    plant = cooling_plant(dt=1.0)
+    amps = np.array([2.0, 5.0])
+    scale = np.max(np.abs(plant.dc_gain() * amps), axis=1)
+    rng = np.random.default_rng(1)
+    records = []
+    for j in range(2):
+        u = np.tile(plant.u0, (1500, 1))
+        u[50:, j] += amps[j]
+        y = plant.simulate(u) + 0.02 * scale * rng.standard_normal((1500, 2))
+        records.append(Experiment(np.arange(1500.0), u + 0.05 * amps * rng.standard_normal(u.shape), y,
+                                  inputs=plant.inputs, outputs=plant.outputs))
+    ident = identify(records)
+    assert [i.kind for i in ident.tests] == ["step", "step"]
+    assert step_fit(ident.model, plant).min() >= 90.0
+    assert "sensor noise the outputs do not answer" in ident.summary()
+
+
 def test_the_search_never_keeps_a_mode_slower_than_the_record_allows():
     from erakit.benchmark import simulate_random_binary_test
 

@@ -676,6 +676,8 @@ class TestInfo:
         where its inputs hold and its outputs are steady first). A general record that does not
         may start anywhere: its operating point (here the means, a starting value) and its initial
         state are estimated.
+    span : int
+        Samples the pulse of an impulse test takes (0 for the other kinds).
     """
 
     __test__ = False  # not a pytest test class, despite the name
@@ -688,6 +690,24 @@ class TestInfo:
     amplitude: NDArray[np.float64]
     at_first_sample: bool = False
     at_rest: bool = True
+    span: int = 0
+
+    def applied_inputs(self, exp: Experiment) -> NDArray[np.float64]:
+        """The inputs the test applied to the plant: for a step or pulse test, the rest level ``u0``
+        but for the move it read (the level after the step; the pulse's samples as logged), since the
+        variations of a held input are sensor noise the outputs do not answer (:func:`analyze_experiment`;
+        fitted as inputs, they drive the model with noise); for a general record, the inputs as logged.
+        The logged inputs themselves where they differ from those by rounding only."""
+        if self.kind == "general":
+            return exp.u
+        u = np.tile(self.u0, (exp.n_samples, 1))
+        j = self.moving_inputs[0]
+        if self.kind == "step":
+            u[self.start:, j] += self.amplitude[j]
+        else:
+            u[self.start: self.start + self.span, j] = exp.u[self.start: self.start + self.span, j]
+        off = np.abs(u - exp.u).max(initial=0.0)
+        return exp.u if off <= 1e-9 * max(1.0, float(np.abs(exp.u).max(initial=0.0))) else u
 
     def describe(self, exp: Experiment, *, notes: bool = False) -> str:
         """One sentence, e.g. ``"step of +2 on valve at t = 50 s"``; with ``notes``, how the record
@@ -706,6 +726,12 @@ class TestInfo:
         if self.at_first_sample:
             text += (f" (at the first sample: the level before it taken as 0 for {exp.inputs[j]} and as the first "
                      "sample for the outputs)")
+        applied = self.applied_inputs(exp)
+        if applied is not exp.u:
+            noise = ", ".join(f"{exp.inputs[k]} {float(robust_std(exp.u[:, k] - applied[:, k])):.3g}"
+                              for k in range(exp.u.shape[1]) if np.any(exp.u[:, k] != applied[:, k]))
+            text += (f" (the inputs' variations about it, std {noise}: sensor noise the outputs do not answer, "
+                     "so the fit takes the test's levels as its inputs)")
         return text
 
 
@@ -882,6 +908,9 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
     # held inputs where the record is otherwise a step or pulse test on that input and they do not drive the
     # outputs; else excitations, and the record a general one
     promoted = [k for k in doubtful if kind is None or _drives_outputs(exp, k, np.array(moving))]
+    # the rest period ends where an input first leaves its noise: a dither or a jitter that drives the
+    # outputs makes the record a general one, not one that starts mid-excitation
+    rest_end = start
     if promoted:
         first[promoted] = [doubtful[k] for k in promoted]
         moving = tuple(int(j) for j in np.nonzero(first < N)[0])
@@ -897,11 +926,17 @@ def analyze_experiment(exp: Experiment) -> TestInfo:
         if kind:
             amplitude[j] = kind[1]
             y0 = y0 if kind[0] == "step" else _impulse_baseline(exp.y, start, y0)
-            return TestInfo(kind[0], moving, start, u0, y0, amplitude)
+            return TestInfo(kind[0], moving, start, u0, y0, amplitude, span=kind[2])
     if _at_rest(exp.y, start) and _at_rest(exp.u, start):
         # outputs and inputs steady over the first samples (a smooth excitation under way drifts within its
         # tolerance there and is no rest)
         return TestInfo("general", moving, start, u0, y0, amplitude, at_rest=True)
+    if rest_end > start and _at_rest(exp.u, rest_end):
+        # the inputs hold within their white variations until one steps or swings: the record may start at
+        # rest with a dither or an actuator's jitter on (the outputs answer it, so they wander): taken as at
+        # rest, which identify weighs against an initial state estimated
+        return TestInfo("general", moving, rest_end, exp.u[:rest_end].mean(axis=0),
+                        exp.y[:rest_end].mean(axis=0), amplitude, at_rest=True)
     # starts mid-excitation: the operating point is estimated with the initial state (the means start it)
     return TestInfo("general", moving, start, exp.u.mean(axis=0), exp.y.mean(axis=0), amplitude, at_rest=False)
 
@@ -1160,8 +1195,19 @@ class Records:
         return max(e.n_samples for e in self.experiments)
 
     def input_deviations(self) -> list[NDArray[np.float64]]:
-        """Each record's inputs less its test's operating point, ``u - u0``."""
-        return [e.u - i.u0 for e, i in self]
+        """Each record's inputs its test applied (:meth:`TestInfo.applied_inputs`) less its operating
+        point, ``u - u0``."""
+        return [i.applied_inputs(e) - i.u0 for e, i in self]
+
+    def applied(self) -> Records:
+        """The records with the inputs their tests applied (:meth:`TestInfo.applied_inputs`): the same
+        experiments where those are the logged ones."""
+        exps = []
+        for e, i in self:
+            u = i.applied_inputs(e)
+            exps.append(e if u is e.u else Experiment(e.time, u, e.y, inputs=e.inputs, outputs=e.outputs,
+                                                      source=e.source, notes=e.notes, missing=e.missing))
+        return Records(tuple(exps), self.tests)
 
     def outputs(self) -> list[NDArray[np.float64]]:
         """Each record's outputs as measured."""

@@ -426,7 +426,7 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
     # the residuals of the fit: each record from its fitted level, and from its estimated state where the
     # fit estimated one (as the fits above)
     ref = refinement
-    resid = residual_tests(model, records.experiments,
+    resid = residual_tests(model, records.applied().experiments,
                            [(i.u0, ref.y0[k] if ref is not None else i.y0) for k, i in enumerate(records.tests)],
                            domain=ref.domain if ref is not None else "raw",
                            whitening=ref.whitening if ref is not None else None,
@@ -668,6 +668,7 @@ def _record_simulation(model: StateSpaceModel, e: Experiment, i: TestInfo, ref: 
     """The model's outputs on record ``k`` it was built from: from rest at its fitted operating point,
     or, where its initial state was estimated, from that state (least squares, as :func:`compare`)."""
     y0 = ref.y0[k] if ref is not None else i.y0
+    e = Records((e,), (i,)).applied().experiments[0]     # what the fit took as the inputs
     if ref is not None and ref.initial_states:
         return compare(model.replace(u0=i.u0, y0=y0), e).simulated
     return model.simulate(e.u - i.u0, deviation=True) + y0
@@ -979,7 +980,7 @@ def _held_out_simulation(model: StateSpaceModel, e: Experiment, vi: TestInfo) ->
     from a random binary record is scored from rest there otherwise, and far off)."""
     if vi.kind == "general" or not vi.at_rest:
         return compare(model, e).simulated
-    return model.simulate(e.u - vi.u0, deviation=True) + vi.y0
+    return model.simulate(vi.applied_inputs(e) - vi.u0, deviation=True) + vi.y0
 
 
 def _extent(h: NDArray[np.float64], energy: float = 0.999) -> int:
