@@ -333,6 +333,21 @@ def test_step_tests_whose_inputs_are_read_back_noisily_are_fitted_on_their_steps
     assert "sensor noise the outputs do not answer" in ident.summary()
 
 
+def test_an_operating_record_beside_step_tests_does_not_cost_them_their_rest():
+    # step tests from rest and a random binary record that starts mid-sequence: only the latter's initial
+    # state is estimated (every record's was: the step tests' then traded with the slow modes, 4 states and
+    # a step fit of 89.0 % on this seed, against 97.3 % from the step tests alone)
+    from erakit.benchmark import simulate_random_binary_test
+
+    plant = cooling_plant(dt=1.0)
+    steps = simulate_step_tests(noise="measurement", level=0.02, seed=2)
+    mid = simulate_random_binary_test(seed=2, n_samples=3000, dt=1.0, level=0.02).part(1000, 2500)
+    ident = identify(steps + [mid])
+    assert ident.refinement.states_estimated == (False, False, True)
+    assert "the initial state of each record that does not start at rest" in ident.summary()
+    assert step_fit(ident.model, plant).min() >= step_fit(identify(steps).model, plant).min() - 1.0
+
+
 def test_the_search_never_keeps_a_mode_slower_than_the_record_allows():
     from erakit.benchmark import simulate_random_binary_test
 

@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -358,6 +360,41 @@ def test_records_that_start_anywhere_are_fitted_exactly_with_their_initial_state
     np.testing.assert_allclose(np.sort(np.abs(with_x0.model.poles())), np.sort(np.abs(m.poles())), atol=1e-9)
     # BIC counts the initial states: one per real mode and two per pair, per record
     assert with_x0.parameters_per_output().sum() == without.parameters_per_output().sum() + 2 * 3
+
+
+def test_a_record_at_rest_beside_one_that_starts_anywhere_keeps_its_rest():
+    # a step test from rest beside an operating record that starts mid-excitation: only the latter's
+    # initial state is a parameter (freed, the step test's trades with the slow modes); the fit is exact
+    # on noise-free records and counts the one record's states
+    from erakit.data import Records
+    from erakit.refine import FitProblem
+
+    A = np.array([[0.9, 0, 0], [0, 0.8, -0.3], [0, 0.3, 0.8]])
+    m = StateSpaceModel(A, [[1.0, 0.5], [0.4, -0.2], [0.1, 0.3]], [[1.0, 0.5, -0.3], [0.2, 1.0, 0.7]],
+                        np.zeros((2, 2)), dt=1.0)
+    rng = np.random.default_rng(1)
+    step = np.zeros((300, 2))
+    step[30:, 0] = 1.0
+    u = rng.standard_normal((250, 2))
+    exps = [Experiment(np.arange(300.0), step, m.simulate(step) + [1, -2]),
+            Experiment(np.arange(250.0), u, m.simulate(u, x0=5 * rng.standard_normal(3)) + [1, -2])]
+    records = Records.analyze(exps)
+    assert [i.at_rest for i in records.tests] == [True, False]
+    held = FitProblem(records, "raw", initial_states=True)
+    assert held.held_states() == (True, False)
+    fit = held.fit(m)
+    assert fit.states_estimated == (False, True) and fit.residual_rms.max() < 1e-9
+    freed_tests = tuple(replace(i, at_rest=False) for i in records.tests)
+    freed = FitProblem(Records(exps, freed_tests), "raw", initial_states=True).fit(m)
+    assert freed.states_estimated == (True, True)
+    assert freed.parameters_per_output().sum() == fit.parameters_per_output().sum() + 3
+    # the held record's state is zero, exactly (the last entries: one real mode and a pair per record)
+    np.testing.assert_array_equal(fit.parameters[-6:-3], 0.0)
+    assert np.all(fit.parameters[-3:] != 0)
+    # a step test whose rest drifts (the plant still settling from elsewhere) is not held: its state is fitted
+    moved = [Experiment(np.arange(300.0), step, m.simulate(step, x0=[0.5, 0.0, 0.0]) + [1, -2]), exps[1]]
+    settling = FitProblem(Records.analyze(moved), "raw", initial_states=True)
+    assert settling.held_states() == () and settling.fit(m).residual_rms.max() < 1e-9
 
 
 def test_records_with_their_own_noise_levels_are_weighed_apart():

@@ -13,7 +13,8 @@ starting model (read block by block from ``A``'s coupling) stay zero and are not
 The parameter vector is ``[modes..., free D entries (row-major), offsets (experiment-major; raw
 records only), drifts (experiment-major, with ``trend``), initial states]``. The initial states, where records may start anywhere (``initial_states``), are
 per record the modal state at its first sample: one real number per real mode, a complex one (two)
-per pair, so a mode's free response in a record is ``x0 z^k``.
+per pair, so a mode's free response in a record is ``x0 z^k``. A record that starts at rest beside
+one that does not keeps its block at zero, fixed (``x0_held``): it is no parameter.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ class Layout:
     initial_states: bool = False
     trend: bool = False          # a linear drift per record and output beside its offset
     r_min: float = R_MIN         # the slowest pole parameter (see clamp): records bound how slow a mode is seen
+    x0_held: tuple[bool, ...] = ()   # per record, its initial state held at rest (zero) where the others' are free
 
     def clamp(self, r: Any) -> Any:
         """The pole parameter's usable range (a number or an array): above ``R_MAX`` (6) the pole is at
@@ -83,6 +85,16 @@ class Layout:
         """Initial-state parameters: per record, one per real mode and two per pair."""
         return self.n_exp * sum(1 if k == "real" else 2 for k in self.kinds) if self.initial_states else 0
 
+    @property
+    def x0_records(self) -> int:
+        """Records whose initial states are parameters."""
+        return self.n_exp - sum(self.x0_held) if self.initial_states else 0
+
+    def x0_free(self) -> NDArray[np.bool_]:
+        """Which of the ``n_x0`` initial-state entries are parameters (not those of the held records)."""
+        held = np.zeros(self.n_exp, bool) if not self.x0_held else np.asarray(self.x0_held, bool)
+        return np.repeat(~held, self.n_x0 // max(self.n_exp, 1))
+
     def x0_offsets(self) -> NDArray[np.int64]:
         """Where each mode's initial state sits in record 0's block (a pair takes two entries)."""
         return np.cumsum([0] + [1 if k == "real" else 2 for k in self.kinds])[:-1].astype(np.int64)
@@ -94,7 +106,7 @@ class Layout:
         k = self.d_mask.sum(axis=1) + self.n_exp * (2 if self.trend else 1)
         for kind, o, i in zip(self.kinds, self.outs, self.ins):
             w = 1 if kind == "real" else 2
-            k[int(np.argmax(o))] += w * (1 + int(o.sum()) + int(i.sum()) - 1 + (self.n_exp if self.initial_states else 0))
+            k[int(np.argmax(o))] += w * (1 + int(o.sum()) + int(i.sum()) - 1 + self.x0_records)
         return k.astype(np.int64)
 
     def with_mode(self, kind: str, outs: NDArray[np.bool_], ins: NDArray[np.bool_]) -> Layout:
@@ -103,7 +115,7 @@ class Layout:
         size = 1 + self.p + self.q if kind == "real" else 2 + 2 * self.p + 2 * self.q
         return Layout(self.kinds + (kind,), self.offsets + (self.n_modal,), self.n_modal + size,
                       self.d_mask, self.p, self.q, self.n_exp, np.vstack([self.outs, outs]),
-                      np.vstack([self.ins, ins]), self.initial_states, self.trend, self.r_min)
+                      np.vstack([self.ins, ins]), self.initial_states, self.trend, self.r_min, self.x0_held)
 
 
 def modal_blocks(model: StateSpaceModel):
@@ -129,7 +141,7 @@ def modal_blocks(model: StateSpaceModel):
 
 
 def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int, initial_states: bool = False,
-                trend: bool = False, r_min: float = R_MIN, fitted: bool = False
+                trend: bool = False, r_min: float = R_MIN, fitted: bool = False, x0_held: tuple[bool, ...] = ()
                 ) -> tuple[Layout, NDArray[np.float64], NDArray[np.bool_]]:
     """The layout of ``model`` (modes slowest first), its modal parameters and D entries, and which
     of those are fixed (outside a mode's channels, or the entry that fixes a mode's scale). A pole
@@ -183,7 +195,7 @@ def layout_from(model: StateSpaceModel, free_d: NDArray[np.bool_], n_exp: int, i
     theta += list(model.D[free_d])
     lay = Layout(tuple(kinds), tuple(offsets), pos, free_d, p, q, n_exp,
                  np.array(outs, dtype=bool).reshape(-1, p), np.array(ins, dtype=bool).reshape(-1, q), initial_states,
-                 trend, r_min)
+                 trend, r_min, tuple(x0_held) if initial_states else ())
     theta = np.array(theta, dtype=float)
     return lay, theta, fixed_entries(theta, lay)
 

@@ -699,7 +699,7 @@ def start_states(sim: Simulator, theta: NDArray[np.float64], steps: int = 3) -> 
     """``theta`` with initial states that fit the records at its poles: from the rest states, Gauss-Newton
     steps in the initial states alone (the outputs are linear in them once the output vectors are
     solved), so that the solver starts where the records' starts are explained."""
-    cols = sim.x0_base + np.arange(sim.lay.n_x0)
+    cols = sim.x0_base + np.flatnonzero(sim.lay.x0_free())
     w = 1.0 / np.maximum(measurement_std(np.concatenate(sim.measured_rows(sim.Y), axis=1), axis=1), 1e-300)
     for _ in range(steps):
         th, _, _, r = project(sim, theta)

@@ -430,7 +430,8 @@ def _identify(experiments: Experiment | Sequence[Experiment], opts: IdentifyOpti
                            [(i.u0, ref.y0[k] if ref is not None else i.y0) for k, i in enumerate(records.tests)],
                            domain=ref.domain if ref is not None else "raw",
                            whitening=ref.whitening if ref is not None else None,
-                           initial_state="estimate" if ref is not None and ref.initial_states else "zero")
+                           initial_state=["estimate" if s else "zero" for s in ref.states_estimated]
+                           if ref is not None else "zero")
     held = tuple(_validation(model, e) for e in validate)
     warnings = tuple(identification_warnings(model, res, est_raw, records, resid, fits, feedback,
                                              opts.policy.slowest_mode) + notes)
@@ -666,10 +667,10 @@ def _select(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gene
 def _record_simulation(model: StateSpaceModel, e: Experiment, i: TestInfo, ref: Refinement | None,
                        k: int) -> NDArray[np.float64]:
     """The model's outputs on record ``k`` it was built from: from rest at its fitted operating point,
-    or, where its initial state was estimated, from that state (least squares, as :func:`compare`)."""
+    or, where the fit estimated its initial state, from that state (least squares, as :func:`compare`)."""
     y0 = ref.y0[k] if ref is not None else i.y0
     e = Records((e,), (i,)).applied().experiments[0]     # what the fit took as the inputs
-    if ref is not None and ref.initial_states:
+    if ref is not None and ref.states_estimated[k]:
         return compare(model.replace(u0=i.u0, y0=y0), e).simulated
     return model.simulate(e.u - i.u0, deviation=True) + y0
 
@@ -797,7 +798,10 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
                            f"{', '.join(memory)}) whitens the output-error plant's errors, fitted with it "
                            f"({white_note})"}))
     what = "an offset and a linear drift per record and output" if chosen.trend else "an offset per record and output"
-    if chosen.initial_states or ref.noise_gain is not None:
+    if not all(ref.states_estimated) and any(ref.states_estimated):
+        what += (", and the initial state of each record that does not start at rest (those that do start from "
+                 "it)")
+    elif chosen.initial_states or ref.noise_gain is not None:
         what += ", and each record's initial state"
     text = f"{what} estimated with the model (detrend {o.detrend}{note})"
     return res, replace(ref, model=ref.model.replace(provenance={**ref.model.provenance, "operating_point": text})), \

@@ -47,7 +47,7 @@ from ._predictor import Predictor
 from ._simulator import (SETTLE_TOL, Simulator, alike, ar_covariance, ar_start, parameter_covariance, pooled_weights,
                          project, record_rms, rest_states, row_weights, settled_tails, solve, start_states, weigh)
 from ._validation import check_choice, check_positive
-from .data import Experiment, Records, TestInfo
+from .data import Experiment, Records, TestInfo, rest_moving
 from .exceptions import ParameterError, RealizationError
 from .markov import markov_noise_std, noise_domain, remove_dead_times
 from .models import StateSpaceModel
@@ -219,8 +219,14 @@ class Refinement:
 
     @property
     def initial_states(self) -> bool:
-        """The records' initial states were estimated with the model."""
+        """The records' initial states were estimated with the model (see :attr:`states_estimated`)."""
         return self._layout.initial_states
+
+    @property
+    def states_estimated(self) -> tuple[bool, ...]:
+        """Per record, whether its initial state was estimated (not held at rest)."""
+        held = self._layout.x0_held or (False,) * self._layout.n_exp
+        return tuple(self._layout.initial_states and not h for h in held)
 
     @property
     def free_feedthrough(self) -> NDArray[np.bool_]:
@@ -395,8 +401,11 @@ class FitProblem:
         Fixed free D entries, whatever the model's dead times: fits that compare dead times
         by cost must have the same parameters.
     initial_states : bool
-        Estimate every record's initial state (raw records only): for records that start
-        anywhere, not at rest.
+        Estimate the records' initial states (raw records only): for records that start anywhere,
+        not at rest. Those of the records that start at rest (:attr:`~erakit.data.TestInfo.at_rest`,
+        a step or pulse test's rest without a drift) stay at rest beside one that does not (a step
+        test beside an operating record: freed, they trade with the slow modes); every record's is
+        estimated where all start at rest (the rest itself is in doubt: a plant still settling).
     trend : bool
         Estimate a linear drift of every record's outputs beside its offset (a plant that drifts
         while it is tested: the drift is not the model's).
@@ -447,6 +456,14 @@ class FitProblem:
                                  "and one filter per output")
         if self.slowest_mode is not None:      # record lengths: zero or negative would bound nothing sensible
             check_positive(self.slowest_mode, "slowest_mode")
+
+    def held_states(self) -> tuple[bool, ...]:
+        """Per record, whether its initial state stays at rest where ``initial_states`` (see the class
+        notes): a record that starts at rest, unless its outputs drift over its rest (the plant still
+        settling: :func:`~erakit.data.rest_moving`); empty where none does or every record would."""
+        rest = tuple(bool(i.at_rest) and not (i.kind != "general" and rest_moving(e.y, i.start)[0].any())
+                     for e, i in self.records)
+        return rest if self.initial_states and any(rest) and not all(rest) else ()
 
     def weighted(self, weights: NDArray[np.float64] | None) -> FitProblem:
         """The same problem with fixed residual weights (None: estimated by each fit)."""
@@ -761,12 +778,13 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
     """
     n_exp, p = len(problem.records), model.n_outputs
     lay, th_modal, fixed_modal = layout_from(model, problem.free_feedthrough(model), n_exp, problem.initial_states,
-                                             problem.trend, problem.r_min, fitted=warm)
+                                             problem.trend, problem.r_min, fitted=warm, x0_held=problem.held_states())
     # offsets cancel in differences; drifts start flat; initial states at rest under the first inputs
     theta0 = np.concatenate([th_modal,
                              np.array([i.y0 for i in problem.records.tests]).ravel() if problem.domain == "raw" else [],
                              np.zeros(lay.n_trend),
-                             rest_states(th_modal, lay, problem.records.input_deviations()) if lay.initial_states else []])
+                             rest_states(th_modal, lay, problem.records.input_deviations()) * lay.x0_free()
+                             if lay.initial_states else []])
     # a long step record's settled tail is one row while the fit's modes decay within it: the window
     # allows the slowest mode to slow by SETTLE_MARGIN; beyond, the fit is redone on a longer window
     sim = problem.simulator(lay, model, settle=lay.slowest_rate(th_modal) / SETTLE_MARGIN)
@@ -774,6 +792,7 @@ def _fit(problem: FitProblem, model: StateSpaceModel, budget: int, covariance: b
         theta0 = start_states(sim, theta0)
     free = np.ones(theta0.size, bool)
     free[: fixed_modal.size] = ~fixed_modal
+    free[sim.x0_base: sim.x0_base + lay.n_x0] = lay.x0_free()      # a held record's state stays at rest
     nonlin = np.flatnonzero(free & ~sim.lin)
     fixed_scale = problem.weights is not None
     if fixed_scale:
@@ -845,7 +864,7 @@ def _fit_innovations(problem: FitProblem, start: Refinement | StateSpaceModel, g
     model = start.model
     p = model.n_outputs
     lay0 = start._layout
-    lay = replace(lay0, initial_states=True, trend=problem.trend or lay0.trend)
+    lay = replace(lay0, initial_states=True, trend=problem.trend or lay0.trend, x0_held=())
     n_lin = lay.n_modal + int(lay.d_mask.sum())
     th_modal = start.parameters[:n_lin]
     n = model.n_states

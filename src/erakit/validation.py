@@ -242,7 +242,8 @@ class ResidualTests:
 def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
                    operating_points: Sequence[tuple[ArrayLike, ArrayLike]] | None = None, *,
                    lags: int = 20, domain: str = "raw",
-                   whitening: Sequence[ArrayLike] | None = None, initial_state: str = "zero") -> ResidualTests:
+                   whitening: Sequence[ArrayLike] | None = None,
+                   initial_state: str | Sequence[str] = "zero") -> ResidualTests:
     """Residual analysis over one or more records (residuals of each record pooled by lag).
 
     The residuals are the simulation errors; for a model with a noise gain (the innovations form)
@@ -255,9 +256,10 @@ def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
     domain : {"raw", "differenced"}
         Test the residuals as they are, or their first differences (when the noise
         is white on the differenced records, e.g. noise on Markov parameters).
-    initial_state : {"zero", "estimate"}
+    initial_state : {"zero", "estimate"} or sequence of them
         Simulate each record from rest, or from its least-squares initial state (:func:`compare`: for
-        records that start anywhere, whose start a simulation from rest would leave in the residuals).
+        records that start anywhere, whose start a simulation from rest would leave in the residuals);
+        one per record where they differ.
     whitening : sequence of array_like, optional
         A noise autoregression per output (the filters ``[1, -a_1, .., -a_k]`` of an output-error
         fit with coloured noise, :attr:`~erakit.refine.Refinement.whitening`): each record's
@@ -265,9 +267,11 @@ def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
     """
     from scipy.stats import chi2
 
-    if initial_state not in ("estimate", "zero"):
-        raise DataError(f"initial_state must be 'estimate' or 'zero'; got {initial_state!r}")
     exps = list(experiments)
+    states = list(initial_state) if isinstance(initial_state, (list, tuple)) else [initial_state] * len(exps)
+    if len(states) != len(exps) or any(s not in ("estimate", "zero") for s in states):
+        raise DataError(f"initial_state must be 'estimate' or 'zero', or one of them per record ({len(exps)}); "
+                        f"got {initial_state!r}")
     ops = operating_points or [(model.u0, model.y0)] * len(exps)
     p, q = model.n_outputs, model.n_inputs
     num_auto = np.zeros((lags + 1, p))
@@ -275,12 +279,12 @@ def residual_tests(model: StateSpaceModel, experiments: Sequence[Experiment],
     ee = np.zeros(p)
     uu = np.zeros(q)
     N = 0
-    for e, (u0, y0) in zip(exps, ops):
+    for e, (u0, y0), state in zip(exps, ops, states):
         du = e.u - np.asarray(u0, dtype=float)
         if model.noise_gain is not None and not model.output_delay.any():
             at = model.replace(u0=u0, y0=y0)
             r = e.y - _predictions(at, e, compare(at, e).x0, 1)
-        elif initial_state == "estimate":
+        elif state == "estimate":
             r = e.y - compare(model.replace(u0=u0, y0=y0), e).simulated
         else:
             r = e.y - (model.simulate(du, deviation=True) + np.asarray(y0, dtype=float))
