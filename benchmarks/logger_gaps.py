@@ -1,4 +1,5 @@
-"""Logger gaps: records that lost rows or cells, read and identified as a user would, against the truth.
+"""Logger gaps and faults: records that lost rows or cells, or whose logger wrote a dropout or held a reading,
+read and identified as a user would, against the truth.
 
 Run: python3 benchmarks/logger_gaps.py [--seeds 5] [--baseline /tmp/base/src]
 
@@ -15,7 +16,11 @@ Cases (the L = 2 % step tests at dt = 1 s, the step at 50 s; a random binary rec
 * ``both``: each test loses 40 rows (120-159), and the speed test's power sensor 30 cells (300-329);
 * ``sporadic``: the random binary record loses 60 single power cells at random (inputs logged);
 * ``long``: the speed test loses 400 rows (300-699), more than a fifth of the record: split, the
-  held part after it dropped (a control: bridging stays within its limit).
+  held part after it dropped (a control: bridging stays within its limit);
+* ``dropout``: the valve test's power reads 0 for 10 samples in its transient (120-129: a logger's
+  communication loss written as 0), and the speed test's for 3 (300-302);
+* ``held``: the logger holds the valve test's last power reading for 40 samples (120-159) and the speed
+  test's superheat reading for 25 (200-224).
 """
 
 from __future__ import annotations
@@ -37,9 +42,14 @@ from erakit.data import load_recordings
 
 warnings.simplefilter("ignore")
 
-def write(e, path, drop=(), blank=(), blank_col=3):
+def write(e, path, drop=(), blank=(), blank_col=3, zero=(), hold=()):
     rows = []
-    for k, r in enumerate(np.column_stack([e.time, e.u, e.y])):
+    values = np.column_stack([e.time, e.u, e.y])
+    for k0, k1, col in hold:         # the logger repeats a reading
+        values[k0:k1, 1 + col] = values[k0 - 1, 1 + col]
+    for k0, k1, col in zero:         # a dropout written as 0
+        values[k0:k1, 1 + col] = 0.0
+    for k, r in enumerate(values):
         if k in drop:
             continue
         cells = [f"{v:.10g}" for v in r]
@@ -59,7 +69,9 @@ else:
     exps = simulate_step_tests(noise="measurement", level=0.02, seed=seed)
     how = {"early": [dict(drop=set(range(80, 140))), {}],
            "both": [dict(drop=set(range(120, 160))), dict(drop=set(range(120, 160)), blank=set(range(300, 330)))],
-           "long": [{}, dict(drop=set(range(300, 700)))]}[case]
+           "long": [{}, dict(drop=set(range(300, 700)))],
+           "dropout": [dict(zero=[(120, 130, 3)]), dict(zero=[(300, 303, 3)])],
+           "held": [dict(hold=[(120, 160, 3)]), dict(hold=[(200, 225, 2)])]}[case]
 paths = []
 for k, (e, h) in enumerate(zip(exps, how)):
     paths.append(folder / f"{case}_{seed}_{k}.csv")
@@ -75,7 +87,7 @@ except ek.ErakitError as exc:
 print(json.dumps({"whole": whole, "gaps": got, "segments": segs}))
 """
 
-CASES = ("early", "both", "sporadic", "long")
+CASES = ("early", "both", "sporadic", "long", "dropout", "held")
 
 
 def run(case: str, seed: int, src: str | None, folder: str) -> dict:

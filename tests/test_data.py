@@ -404,9 +404,10 @@ def test_nan_outputs_name_the_fix():
 
 
 def test_the_glitch_check_finds_what_every_window_would():
-    """The spike test screens candidates (a jump of 3/4 of the limit from both next samples, which the
-    criterion implies) before the six-neighbour windows: on random records with spikes, noise levels,
-    drifts and rounding, load_recording leaves out exactly the samples the windows over every sample find."""
+    """The glitch test screens candidates (runs entered and left by a jump of 3/4 of the limit, which the
+    criterion implies) before the six-neighbour windows: on random records with spikes (some side by side),
+    noise levels, drifts and rounding, load_recording leaves out exactly the samples the windows over every
+    run of up to six samples find."""
     import pandas as pd
 
     from erakit.data import MAD_TO_STD, SPIKE_FACTOR
@@ -420,11 +421,12 @@ def test_the_glitch_check_finds_what_every_window_would():
             d = d[d != 0] if np.count_nonzero(d) >= 8 else d
             limit = SPIKE_FACTOR * max(MAD_TO_STD * float(np.median(np.abs(d - np.median(d)))),
                                        1e-12 * float(np.max(np.abs(y))))
-            win = np.lib.stride_tricks.sliding_window_view(y, 7)
-            nb = np.delete(win, 3, axis=1)
-            dev = np.abs(win[:, 3] - np.median(nb, axis=1))
-            found |= set((np.flatnonzero((dev > limit) & (np.ptp(nb, axis=1) < dev / 4) & ~near_move[3:N - 3]) + 3)
-                         .tolist())
+            for a in range(3, N - 3):
+                for b in range(a + 1, min(a + 7, N - 2)):
+                    nb = np.r_[y[a - 3: a], y[b: b + 3]]
+                    dev = np.min(np.abs(y[a:b] - np.median(nb)))
+                    if dev > limit and np.ptp(nb) < dev / 4 and not near_move[a:b].any():
+                        found |= set(range(a, b))
         return sorted(found)
 
     rng = np.random.default_rng(0)
@@ -437,6 +439,8 @@ def test_the_glitch_check_finds_what_every_window_would():
         if rng.random() < 0.3:
             y = np.round(y, 1)
         k = rng.choice(N - 1, int(rng.integers(0, 4)), replace=False)      # not the last row (a cut-off one)
+        if k.size and rng.random() < 0.3:
+            k = np.unique(np.r_[k, np.minimum(k[0] + np.arange(1, int(rng.integers(2, 5))), N - 2)])   # a burst
         y[k, rng.integers(0, 2, k.size)] += rng.choice([-1, 1], k.size) * rng.uniform(5, 200, k.size) * np.std(y)
         frame = pd.DataFrame({"valve": u, "a": y[:, 0], "b": y[:, 1]}, index=np.arange(N) * 1.0)
         want = every_window(u, y)

@@ -436,9 +436,32 @@ def test_a_logger_glitch_is_left_out_and_said(tests, clean_score, tmp_path):
     assert len(said) == 1 and "output 'power' has 2 glitch(es)" in said[0]
     assert "at t = 700 s (1e+06), t = 1499 s (156): those samples are left out of the fit" in said[0]
     assert np.flatnonzero(exps[0].missing).tolist() == [700, 1499]
-    assert "the outputs of 2 sample(s) not measured (2 glitch(es))" in exps[0].notes[-1]
+    assert "the outputs of 2 sample(s) not measured (2 in glitches or repeats)" in exps[0].notes[-1]
     assert abs(_score(exps) - clean_score) < 1.0
     assert load_csv(paths[0], **IO).missing.sum() == 2
+
+
+@pytest.mark.parametrize("fault", ["dropout", "frozen"])
+def test_a_sensor_dropout_or_a_held_reading_is_left_out_and_said(tests, clean_score, tmp_path, fault):
+    """The power reading drops to 0 for 10 samples in the transient (a logger's communication loss), or the
+    logger holds its last value for 40 samples: load_recording leaves those samples out of the fit, with a
+    warning naming them (an Experiment built with them is refused, the fix named); the model is the clean
+    records'. Before, the dropout went into the fit (a step fit of -311 % with 42 states) and the held
+    reading cost 13 points (10 states)."""
+    e = tests[0]
+    y = e.y.copy()
+    where = np.arange(120, 130) if fault == "dropout" else np.arange(120, 160)
+    y[where, 1] = 0.0 if fault == "dropout" else y[119, 1]
+    faulty = Experiment(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs, source="step_valve")
+    said_fix = r"dropout.*mark those samples missing" if fault == "dropout" else r"frozen .*mark the repeats missing"
+    with pytest.raises(DataError, match=said_fix):
+        analyze_experiment(faulty)
+    exps, said = _segments(_files(tmp_path, [faulty, tests[1]]))
+    assert len(exps) == 2 and len(said) == 1 and "output 'power'" in said[0]
+    named = "has 1 glitch(es)" if fault == "dropout" else f"repeats {y[119, 1]:.6g} for 40 sample(s) from t = 120 s"
+    assert named in said[0] and ("at t = 120-129 s (0, ..)" in said[0] or fault == "frozen")
+    assert np.flatnonzero(exps[0].missing).tolist() == where.tolist()
+    assert abs(_score(exps) - clean_score) < 1.0
 
 
 def test_a_rounding_logger_loses_no_samples_as_glitches(tmp_path):
@@ -453,6 +476,25 @@ def test_a_rounding_logger_loses_no_samples_as_glitches(tmp_path):
     assert not [w for w in said if "glitch" in w]
     assert all(e.missing is None for e in exps)
     assert abs(_score(exps) - _score(rounded)) < 0.1
+
+
+def test_a_rounding_loggers_runs_of_one_reading_are_no_freeze():
+    """A random binary record rounded to 200 steps over its range holds one reading for up to 12 samples
+    wherever the power moves slowly, and repeats follow repeats three times as often as chance: those runs
+    are the rounding's (they were taken for a logger holding its last value and the record refused); the
+    same record with a 40-sample freeze in a live, unrounded reading is still told."""
+    from erakit.benchmark import simulate_random_binary_test
+
+    e = simulate_random_binary_test(level=0.005, seed=1)
+    step = np.ptp(e.y, axis=0) / 200
+    rounded = Experiment(e.time, e.u, np.round(e.y / step) * step, inputs=e.inputs, outputs=e.outputs)
+    same = np.diff(rounded.y[:, 1]) == 0
+    assert 10 <= max(len(r) for r in "".join("x" if v else " " for v in same).split()) < 20
+    analyze_experiment(rounded)                       # no freeze, no refusal
+    y = e.y.copy()
+    y[1000:1040, 1] = y[999, 1]
+    with pytest.raises(DataError, match=r"'power' is frozen at .* \(41 identical samples\)"):
+        analyze_experiment(Experiment(e.time, e.u, y, inputs=e.inputs, outputs=e.outputs))
 
 
 @pytest.mark.parametrize("change", ["ends", "begins"])

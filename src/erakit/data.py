@@ -283,8 +283,8 @@ class Recording:
     source : str
         The file name (or ``"DataFrame"``).
     left_out : tuple of str
-        Those of the ``warnings`` that leave the record whole: a gap bridged, a glitch left out (an
-        isolated spike, a last row cut off), a row written twice dropped.
+        Those of the ``warnings`` that leave the record whole: a gap bridged, a glitch left out (a
+        spike, a sensor's dropout, a last row cut off), a row written twice dropped.
     """
 
     segments: tuple[Experiment, ...]
@@ -530,21 +530,31 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
             notes += (f"starts {str(table.stamps[first].astype('datetime64[s]')).replace('T', ' ')}{table.zone}",)
         if miss.any():      # what a record of these samples holds there (the gaps' outputs are NaN so far)
             vals = np.concatenate([vals[:, :q], _fill_missing(ts, vals[:, q:], miss)], axis=1)
-        # a logger's glitches (an isolated spike, a last row cut off) are no measurement: left out, said
+        # a logger's glitches (a spike, a dropout, a last row cut off) are no measurement: left out, said
         lost = np.zeros(ts.size, bool)
         for i, bad, cut in _glitches(vals[:, :q], vals[:, q:]) if outputs else []:
             lost[bad] = True
             lost[-1] |= cut
-            where = list(bad) + ([ts.size - 1] if cut else [])
-            at = [f"t = {ts[k] - t[0]:g} s ({vals[k, q + i]:.6g})" for k in where]
+            where = _runs(bad) + ([(ts.size - 1, ts.size)] if cut else [])
+            at = [f"t = {ts[a] - t[0]:g} s ({vals[a, q + i]:.6g})" if b == a + 1 else
+                  f"t = {ts[a] - t[0]:g}-{ts[b - 1] - t[0]:g} s ({vals[a, q + i]:.6g}, ..)" for a, b in where]
             left_out.append(f"{label}: output {outputs[i]!r} has {len(at)} glitch(es) far out of its neighbours (more "
-                           f"than {SPIKE_FACTOR:g} x its noise: a spike or a last row cut off) at "
+                           f"than {SPIKE_FACTOR:g} x its noise: a spike, a sensor's dropout or a last row cut off) at "
                            f"{', '.join(at[:3])}{f' and {len(at) - 3} more' if len(at) > 3 else ''}: those samples are "
                            "left out of the fit")
             warnings.append(left_out[-1])
+        # a live reading that repeats its value (a logger holding its last one): the repeats are no measurement
+        for i in range(len(outputs)):
+            for a, r in _frozen_runs(vals[:, q + i], ~(miss | lost)):
+                if _leaves_out(a, r, ts.size):
+                    lost[a + 1: a + r + 1] = True
+                    left_out.append(f"{label}: output {outputs[i]!r} repeats {vals[a, q + i]:.6g} for {r} sample(s) "
+                                    f"from t = {ts[a + 1] - t[0]:g} s while it is noisy elsewhere (a logger holding "
+                                    "its last value): those samples are left out of the fit")
+                    warnings.append(left_out[-1])
         if miss.any() or lost.any():
             gaps = len([f for _, f in piece if f is not None and f[2].any()])
-            why = [f"{gaps} gap(s) bridged"] * bool(gaps) + [f"{int(lost.sum())} glitch(es)"] * bool(lost.any())
+            why = [f"{gaps} gap(s) bridged"] * bool(gaps) + [f"{int(lost.sum())} in glitches or repeats"] * bool(lost.any())
             notes += ((f"the outputs of {int((miss | lost).sum())} sample(s) not measured ({', '.join(why)}), left "
                        "out of the fit"),)
         exp = Experiment(ts, vals[:, :q], vals[:, q:], inputs=inputs, outputs=outputs, source=label, notes=notes,
@@ -744,15 +754,21 @@ def _input_tolerance(x: NDArray[np.float64]) -> float:
     return max(1e-9 * scale, 5.0 * noise)
 
 
-#: A sample is a spike where it stands out of its six neighbours by this many sample-to-sample noise
-#: levels while they agree with each other (a logger's glitch, a bit error, a cut-off last row).
+#: A sample, or a run of samples, is a glitch where it stands out of its six neighbours (three on each
+#: side) by this many sample-to-sample noise levels while they agree with each other (a logger's glitch, a
+#: bit error, a sensor's dropout to 0 or to a sentinel value, a cut-off last row).
 SPIKE_FACTOR = 30.0
+
+#: The most big jumps a run of glitches may hold inside (garbage read in a burst); the longest run is
+#: ``BRIDGE_SHARE`` of the record, as the longest gap bridged.
+BURST_JUMPS = 4
 
 
 def _glitches(u: NDArray[np.float64], ys: NDArray[np.float64]) -> list[tuple[int, NDArray[np.int64], bool]]:
     """Per output of a record's outputs ``ys`` (N, p) with a glitch: its index, the samples that are
-    isolated spikes (``SPIKE_FACTOR`` noise levels out of six neighbours that agree, not next to a change
-    of the inputs ``u``) and whether its last sample is cut off (far out of the three before it)."""
+    glitches (a spike or a run of them, entered and left by a jump, every sample ``SPIKE_FACTOR`` noise
+    levels out of the three neighbours on each side, which agree, and none next to a change of the inputs
+    ``u``) and whether its last sample is cut off (far out of the three before it)."""
     N = ys.shape[0]
     out: list[tuple[int, NDArray[np.int64], bool]] = []
     if N < 8:
@@ -770,16 +786,26 @@ def _glitches(u: NDArray[np.float64], ys: NDArray[np.float64]) -> list[tuple[int
         # a quantized reading whose noise is below its resolution changes by single steps (a slow rise: no
         # spread at all): a spike stands that many steps out
         limit = SPIKE_FACTOR * max(level, float(coarse_resolution(y)), 1e-12 * float(np.max(np.abs(y))))
-        # a spike stands dev > limit out of the median of its six neighbours, which agree within dev / 4: so
-        # it differs from each next sample by more than 3/4 limit. Only such samples are tested (a long
-        # record's windows are never all formed: the reader's memory and time stay those of the data)
-        jump = np.abs(np.diff(y))
-        cand = np.flatnonzero((jump[2:N - 4] > 0.75 * limit) & (jump[3:N - 3] > 0.75 * limit)) + 3
-        bad = np.zeros(0, np.int64)
-        if cand.size:
-            nb = y[cand[:, None] + np.array([-3, -2, -1, 1, 2, 3])]
-            dev = np.abs(y[cand] - np.median(nb, axis=1))
-            bad = cand[(dev > limit) & (np.ptp(nb, axis=1) < dev / 4) & ~near_move[cand]]
+        # a glitch stands dev > limit out of the median of its six neighbours, which agree within dev / 4: so
+        # it is entered and left by jumps of more than 3/4 limit. Only runs between such jumps are tested (a
+        # long record's windows are never all formed: the reader's memory and time stay those of the data)
+        jump = np.flatnonzero(np.abs(np.diff(y)) > 0.75 * limit) + 1     # y[k] jumps from y[k - 1]
+        bad = np.zeros(N, bool)
+        longest = max(1, int(BRIDGE_SHARE * N))
+        if jump.size <= max(100, N // 10):   # glitches are rare: a signal that jumps everywhere has none to tell
+            # (a run starts where a jump enters it and ends before one leaves it, none next to an input change)
+            for k, a in enumerate(jump):
+                if near_move[a]:
+                    continue
+                for b in jump[k + 1: k + 2 + BURST_JUMPS]:
+                    if b - a > longest or a < 3 or b > N - 3:
+                        break
+                    nb = np.r_[y[a - 3: a], y[b: b + 3]]
+                    dev = float(np.min(np.abs(y[a:b] - np.median(nb))))
+                    if dev > limit and np.ptp(nb) < dev / 4 and not near_move[a:b].any():
+                        bad[a:b] = True
+                        break
+        bad = np.flatnonzero(bad)
         tail = y[-4:-1]
         cut = abs(y[-1] - np.median(tail)) > limit and np.ptp(tail) < abs(y[-1] - np.median(tail)) / 4 \
             and not near_move[-1]
@@ -788,9 +814,16 @@ def _glitches(u: NDArray[np.float64], ys: NDArray[np.float64]) -> list[tuple[int
     return out
 
 
+def _runs(idx: NDArray[np.int64]) -> list[tuple[int, int]]:
+    """Consecutive runs ``[a, b)`` of the sorted sample indices ``idx``."""
+    cut = np.flatnonzero(np.diff(idx) > 1) + 1
+    return [(int(r[0]), int(r[-1]) + 1) for r in np.split(idx, cut)] if idx.size else []
+
+
 def _check_outputs(exp: Experiment) -> None:
-    """Refuse an output that is constant throughout, one with isolated spikes or a cut-off last
-    row (named by row and time), and one that freezes (:func:`_check_frozen_outputs`)."""
+    """Refuse an output that is constant throughout, one with spikes or dropouts (a run of samples far
+    out of its neighbours) or a cut-off last row (named by row and time), and one that freezes
+    (:func:`_check_frozen_outputs`)."""
     N = exp.n_samples
     for name, y in zip(exp.outputs, exp.y.T):
         if np.ptp(y) == 0:
@@ -800,10 +833,13 @@ def _check_outputs(exp: Experiment) -> None:
         name, y = exp.outputs[i], exp.y[:, i]
         tail = y[-4:-1]
         if bad.size:
-            rows = ", ".join(f"row {k + 2} (t = {exp.time[k]:g} s: {y[k]:.6g})" for k in bad[:3])
-            more = f" and {bad.size - 3} more" if bad.size > 3 else ""
-            raise DataError(f"{exp.source}: output {name!r} has {bad.size} spike(s) far out of its neighbours "
-                            f"(more than {SPIKE_FACTOR:g} x its noise): {rows}{more}; a logger glitch? mark those "
+            runs = _runs(bad)
+            rows = ", ".join(f"row {a + 2} (t = {exp.time[a]:g} s: {y[a]:.6g})" if b == a + 1 else
+                             f"rows {a + 2}-{b + 1} (t = {exp.time[a]:g}-{exp.time[b - 1]:g} s: {y[a]:.6g}, ..)"
+                             for a, b in runs[:3])
+            more = f" and {len(runs) - 3} more" if len(runs) > 3 else ""
+            raise DataError(f"{exp.source}: output {name!r} has {len(runs)} spike(s) or dropout(s) far out of its "
+                            f"neighbours (more than {SPIKE_FACTOR:g} x its noise): {rows}{more}; a logger glitch? mark those "
                             "samples missing (Experiment(..., missing=...), or blank the cells and read the file with "
                             "load_recording: the record stays whole, those samples left out of the fit) or repair them")
         if cut:
@@ -813,42 +849,80 @@ def _check_outputs(exp: Experiment) -> None:
     _check_frozen_outputs(exp)
 
 
-def _check_frozen_outputs(exp: Experiment) -> None:
-    """Refuse an output that holds one exact value for a long run after moving like a live sensor.
+#: A live reading holds one value this many samples more at least (a stuck sensor, a logger that holds
+#: its last value); longer where its own shorter runs of repeats make such a run likely by chance.
+FROZEN_MIN = 5
 
-    A live sensor's reading changes from sample to sample; a stuck one (or a logger that
-    repeats its last value) does not. Clean simulated records also repeat values, at rest
-    (from the first sample) or once converged (after ever smaller changes), and a saturated
-    sensor sits at its extreme (identify warns about that), so a run counts only if it starts
-    after the first samples, lies inside the record's range, is no longer than the live part,
-    the reading changed on at least 90 % of the other samples, and the changes just before
-    the run were not vanishing.
+
+def _frozen_runs(y: NDArray[np.float64], ok: NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """Runs ``(a, r)`` where a live reading ``y`` (measured at ``ok``) repeats its sample ``a`` exactly for
+    ``r`` samples more.
+
+    A live sensor's reading changes from sample to sample; a stuck one (or a logger that repeats its
+    last value) does not. Clean simulated records also repeat values, at rest (from the first sample) or
+    once converged (after ever smaller changes), a saturated sensor sits at its extreme (identify warns
+    about that), and a quantized or commanded reading repeats by nature, so a run counts only where the
+    reading changed on at least 90 % of the other samples, it is longer than its shorter runs of repeats
+    make likely (fewer than one such run in a thousand records: a repeat that follows a repeat with
+    probability ``c`` makes a run of ``r`` with ``c^(r-1)``), and at least ``FROZEN_MIN`` (where repeats
+    follow repeats more often than chance, as a reading in steps coarser than its noise does wherever
+    it moves slowly, ``max(20, N / 20)``), starts after the first samples, lies inside the record's range, is no longer than
+    the live part, and the changes just before it were not vanishing.
     """
+    N = y.size
+    same = (np.diff(y) == 0) & ok[1:] & ok[:-1]     # a gap's fill-in reads nothing
+    if not same.any():
+        return []
+    edges = np.diff(np.concatenate([[0], same.astype(np.int8), [0]]))
+    starts, runs = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
+    long = runs >= FROZEN_MIN
+    others = same.size - int(runs[long].sum())
+    rate = (int(same.sum()) - int(runs[long].sum())) / max(others, 1)
+    if rate > 0.1:
+        return []
+    # how often a repeat follows a repeat, in the shorter runs (in a run of r, r - 1 follow one)
+    short = runs[~long]
+    follow = float(np.sum(short - 1) / short.sum()) if short.size else 0.0
+    min_run = FROZEN_MIN if follow == 0 else \
+        max(FROZEN_MIN, math.ceil(1 + math.log(1e-3 / runs.size) / math.log(follow)))
+    if follow > 2 * rate:
+        # repeats that come in runs (a reading in coarse steps, flat wherever the signal moves slowly) are no
+        # independent chance: only a run of a twentieth of the record tells a freeze there
+        min_run = max(min_run, 20, N // 20)
+    spread, lo, hi = float(np.ptp(y)), float(np.min(y)), float(np.max(y))
+    out = []
+    for a, r in zip(starts[long].tolist(), runs[long].tolist()):
+        if r < min_run or a < 10 or r > others or not lo < y[a] < hi:
+            continue
+        if np.median(np.abs(np.diff(y[max(0, a - 20):a + 1]))) <= 1e-6 * spread:
+            continue  # converging to a steady value, not stuck
+        out.append((a, r))
+    return out
+
+
+def _leaves_out(a: int, r: int, N: int) -> bool:
+    """Whether a frozen run ``(a, r)`` of a record of ``N`` samples is left out as a logger's (no longer
+    than a gap that is bridged, and not up to the record's end, which has no reading after it)."""
+    return r <= BRIDGE_SHARE * N and a + r < N - 1
+
+
+def _check_frozen_outputs(exp: Experiment) -> None:
+    """Refuse an output that holds one exact value for a run after moving like a live sensor
+    (:func:`_frozen_runs`)."""
     N = exp.n_samples
-    min_run = max(20, N // 20)
-    ok = exp.measured
     for i, name in enumerate(exp.outputs):
         y = exp.y[:, i]
-        same = (np.diff(y) == 0) & ok[1:] & ok[:-1]     # a gap's fill-in reads nothing
-        if same.sum() < min_run:
+        runs = _frozen_runs(y, exp.measured)
+        if not runs:
             continue
-        edges = np.diff(np.concatenate([[0], same.astype(np.int8), [0]]))
-        starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
-        k = int(np.argmax(ends - starts))
-        a, run = int(starts[k]), int(ends[k] - starts[k])
-        others = same.size - run
-        if run < min_run or a < 10 or others < run or (same.sum() - run) > 0.1 * others:
-            continue
-        if y[a] >= np.max(y) or y[a] <= np.min(y):
-            continue  # held at the record's extreme: a saturated sensor, which identify warns about
-        before = np.abs(np.diff(y[max(0, a - 20):a + 1]))
-        spread = float(np.max(y) - np.min(y))
-        if np.median(before) <= 1e-6 * spread:
-            continue  # converging to a steady value, not stuck
+        a, run = max(runs, key=lambda ar: ar[1])
         t0, t1 = exp.time[a], exp.time[min(a + run, N - 1)]
+        fix = ("mark the repeats missing (Experiment(..., missing=...), or read the file with load_recording, "
+               "which leaves them out)" if _leaves_out(a, run, N) else
+               "cut the record before the freeze or repeat the test")
         raise DataError(f"{exp.source}: output {name!r} is frozen at {y[a]:.6g} from t = {t0:g} s to t = {t1:g} s "
                         f"({run + 1} identical samples) while it is noisy elsewhere: a stuck sensor or a logger "
-                        "repeating its last value. Cut the record before the freeze or repeat the test.")
+                        f"repeating its last value; {fix}")
 
 
 def analyze_experiment(exp: Experiment) -> TestInfo:
