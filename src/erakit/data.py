@@ -554,7 +554,8 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
                     warnings.append(left_out[-1])
         if miss.any() or lost.any():
             gaps = len([f for _, f in piece if f is not None and f[2].any()])
-            why = [f"{gaps} gap(s) bridged"] * bool(gaps) + [f"{int(lost.sum())} in glitches or repeats"] * bool(lost.any())
+            why = [f"{gaps} gap(s) bridged"] * bool(gaps) \
+                + [f"{int(lost.sum())} in glitches or repeats"] * bool(lost.any())
             notes += ((f"the outputs of {int((miss | lost).sum())} sample(s) not measured ({', '.join(why)}), left "
                        "out of the fit"),)
         exp = Experiment(ts, vals[:, :q], vals[:, q:], inputs=inputs, outputs=outputs, source=label, notes=notes,
@@ -839,8 +840,8 @@ def _check_outputs(exp: Experiment) -> None:
                              for a, b in runs[:3])
             more = f" and {len(runs) - 3} more" if len(runs) > 3 else ""
             raise DataError(f"{exp.source}: output {name!r} has {len(runs)} spike(s) or dropout(s) far out of its "
-                            f"neighbours (more than {SPIKE_FACTOR:g} x its noise): {rows}{more}; a logger glitch? mark those "
-                            "samples missing (Experiment(..., missing=...), or blank the cells and read the file with "
+                            f"neighbours (more than {SPIKE_FACTOR:g} x its noise): {rows}{more}; a logger glitch? mark "
+                            "those samples missing (Experiment(..., missing=...), or blank the cells and read the file with "
                             "load_recording: the record stays whole, those samples left out of the fit) or repair them")
         if cut:
             raise DataError(f"{exp.source}: output {name!r} reads {y[-1]:.6g} in its last row (row {N + 1}, "
@@ -866,8 +867,8 @@ def _frozen_runs(y: NDArray[np.float64], ok: NDArray[np.bool_]) -> list[tuple[in
     make likely (fewer than one such run in a thousand records: a repeat that follows a repeat with
     probability ``c`` makes a run of ``r`` with ``c^(r-1)``), and at least ``FROZEN_MIN`` (where repeats
     follow repeats more often than chance, as a reading in steps coarser than its noise does wherever
-    it moves slowly, ``max(20, N / 20)``), starts after the first samples, lies inside the record's range, is no longer than
-    the live part, and the changes just before it were not vanishing.
+    it moves slowly, ``max(20, N / 20)``), starts after the first samples, lies inside the record's
+    range, is no longer than the live part, and the changes just before it were not vanishing.
     """
     N = y.size
     same = (np.diff(y) == 0) & ok[1:] & ok[:-1]     # a gap's fill-in reads nothing
