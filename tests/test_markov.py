@@ -58,3 +58,9 @@ def test_different_dt_refused():
     b = simulate_step_tests(dt=2.0, step_time_s=100.0)
     with pytest.raises(DataError, match="same sample time"):
         markov_from_experiments([a[0], b[1]])
+    # the fix names the faster record and what to keep of it
+    with pytest.raises(DataError, match=r"bring step_valve to dt=2 s \(one sample in 2: Experiment\(e.time\[::2\]"):
+        markov_from_experiments([a[0], b[1]])
+    c = simulate_step_tests(dt=1.5, step_time_s=150.0)
+    with pytest.raises(DataError, match=r"resample step_valve onto a 1.5 s grid"):
+        markov_from_experiments([a[0], c[1]])

@@ -464,6 +464,30 @@ def test_a_sensor_dropout_or_a_held_reading_is_left_out_and_said(tests, clean_sc
     assert abs(_score(exps) - clean_score) < 1.0
 
 
+@pytest.mark.parametrize("unit", [1e3, 1e6])
+def test_unix_time_in_milliseconds_is_read_as_a_date(tests, tmp_path, unit):
+    """A historian's export with its time as Unix milliseconds (or microseconds): read as seconds it spanned
+    thousands of years and the sample time was 1000 s; it is the date it says, the record's seconds from
+    its start (CSV and DataFrame)."""
+    import pandas as pd
+
+    e = tests[0]
+    start = 1766400000.0                               # 2025-12-22 10:40:00 UTC
+    ticks = np.round((start + e.time) * unit).astype(np.int64)
+    frame = pd.DataFrame({"time": ticks, "valve": e.u[:, 0], "speed": e.u[:, 1], "superheat": e.y[:, 0],
+                          "power": e.y[:, 1]})
+    path = tmp_path / "ms.csv"
+    frame.to_csv(path, index=False)
+    for source in (path, frame):
+        rec = load_recording(source, **IO)
+        got = rec.segments[0]
+        assert got.dt == 1.0 and got.time[0] == 0.0 and got.time[-1] == e.time[-1]
+        assert "starts 2025-12-22 10:40:00 UTC" in got.notes
+    # seconds from another origin stay seconds
+    frame["time"] = 1e6 + e.time
+    assert load_recording(frame, **IO).segments[0].dt == 1.0
+
+
 def test_a_rounding_logger_loses_no_samples_as_glitches(tmp_path):
     """A logger that rounds (100 steps over each output's range, the noise below a step: a slow rise reads in
     single steps, their changes without spread): no sample is taken for a glitch and left out, and the model

@@ -327,6 +327,14 @@ def _frame_column(frame: Any, name: str, source: str, *, numeric: bool) -> Any:
         raise DataError(f"{source}: column {name!r} cannot be read as numbers or timestamps") from None
 
 
+def _epoch_unit(t: NDArray[np.float64]) -> float:
+    """Ticks per second where a numeric time column is Unix time in milli-, micro- or nanoseconds (all
+    its values between 2001 and 2286 so read, where as seconds they would span thousands of years);
+    0 otherwise (seconds, from any origin)."""
+    lo, hi = float(np.min(t)), float(np.max(t))
+    return next((s for s in (1e3, 1e6, 1e9) if 1e9 * s <= lo and hi < 1e10 * s), 0.0)
+
+
 def _table(tcol: Any, label: str, cols: dict[str, Any], columns: Sequence[str], source: str, *,
            first_row: int, zoned: bool = False) -> Table:
     """The Table of a time column ``tcol`` (named ``label`` in messages) and the value columns ``cols``
@@ -363,6 +371,16 @@ def _table(tcol: Any, label: str, cols: dict[str, Any], columns: Sequence[str], 
         if not np.all(np.isfinite(seconds)):
             i = int(np.argmax(~np.isfinite(seconds)))
             raise DataError(f"{source}: row {first_row + i}: the time is not a finite number; fix that row")
+        per_second = _epoch_unit(seconds)
+        if per_second:
+            # Unix time in milli-, micro- or nanoseconds (a historian's export): as seconds it would read as
+            # thousands of years, its sample time a thousand times too long
+            raw = (pc.cast(tcol, pa.int64()).to_numpy(zero_copy_only=False).astype(np.int64)
+                   * int(1e9 // per_second) if pa.types.is_integer(kind) and per_second <= 1e9
+                   else np.round(seconds * (1e9 / per_second)).astype(np.int64))
+            stamps = raw.astype("datetime64[ns]")
+            seconds = (raw - raw[0]) * 1e-9
+            zone = " UTC"
     else:
         text = tcol.to_pylist()
 

@@ -122,8 +122,16 @@ def markov_from_experiments(experiments: Sequence[Experiment],
             raise DataError(f"{e.source}: signals {list(e.inputs)} -> {list(e.outputs)} differ from "
                             f"{ref.source}: {list(ref.inputs)} -> {list(ref.outputs)}")
         if not math.isclose(e.dt, ref.dt, rel_tol=1e-6):
+            fine, coarse = sorted((e, ref), key=lambda x: x.dt)
+            ratio = coarse.dt / fine.dt
+            how = (f"bring {fine.source} to dt={coarse.dt:g} s (one sample in {round(ratio)}: "
+                   f"Experiment(e.time[::{round(ratio)}], e.u[::{round(ratio)}], e.y[::{round(ratio)}]), its outputs "
+                   "low-pass filtered first where they move faster than that)"
+                   if abs(ratio - round(ratio)) < 1e-6 else
+                   f"resample {fine.source} onto a {coarse.dt:g} s grid (its outputs low-pass filtered first)")
             raise DataError(f"{e.source} is sampled at dt={e.dt:g} s but {ref.source} at dt={ref.dt:g} s; "
-                            "all experiments of one identification need the same sample time")
+                            f"all experiments of one identification need the same sample time: log them at one rate, "
+                            f"or {how}")
     infos = [analyze_experiment(e) for e in experiments] if infos is None else list(infos)
     q, p = len(ref.inputs), len(ref.outputs)
     per_input: list[list[tuple[NDArray[np.float64], float]]] = [[] for _ in range(q)]
