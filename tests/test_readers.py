@@ -172,6 +172,31 @@ def test_logger_timestamps_day_first_with_dots_or_year_first_with_slashes(tests,
     assert abs(_score(exps) - clean_score) < 1e-6
 
 
+@pytest.mark.parametrize("start,form,read", [
+    ((2025, 12, 22, 10, 40), "%m/%d/%Y %I:%M:%S %p", "month/day/year, 12-hour clock"),   # Excel's US export
+    ((2025, 12, 22, 10, 40), "%d/%m/%Y %H:%M:%S", "day/month/year"),                     # 22/12: the day
+    ((2025, 12, 22, 10, 40), "%m/%d/%Y %H:%M:%S", "month/day/year"),
+    ((2025, 5, 6, 23, 50), "%m/%d/%Y %H:%M:%S", "month/day/year"),     # 05/06 -> 05/07 at midnight
+    ((2025, 5, 6, 23, 50), "%d/%m/%Y %H:%M:%S", "day/month/year"),     # 06/05 -> 07/05
+    ((2025, 6, 5, 10, 40), "%d/%m/%Y %H:%M:%S", "day/month/year: day and month could be either"),
+])
+def test_dates_with_slashes_are_read_where_the_file_tells_day_from_month(tests, tmp_path, start, form, read):
+    # 12/22/2025 10:40:00 AM and 22/12/2025 10:40:00 were refused as ambiguous; the file tells which: a
+    # 12-hour clock is the US form, a field above 12 is the day, and a record through midnight runs forward
+    # evenly only one way; within days 1-12 of one month the intervals are the same either way, and it says so
+    import datetime
+
+    t0 = datetime.datetime(*start)
+    e = tests[0]
+    stamps = [(t0 + datetime.timedelta(seconds=float(v))).strftime(form) for v in e.time]
+    (p,) = _files(tmp_path, [e], **{e.source: {"stamps": stamps}})
+    rec = load_recording(p, **IO)
+    (got,) = rec.segments
+    assert rec.warnings == () and got.dt == 1.0
+    np.testing.assert_allclose(got.time, e.time)
+    assert got.notes[0].startswith(f"starts {t0:%Y-%m-%d %H:%M:%S} (its time read as {read}")
+
+
 def test_parquet_and_dataframe_with_a_datetime_index(tests, clean_score, tmp_path):
     pd = pytest.importorskip("pandas")
     frames, paths = [], []
@@ -212,9 +237,9 @@ def test_parquet_and_dataframe_with_a_datetime_index(tests, clean_score, tmp_pat
     ("time,valve,valve,speed,superheat,power\n0,40,40,55,8,1500\n", "names column 'valve' 2 times"),
     ("time,valve,speed,superheat,power\nnoon,40,55,8,1500\n1pm,40,55,8,1500\n",
      "holds neither seconds nor timestamps erakit reads"),
-    # day or month first with slashes cannot be told apart: not guessed
-    ("time,valve,speed,superheat,power\n01/03/2026 12:00:00,40,55,8,1500\n01/03/2026 12:00:01,40,55,8,1500\n",
-     "holds neither seconds nor timestamps erakit reads .e.g. '01/03/2026 12:00:00'.*01.03.2026 12:00:05"),
+    # slashes in a form neither day nor month first reads
+    ("time,valve,speed,superheat,power\n13/13/2026 12:00:00,40,55,8,1500\n13/14/2026 12:00:01,40,55,8,1500\n",
+     "holds neither seconds nor timestamps erakit reads .e.g. '13/13/2026 12:00:00'.*01.03.2026 12:00:05"),
     ("time,valve,speed,superheat,power\n2026-03-01T12:00:00+01:00,40,55,8,1500\n2026-03-01T12:00:01,40,55,8,1500\n",
      "some with a zone"),
     ("time,valve,speed,superheat,power\n,40,55,8,1500\n1,40,55,8,1500\n", "row 2 has no time"),
@@ -482,7 +507,8 @@ def test_unix_time_in_milliseconds_is_read_as_a_date(tests, tmp_path, unit):
         rec = load_recording(source, **IO)
         got = rec.segments[0]
         assert got.dt == 1.0 and got.time[0] == 0.0 and got.time[-1] == e.time[-1]
-        assert "starts 2025-12-22 10:40:00 UTC" in got.notes
+        assert got.notes == (f"starts 2025-12-22 10:40:00 UTC (its time read as Unix "
+                             f"{'milliseconds' if unit == 1e3 else 'microseconds'})",)
     # seconds from another origin stay seconds
     frame["time"] = 1e6 + e.time
     assert load_recording(frame, **IO).segments[0].dt == 1.0

@@ -35,6 +35,13 @@ MAX_VALUE = 1e150
 #: as European loggers write them; year first with slashes). Day or month first with slashes is ambiguous
 #: and is not guessed.
 TIMESTAMP_FORMATS = ("%d.%m.%Y %H:%M:%S", "%d.%m.%Y %H:%M", "%Y/%m/%d %H:%M:%S", "%Y/%m/%d %H:%M")
+#: Day or month first with slashes, read where the file itself tells which: a 12-hour clock (AM/PM) is
+#: month first (the US form); otherwise the form under which every row parses, and where both do, the
+#: one whose times run forward evenly (the other jumps by a month where the day changes); where even
+#: the intervals agree (a record within days 1-12 of a month), day first, said.
+SLASH_FORMATS = {"month/day/year, 12-hour clock": ("%m/%d/%Y %I:%M:%S %p", "%m/%d/%Y %I:%M %p"),
+                 "day/month/year": ("%d/%m/%Y %H:%M:%S", "%d/%m/%Y %H:%M"),
+                 "month/day/year": ("%m/%d/%Y %H:%M:%S", "%m/%d/%Y %H:%M")}
 #: Delimiters recognised in a header line, in order of preference on a tie.
 DELIMITERS = (",", ";", "\t")
 
@@ -60,6 +67,7 @@ class Table:
     first_row: int
     zone: str = ""  # " UTC" where the times carried a zone (converted to UTC), for messages
     row_numbers: NDArray[np.int64] | None = None
+    read_as: str = ""  # how the time column was read, where it is no plain seconds or ISO form
 
     def row(self, i: int) -> int:
         """Row ``i``'s number in the source."""
@@ -327,6 +335,33 @@ def _frame_column(frame: Any, name: str, source: str, *, numeric: bool) -> Any:
         raise DataError(f"{source}: column {name!r} cannot be read as numbers or timestamps") from None
 
 
+def _slash_dates(tcol: Any) -> tuple[NDArray[np.int64], str] | None:
+    """A text time column of dates with slashes, day or month first (``SLASH_FORMATS``), as nanoseconds
+    since 1970 with how it was read; None where no such form reads every row."""
+    import pyarrow.compute as pc
+
+    found = {}
+    for name, forms in SLASH_FORMATS.items():
+        for form in forms:
+            got = pc.strptime(tcol, format=form, unit="ns", error_is_null=True)
+            if not got.null_count:
+                found[name] = got.cast("int64").to_numpy(zero_copy_only=False).astype(np.int64)
+                break
+        if name.endswith("12-hour clock") and name in found:
+            return found[name], name
+    if not found:
+        return None
+    if len(found) == 1:
+        return next(iter(found.values())), next(iter(found))
+    steps = {name: np.diff(ns) for name, ns in found.items()}
+    if np.array_equal(*steps.values()):
+        return found["day/month/year"], "day/month/year: day and month could be either in every row, the " \
+            "intervals are the same"
+    # the wrong reading runs back or jumps by a month where the day changes
+    name = min(steps, key=lambda k: (bool(np.any(steps[k] <= 0)), float(np.max(np.abs(steps[k]), initial=0))))
+    return found[name], name
+
+
 def _epoch_unit(t: NDArray[np.float64]) -> float:
     """Ticks per second where a numeric time column is Unix time in milli-, micro- or nanoseconds (all
     its values between 2001 and 2286 so read, where as seconds they would span thousands of years);
@@ -360,6 +395,7 @@ def _table(tcol: Any, label: str, cols: dict[str, Any], columns: Sequence[str], 
                         "fill it in or remove that row")
     kind = tcol.type
     zone = " UTC" if (getattr(kind, "tz", None) or zoned) else ""
+    read_as = ""
     if pa.types.is_timestamp(kind) or pa.types.is_date(kind):
         ns = pc.cast(tcol, pa.timestamp("ns", tz=getattr(kind, "tz", None))).cast(pa.int64())
         raw = ns.to_numpy(zero_copy_only=False).astype(np.int64)
@@ -373,6 +409,7 @@ def _table(tcol: Any, label: str, cols: dict[str, Any], columns: Sequence[str], 
             raise DataError(f"{source}: row {first_row + i}: the time is not a finite number; fix that row")
         per_second = _epoch_unit(seconds)
         if per_second:
+            read_as = {1e3: "Unix milliseconds", 1e6: "Unix microseconds", 1e9: "Unix nanoseconds"}[per_second]
             # Unix time in milli-, micro- or nanoseconds (a historian's export): as seconds it would read as
             # thousands of years, its sample time a thousand times too long
             raw = (pc.cast(tcol, pa.int64()).to_numpy(zero_copy_only=False).astype(np.int64)
@@ -381,6 +418,10 @@ def _table(tcol: Any, label: str, cols: dict[str, Any], columns: Sequence[str], 
             stamps = raw.astype("datetime64[ns]")
             seconds = (raw - raw[0]) * 1e-9
             zone = " UTC"
+    elif (dates := _slash_dates(tcol)) is not None:
+        raw, read_as = dates
+        stamps = raw.astype("datetime64[ns]")
+        seconds = (raw - raw[0]) * 1e-9
     else:
         text = tcol.to_pylist()
 
@@ -396,4 +437,5 @@ def _table(tcol: Any, label: str, cols: dict[str, Any], columns: Sequence[str], 
         raise DataError(f"{source}: the time column {label} holds neither seconds nor timestamps erakit reads "
                         f"(e.g. {str(sample)[:40]!r}){mixed}; write times as seconds, as ISO 8601 "
                         "(2026-03-01 12:00:05 / 2026-03-01T12:00:05+01:00) or as 01.03.2026 12:00:05")
-    return Table(np.asarray(seconds, dtype=float), stamps, values, tuple(columns), source, first_row, zone)
+    return Table(np.asarray(seconds, dtype=float), stamps, values, tuple(columns), source, first_row, zone,
+                 read_as=read_as)

@@ -527,7 +527,8 @@ def _segments(table: Any, inputs: list[str], outputs: list[str]) -> Recording:
             notes = (f"resampled onto a uniform {dt:g} s grid (sampling intervals varied by up to "
                      f"{100 * resample:.1f} %): inputs from the nearest sample, outputs interpolated linearly",)
         if table.stamps is not None:
-            notes += (f"starts {str(table.stamps[first].astype('datetime64[s]')).replace('T', ' ')}{table.zone}",)
+            notes += (f"starts {str(table.stamps[first].astype('datetime64[s]')).replace('T', ' ')}{table.zone}"
+                      + (f" (its time read as {table.read_as})" if table.read_as else ""),)
         if miss.any():      # what a record of these samples holds there (the gaps' outputs are NaN so far)
             vals = np.concatenate([vals[:, :q], _fill_missing(ts, vals[:, q:], miss)], axis=1)
         # a logger's glitches (a spike, a dropout, a last row cut off) are no measurement: left out, said
