@@ -348,6 +348,24 @@ def test_an_operating_record_beside_step_tests_does_not_cost_them_their_rest():
     assert step_fit(ident.model, plant).min() >= step_fit(identify(steps).model, plant).min() - 1.0
 
 
+def test_an_output_that_responds_to_no_input_gets_no_mode():
+    # an ambient temperature logged beside the step tests (white noise about 20 degrees): every channel to it
+    # is dropped, the last one too (it kept a mode of 251 +- 1300 s fitted to the noise, a 7th state, and
+    # warnings of a step too small and an undetermined DC gain); one warning says what the records show
+    plant = cooling_plant(dt=1.0)
+    rng = np.random.default_rng(1)
+    tests = simulate_step_tests(noise="measurement", level=0.02, seed=1)
+    wider = [Experiment(e.time, e.u, np.c_[e.y, 20 + 0.1 * rng.standard_normal(e.n_samples)], inputs=e.inputs,
+                        outputs=[*e.outputs, "ambient"], source=e.source) for e in tests]
+    ident = identify(wider)
+    m = ident.model
+    assert m.n_states == identify(tests).model.n_states and not m.C[2].any() and not m.D[2].any()
+    sub = StateSpaceModel(m.A, m.B, m.C[:2], m.D[:2], dt=m.dt)
+    assert step_fit(sub, plant).min() >= 97.0
+    said = [w for w in ident.warnings if "ambient" in w]
+    assert len(said) == 1 and "the records show no response of ambient to any input" in said[0]
+
+
 def test_the_search_never_keeps_a_mode_slower_than_the_record_allows():
     from erakit.benchmark import simulate_random_binary_test
 

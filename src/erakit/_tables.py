@@ -338,8 +338,11 @@ def _frame_column(frame: Any, name: str, source: str, *, numeric: bool) -> Any:
 def _slash_dates(tcol: Any) -> tuple[NDArray[np.int64], str] | None:
     """A text time column of dates with slashes, day or month first (``SLASH_FORMATS``), as nanoseconds
     since 1970 with how it was read; None where no such form reads every row."""
+    import pyarrow as pa
     import pyarrow.compute as pc
 
+    if not (pa.types.is_string(tcol.type) or pa.types.is_large_string(tcol.type)):
+        return None     # (bytes that are no text: no dates either)
     found = {}
     for name, forms in SLASH_FORMATS.items():
         for form in forms:

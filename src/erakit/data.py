@@ -842,8 +842,9 @@ def _check_outputs(exp: Experiment) -> None:
             more = f" and {len(runs) - 3} more" if len(runs) > 3 else ""
             raise DataError(f"{exp.source}: output {name!r} has {len(runs)} spike(s) or dropout(s) far out of its "
                             f"neighbours (more than {SPIKE_FACTOR:g} x its noise): {rows}{more}; a logger glitch? mark "
-                            "those samples missing (Experiment(..., missing=...), or blank the cells and read the file with "
-                            "load_recording: the record stays whole, those samples left out of the fit) or repair them")
+                            "those samples missing (Experiment(..., missing=...), or blank the cells and read the file "
+                            "with load_recording: the record stays whole, those samples left out of the fit) or repair "
+                            "them")
         if cut:
             raise DataError(f"{exp.source}: output {name!r} reads {y[-1]:.6g} in its last row (row {N + 1}, "
                             f"t = {exp.time[-1]:g} s) against about {np.median(tail):.6g} before it: a record cut off "

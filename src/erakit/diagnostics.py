@@ -55,9 +55,15 @@ def identification_warnings(model: StateSpaceModel, res: EraResult, est: MarkovE
             out.append(f"{head}, where an output-error model is biased by the noise the loop feeds back; identify "
                        "with noise_model='innovations' (--noise-model innovations), open the loop for the test, or "
                        "add a dither the controller does not see")
+    # an output no mode and no feedthrough reaches: the records show no response of it at all
+    still = [k for k in range(model.n_outputs) if not np.any(model.C[k]) and not np.any(model.D[k])]
+    for k in still:
+        out.append(f"the records show no response of {model.outputs[k]} to any input (the model holds it at its "
+                   "level); leave it out of --outputs if it is not the plant's, else check its sensor or step "
+                   "harder")
     for (e, i), row in zip(records, fits):
         for k, name in enumerate(model.outputs):
-            if row[k] < POOR_FIT:
+            if row[k] < POOR_FIT and k not in still:
                 out.append(_poor_fit(model, e, i, name, float(row[k]), resid.white[k]))
     exact = bool(np.all(fits > 99.9999))
     for k, name in enumerate(model.outputs):

@@ -156,7 +156,8 @@ def markov_from_experiments(experiments: Sequence[Experiment],
     missing = [ref.inputs[j] for j in range(q) if not per_input[j]]
     if missing:
         raise ExcitationError(f"no test moves input(s) {', '.join(missing)}; add a step or impulse test "
-                              "for each input")
+                              "for each input, or identify without it (leave it out of --inputs; in Python, of "
+                              "the records' inputs), its channels then unknown")
     L = min(d.shape[0] for col in per_input for d, _, _ in col)
     h = np.zeros((L, p, q))
     floor = np.zeros((p, q))

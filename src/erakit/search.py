@@ -610,7 +610,7 @@ def _drop_uncoupled(problem: FitProblem, weighted: FitProblem, best: Refinement,
     for a, j in np.argwhere(orders == 1):
         fewer = orders.copy()
         fewer[a, j] = 0
-        if not fewer[a].any() or swing[a, j] > policy.drop_swing * best.residual_rms[a]:
+        if swing[a, j] > policy.drop_swing * best.residual_rms[a]:
             continue
         trial = _try_fit(weighted, channel_model(best.model, fewer), failures, f"orders {fewer.tolist()}",
                          budget=policy.drop_budget)
