@@ -415,9 +415,8 @@ def _table(tcol: Any, label: str, cols: dict[str, Any], columns: Sequence[str], 
             read_as = {1e3: "Unix milliseconds", 1e6: "Unix microseconds", 1e9: "Unix nanoseconds"}[per_second]
             # Unix time in milli-, micro- or nanoseconds (a historian's export): as seconds it would read as
             # thousands of years, its sample time a thousand times too long
-            raw = (pc.cast(tcol, pa.int64()).to_numpy(zero_copy_only=False).astype(np.int64)
-                   * int(1e9 // per_second) if pa.types.is_integer(kind) and per_second <= 1e9
-                   else np.round(seconds * (1e9 / per_second)).astype(np.int64))
+            raw = (pc.cast(tcol, pa.int64()).to_numpy(zero_copy_only=False).astype(np.int64) * int(1e9 // per_second)
+                   if pa.types.is_integer(kind) else np.round(seconds * (1e9 / per_second)).astype(np.int64))
             stamps = raw.astype("datetime64[ns]")
             seconds = (raw - raw[0]) * 1e-9
             zone = " UTC"

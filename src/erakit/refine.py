@@ -461,9 +461,11 @@ class FitProblem:
         """Per record, whether its initial state stays at rest where ``initial_states`` (see the class
         notes): a record that starts at rest, unless its outputs drift over its rest (the plant still
         settling: :func:`~erakit.data.rest_moving`); empty where none does or every record would."""
+        if not self.initial_states:
+            return ()
         rest = tuple(bool(i.at_rest) and not (i.kind != "general" and rest_moving(e.y, i.start)[0].any())
                      for e, i in self.records)
-        return rest if self.initial_states and any(rest) and not all(rest) else ()
+        return rest if any(rest) and not all(rest) else ()
 
     def weighted(self, weights: NDArray[np.float64] | None) -> FitProblem:
         """The same problem with fixed residual weights (None: estimated by each fit)."""
