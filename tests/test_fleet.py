@@ -1,6 +1,8 @@
 """The fleet path on a real local Dask cluster: broken units reported, results as single runs, resumable."""
 
+import contextlib
 import json
+import socket
 
 import numpy as np
 import pytest
@@ -13,12 +15,25 @@ from erakit.fleet import identify_unit, read_manifest, run_fleet
 OPTIONS = {}  # erakit identify's defaults
 
 
+@contextlib.contextmanager
+def _port_taken(port):
+    """Port ``port`` in use while inside (held here where it was free)."""
+    with socket.socket() as s:
+        with contextlib.suppress(OSError):      # already in use: the same condition
+            s.bind(("", port))
+            s.listen()
+        yield
+
+
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory):
     d = tmp_path_factory.mktemp("fleet")
     # a good sensor (0.2 %) and short records keep the test short
     man = make_fleet(d / "in", units=6, broken_every=2, n_samples=600, seed=4, level=0.002)
-    res = run_fleet(man, d / "out", workers=2, options=OPTIONS, progress=False)
+    # a Dask dashboard already open on its default port must not stop a fleet (its cluster's HTTP server
+    # warned and moved there, an error where warnings are errors; the fleet failed to start)
+    with _port_taken(8787):
+        res = run_fleet(man, d / "out", workers=2, options=OPTIONS, progress=False)
     return d, man, res
 
 

@@ -191,9 +191,11 @@ def _client(scheduler: str | None, workers: int):
     # logs are silenced up to ERROR: at shutdown a worker may still heartbeat to the closed scheduler and log
     # that as an ERROR with two tracebacks (seen on a 1000-unit run), where a unit's failure and a lost
     # worker are the fleet's own rows and progress line
+    # The scheduler's HTTP server takes a free port (":0"): on its default 8787 a second fleet, or any Dask
+    # dashboard already open on the machine, made it warn and move (an error where warnings are errors)
     with dask.config.set({"distributed.nanny.pre-spawn-environ": environ,
                           "distributed.worker.profile.enabled": False}):
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                                silence_logs=logging.CRITICAL)
     return Client(cluster), cluster
 
