@@ -466,14 +466,20 @@ def test_a_logger_glitch_is_left_out_and_said(tests, clean_score, tmp_path):
     assert load_csv(paths[0], **IO).missing.sum() == 2
 
 
+@pytest.mark.parametrize("inputs", ["commanded", "read back"])
 @pytest.mark.parametrize("fault", ["dropout", "frozen"])
-def test_a_sensor_dropout_or_a_held_reading_is_left_out_and_said(tests, clean_score, tmp_path, fault):
+def test_a_sensor_dropout_or_a_held_reading_is_left_out_and_said(tests, clean_score, tmp_path, fault, inputs):
     """The power reading drops to 0 for 10 samples in the transient (a logger's communication loss), or the
     logger holds its last value for 40 samples: load_recording leaves those samples out of the fit, with a
     warning naming them (an Experiment built with them is refused, the fix named); the model is the clean
     records'. Before, the dropout went into the fit (a step fit of -311 % with 42 states) and the held
-    reading cost 13 points (10 states)."""
+    reading cost 13 points (10 states). Also where the inputs are read back by noisy sensors: their noise
+    changed them at every sample, every sample counted as next to an input's move, and no glitch was found."""
     e = tests[0]
+    if inputs == "read back":
+        rng = np.random.default_rng(7)
+        e = Experiment(e.time, e.u + rng.normal(size=e.u.shape) * [0.02, 0.05], e.y, inputs=e.inputs,
+                       outputs=e.outputs, source=e.source)
     y = e.y.copy()
     where = np.arange(120, 130) if fault == "dropout" else np.arange(120, 160)
     y[where, 1] = 0.0 if fault == "dropout" else y[119, 1]

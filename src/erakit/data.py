@@ -775,7 +775,11 @@ def _glitches(u: NDArray[np.float64], ys: NDArray[np.float64]) -> list[tuple[int
     out: list[tuple[int, NDArray[np.int64], bool]] = []
     if N < 8:
         return out
-    change = np.r_[False, np.any(np.diff(u, axis=0) != 0, axis=1)]  # an input differs from the sample before
+    # an input moves from the sample before: any change of a commanded one, beyond its noise for one read back
+    # by a sensor (whose noise changes it at every sample: every sample was next to a move, and no glitch
+    # was ever found in such a record)
+    tol = np.array([_input_tolerance(u[:, j]) for j in range(u.shape[1])])
+    change = np.r_[False, np.any(np.abs(np.diff(u, axis=0)) > tol, axis=1)]
     # within two samples of an input change an output may jump by itself (a pulse through D): no spike there
     near_move = np.convolve(change, np.ones(5), mode="same") > 0
     for i in range(ys.shape[1]):
