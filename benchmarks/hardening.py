@@ -8,7 +8,8 @@ each with a 60 s alarm. Counted:
 * hangs: a draw that ran past 60 s;
 * partial or lost files: an output left behind by a failed run, a temporary file left over,
   an input changed (checked for both kinds of draw);
-* accepted records whose model fits them poorly (below 50 %) without a warning that says so.
+* accepted records whose model fits them poorly (below 50 %) without a warning that says so (that the
+  model explains only so much of an output, or that the records show no response of it).
 
     python benchmarks/hardening.py                  # 2000 CSV and 1000 model-file draws
     python benchmarks/hardening.py --csv 300 --models 300
@@ -102,7 +103,8 @@ def main_() -> None:
                 # "fit on rec.csv: superheat 89.44 %, power 89.14 %"
                 fits = [float(item.split()[-2]) for line in stdout.splitlines() if line.startswith("fit on ")
                         for item in line.rsplit(": ", 1)[1].split(", ")]
-                if min(fits, default=100.0) < 50 and "the model explains only" not in stdout:
+                said = "the model explains only" in stdout or "the records show no response of" in stdout
+                if min(fits, default=100.0) < 50 and not said:
                     bad.append(f"csv #{k} ({family}): fit {min(fits):.1f} % on its own record, no warning")
                 out.unlink()
         base = cooling_plant(dt=1.0, output_delay_s=(2.0, 0.0)).to_dict()
