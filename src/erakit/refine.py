@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Any, Literal
 
 import numpy as np
@@ -463,9 +464,14 @@ class FitProblem:
         settling: :func:`~erakit.data.rest_moving`); empty where none does or every record would."""
         if not self.initial_states:
             return ()
-        rest = tuple(bool(i.at_rest) and not (i.kind != "general" and rest_moving(e.y, i.start)[0].any())
-                     for e, i in self.records)
+        rest = self._rests
         return rest if any(rest) and not all(rest) else ()
+
+    @cached_property
+    def _rests(self) -> tuple[bool, ...]:
+        # the records' rests, read once per problem (every fit asks, at 2 ms per step test)
+        return tuple(bool(i.at_rest) and not (i.kind != "general" and rest_moving(e.y, i.start)[0].any())
+                     for e, i in self.records)
 
     def weighted(self, weights: NDArray[np.float64] | None) -> FitProblem:
         """The same problem with fixed residual weights (None: estimated by each fit)."""
