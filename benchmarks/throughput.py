@@ -10,7 +10,13 @@ is printed. Cases and targets:
 * ``steps``: the benchmark's L = 2 % step tests, 10 seeds, seconds per identification (target 0.1 s);
 * ``long``: two step tests of 200,001 samples, dt 1 s, 1 % noise (target 15 s, 1 GiB);
 * ``general``: a 4x4 record of 6,400 samples from an 8-state plant (4 real modes, 2 lightly damped
-  pairs), random binary inputs, coloured noise (target 10 s).
+  pairs), random binary inputs, coloured noise (target 10 s);
+* ``nonlinear`` (not run by default): the first 2/3 (6,400 samples) of a 4x4 record of 9,600 samples, the
+  size of the largest further DaISy records, from a 14-state plant (real modes and pairs drawn at random,
+  weak ones among them) behind a static nonlinearity, filtered random inputs held for 6 samples, an
+  AR(0.95) disturbance and offsets: a record whose BIC keeps falling with the order (the climb goes to
+  13), the whitened search redone and a channel search on 16 channels. Target: issue 15's 30 s per real
+  record. Its fit column is the validation fit on the last 1/3 (min over outputs), not a step fit.
 
     python benchmarks/throughput.py [--cases steps,general] [--baseline /tmp/base/src] [--repeat 3]
 """
@@ -44,8 +50,33 @@ def general():
     y = y + lfilter([1.0], [1, -0.8], rng.normal(size=(N, 4)), axis=0) * 0.1 * y.std(axis=0)
     return [erakit.Experiment(np.arange(N) * 1.0, u, y)], m
 
+def nonlinear():
+    from scipy.signal import lfilter
+    from erakit.validation import compare
+    rng = np.random.default_rng(0)
+    n, N, p, q = 14, 9600, 4, 4
+    A = np.zeros((n, n)); i = 0
+    while i < n:
+        if i + 1 < n and rng.random() < 0.4:
+            r, w = rng.uniform(0.85, 0.98), rng.uniform(0.05, 1.0)
+            A[i:i + 2, i:i + 2] = r * np.array([[np.cos(w), -np.sin(w)], [np.sin(w), np.cos(w)]]); i += 2
+        else:
+            A[i, i] = np.exp(-1 / rng.uniform(1.0, 80.0)); i += 1
+    m = erakit.StateSpaceModel(A, rng.normal(size=(n, q)) * 0.3, rng.normal(size=(p, n)) * rng.uniform(0.05, 1, n),
+                               np.zeros((p, q)), dt=3.0)
+    u = lfilter([1.0], [1, -0.5], np.repeat(rng.normal(size=(N // 6 + 1, q)), 6, axis=0)[:N], axis=0)
+    y = m.simulate(u)
+    y = y + 0.15 * y ** 2 / y.std(axis=0) + 10.0
+    y = y + lfilter([1.0], [1, -0.95], rng.normal(size=(N, p)), axis=0) * 0.03 * y.std(axis=0)
+    train, val = erakit.Experiment(np.arange(N) * 3.0, u + 50.0, y).split(2 / 3)
+    return [train], lambda model: float(compare(model, val).fit.min())
+
 case = sys.argv[1]
-if case == "steps":
+score = None
+if case == "nonlinear":
+    exps, score = nonlinear()
+    data = [exps]
+elif case == "steps":
     data = [simulate_step_tests(noise="measurement", level=0.02, seed=s) for s in range(10)]
     truth = cooling_plant(dt=1.0)
 elif case == "long":
@@ -60,11 +91,12 @@ t0 = time.perf_counter()
 models = [erakit.identify(d).model for d in data]
 dt = (time.perf_counter() - t0) / len(data)
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base
-fit = float(np.median([erakit.step_fit(m, truth, duration_s=300.0).min() for m in models]))
+fit = float(np.median([score(m) if score else erakit.step_fit(m, truth, duration_s=300.0).min() for m in models]))
 print(json.dumps({"seconds": dt, "peak_mib": peak / 1024, "fit": fit, "order": [m.n_states for m in models]}))
 """
 
-TARGETS = {"steps": "0.1 s per identification", "long": "15 s, 1 GiB", "general": "10 s"}
+TARGETS = {"steps": "0.1 s per identification", "long": "15 s, 1 GiB", "general": "10 s",
+           "nonlinear": "30 s (validation fit)"}
 
 
 def run(case: str, src: str | None) -> dict:

@@ -88,10 +88,10 @@ def test_measurement_noise_steps_take_the_deficit_path(plant_d):
     assert step_fit(ident.model, plant_d).min() > 90.0
 
 
-def _simulator_case(raw, general, delays=True, white=None):
+def _simulator_case(raw, general, delays=True, white=None, d_free=((True, False), (False, False))):
     """Two records of a 2x2 model with a real mode, a pair, D and dead times (step or random inputs;
     ``general="mixed"``: one of each; ``"staircase"``: both inputs moving a few times from a first sample
-    off zero, beside a step); ``white``: each output's whitening filter."""
+    off zero, beside a step); ``white``: each output's whitening filter; ``d_free``: the free D entries."""
     from erakit._modal import layout_from
     from erakit._simulator import Simulator
 
@@ -113,7 +113,7 @@ def _simulator_case(raw, general, delays=True, white=None):
     else:
         us = steps
     ys = [m.simulate(u, deviation=True) + [1.0, -2.0] for u in us]
-    lay, th, _ = layout_from(m, np.array([[True, False], [False, False]]), 2)
+    lay, th, _ = layout_from(m, np.array(d_free), 2)
     if raw:
         th = np.concatenate([th, [1.0, -2.0, 1.0, -2.0]])
     return Simulator(lay, us, ys, m.input_delay, m.output_delay, raw, white=white), th
@@ -127,6 +127,58 @@ def test_simulator_reproduces_the_model_and_its_jacobian(raw, general, delays):
     # the modal parameters of the true model (and its offsets): the records are reproduced exactly
     assert np.abs(sim.residuals(th)).max() < 1e-10
     _assert_jacobian(sim, th + 0.01)
+
+
+@pytest.mark.parametrize("general", [True, False])
+@pytest.mark.parametrize("d_free", [((False, False), (False, False)), ((True, False), (True, False))])
+def test_outputs_on_the_same_regressors_are_solved_at_once(general, d_free):
+    """Shared modes without dead times, whitening or gaps, and the same free D columns on every output: one
+    factorization solves all outputs' linear parameters (and projects the Jacobian); the numbers are the
+    per-output solves' to rounding, the fit's optimum too."""
+    from erakit._simulator import project, solve
+    sim, th = _simulator_case(True, general, delays=False, d_free=d_free)
+    assert sim.row_groups == [[0, 1]]
+    at = th + 0.01
+    got = project(sim, at)
+    nonlin = np.flatnonzero(~sim.lin)
+    fit = solve(sim, at, nonlin, np.ones((2, 2)), 30, 1e-12, 1e-12)
+    sim.row_groups = [[0], [1]]
+    want = project(sim, at)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(got[3], want[3], rtol=1e-10, atol=1e-12)
+    for b_got, b_want in zip(got[2], want[2]):      # the same row space
+        np.testing.assert_allclose(b_got.T @ b_got, b_want.T @ b_want, atol=1e-10)
+    alone = solve(sim, at, nonlin, np.ones((2, 2)), 30, 1e-12, 1e-12)
+    np.testing.assert_allclose(fit[0], alone[0], rtol=1e-7, atol=1e-9)
+    # with a dead time, or D free on one output only, the outputs' regressors differ: solved apart
+    assert _simulator_case(True, general)[0].row_groups == [[0], [1]]
+    assert _simulator_case(True, general, delays=False)[0].row_groups == [[0], [1]]
+
+
+def test_least_squares_rows_takes_several_right_hand_sides():
+    from erakit._numerics import least_squares_rows
+    rng = np.random.default_rng(4)
+    Phi, Y = rng.standard_normal((4, 50)), rng.standard_normal((3, 50))
+    x, basis = least_squares_rows(Phi, Y)
+    assert x.shape == (4, 3)
+    for a in range(3):
+        np.testing.assert_allclose(x[:, a], least_squares_rows(Phi, Y[a])[0], rtol=1e-12)
+        np.testing.assert_allclose(x[:, a], np.linalg.lstsq(Phi.T, Y[a], rcond=None)[0], rtol=1e-10)
+    # a dependent row: the SVD branch, the same minimum-norm solutions
+    Phi[3] = Phi[0] + Phi[1]
+    x = least_squares_rows(Phi, Y)[0]
+    np.testing.assert_allclose(x, np.linalg.lstsq(Phi.T, Y.T, rcond=None)[0], rtol=1e-8, atol=1e-10)
+
+
+def test_fir_is_the_filter_from_zero_history():
+    from scipy.signal import lfilter
+
+    from erakit._simulator import fir
+    rng = np.random.default_rng(6)
+    for c in ([1.0], [1.0, -0.9], [1.0, -1.2, 0.5, 0.1]):
+        for shape in ((3, 2, 40), (40,), (2, 2)):
+            x = rng.standard_normal(shape)
+            np.testing.assert_allclose(fir(np.array(c), x), lfilter(c, [1.0], x, axis=-1), rtol=1e-13, atol=1e-14)
 
 
 def _exact_whitening(c, r):
@@ -267,13 +319,17 @@ def test_channel_structure_is_read_from_the_zeros_even_with_a_shared_pole_value(
 
 
 @pytest.mark.parametrize("raw", [True, False])
-def test_simulator_jacobian_of_a_channel_model(raw):
+@pytest.mark.parametrize("general", [False, True])
+def test_simulator_jacobian_of_a_channel_model(raw, general):
     from erakit._modal import layout_from
     from erakit._simulator import Simulator
 
     m = _channel_case()
     n = 150
     us = [np.outer(np.arange(n) >= 10, [1.0, 0]), np.outer(np.arange(n - 30) >= 5, [0, 2.0])]
+    if general:     # both inputs moving at every sample: each channel's mode filters its own input only
+        rng = np.random.default_rng(8)
+        us = [rng.standard_normal((n, 2)), rng.standard_normal((n - 30, 2))]
     ys = [m.simulate(u, deviation=True) + [1.0, -2.0] for u in us]
     lay, th, fixed = layout_from(m, np.zeros((2, 2), bool), 2)
     if raw:

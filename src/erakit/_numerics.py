@@ -112,18 +112,21 @@ def reached(flags: NDArray[np.bool_], k: int) -> NDArray[np.bool_]:
 
 def least_squares_rows(Phi: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[NDArray[np.float64],
                                                                                   NDArray[np.float64]]:
-    """``argmin ||y - x @ Phi||`` for a wide ``Phi`` (k, N), and an orthonormal basis (rows) of its row space.
+    """``argmin ||y - x @ Phi||`` for a wide ``Phi`` (k, N), and an orthonormal basis (rows) of its row space;
+    ``y`` (N,) or several right-hand sides (m, N), solved as ``x`` (k,) or (k, m).
 
     Householder QR of ``Phi^T`` (backward stable, no squared condition number); an SVD with
     a rank cut where the QR shows a (nearly) dependent column, e.g. a mode without response.
     """
     k = Phi.shape[0]
     if k == 0:
-        return np.zeros(0), np.zeros((0, Phi.shape[1]))
+        return np.zeros((0, *y.shape[:-1])), np.zeros((0, Phi.shape[1]))
     # finite: a product with zeros is 0 unless an entry is inf or NaN (no boolean arrays, no overflow)
-    if not (math.isfinite(float(Phi.ravel() @ np.zeros(Phi.size))) and math.isfinite(float(y @ np.zeros(y.size)))):
+    if not (math.isfinite(float(Phi.ravel() @ np.zeros(Phi.size)))
+            and math.isfinite(float(y.ravel() @ np.zeros(y.size)))):
         # a trial step that overflowed: no solution, and a non-finite cost the solver rejects
-        return np.full(k, np.nan), np.linalg.qr(np.nan_to_num(Phi.T, nan=0.0, posinf=0.0, neginf=0.0))[0].T
+        basis = np.linalg.qr(np.nan_to_num(Phi.T, nan=0.0, posinf=0.0, neginf=0.0))[0].T
+        return np.full((k, *y.shape[:-1]), np.nan), basis
     # LAPACK directly (geqrf on the Fortran-ordered Phi^T, orgqr): this runs at every evaluation,
     # and scipy.linalg.qr's checks and wrapping cost more than the factorization of k x N
     qr, tau, _, info = la.lapack.dgeqrf(Phi.T)
@@ -133,11 +136,11 @@ def least_squares_rows(Phi: NDArray[np.float64], y: NDArray[np.float64]) -> tupl
         Q, _, info = la.lapack.dorgqr(qr, tau, overwrite_a=1)
         if info == 0:
             Qt = Q.T
-            return la.lapack.dtrtrs(R, Qt @ y, lower=0)[0], Qt
+            return la.lapack.dtrtrs(R, Qt @ y.T, lower=0)[0], Qt
     W, sv, Vt = np.linalg.svd(Phi, full_matrices=False)
     keep = sv > sv[0] * 1e-10 if sv[0] > 0 else np.zeros(sv.size, bool)
     W, sv, Vt = W[:, keep], sv[keep], Vt[keep]
-    return W @ ((Vt @ y) / sv), Vt
+    return W @ ((Vt @ y.T) / (sv if y.ndim == 1 else sv[:, None])), Vt
 
 
 def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]],
@@ -155,16 +158,17 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
     r = fun(x)
     f = float(r @ r)
     nfev = 1
-    J = jac(x)
-    d = np.maximum(_column_norms(J), 1e-300)
+    # the normal matrix of the unscaled Jacobian, scaled after: the column norms are its diagonal, and no
+    # scaled copy of J (many residuals by the parameters) is made at every iteration
+    G, Jr = _normal(jac(x), r)
+    d = np.maximum(np.sqrt(np.diag(G)), 1e-300)
     lam, nu = None, 2.0
     n_small = 0
     fresh = True
     while nfev < max_nfev:
         if fresh:                        # a rejected step keeps J, d and r: only the damping changes
-            Js = J / d                   # scaled variables: unit-norm columns
-            A = Js.T @ Js
-            g = Js.T @ r
+            A = G / np.outer(d, d)       # scaled variables: unit-norm columns
+            g = Jr / d
             fresh = False
         if lam is None:
             lam = 1e-3 * float(np.max(np.diag(A)))
@@ -189,8 +193,8 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
             x, r, f = x_new, r_new, f_new
             if n_small >= patience or tiny:
                 break
-            J = jac(x)
-            d = np.maximum(d, _column_norms(J))
+            G, Jr = _normal(jac(x), r)
+            d = np.maximum(d, np.sqrt(np.diag(G)))
             fresh = True
             lam *= max(1 / 3, 1 - (2 * min(rho, 1.0) - 1) ** 3)  # rho >= 1 gives 1/3 (and never overflows)
             nu = 2.0
@@ -201,9 +205,9 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
     return x, nfev
 
 
-def _column_norms(J: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``np.linalg.norm(J, axis=0)`` to the bit, without its copy of a real J (its ``conj``)."""
-    return np.sqrt(np.add.reduce(J * J, axis=0))
+def _normal(J: NDArray[np.float64], r: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``J^T J`` and ``J^T r``: one product each over the residuals."""
+    return J.T @ J, J.T @ r
 
 
 def inverse_normal(J: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

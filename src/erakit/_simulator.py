@@ -56,14 +56,20 @@ class Response:
 
     def __call__(self, g: NDArray[np.float64], zr: NDArray[np.float64], r_seq: NDArray[np.int64],
                  zp: NDArray[np.complex128], p_seq: NDArray[np.int64], which: str = "values",
-                 rows: NDArray[np.int64] | None = None, out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+                 rows: NDArray[np.int64] | None = None, out: NDArray[np.float64] | None = None,
+                 have_values: bool = False, ins: tuple[NDArray[np.bool_], NDArray[np.bool_]] | None = None
+                 ) -> NDArray[np.float64]:
         """Each input's responses, (len(rows), q, N), to the sequences ``g`` (S, n >= N) that the real
         poles ``zr`` (rows ``r_seq``, and ``r_seq + 1``: value and derivative) and the pairs' poles
         ``zp`` (rows ``p_seq``, ``p_seq + 1``: real and imaginary part of the value; ``p_seq + 2``,
         ``p_seq + 3``: of the derivative) generate; ``rows`` those of ``which`` ("values",
         "derivatives" or "all"), ascending (:func:`sequence_rows`, which the caller may pass).
         ``out`` (recursions only): an array (S, q, N) whose rows ``rows`` are written instead, in place
-        (its other rows untouched), and returned."""
+        (its other rows untouched), and returned; ``have_values``: ``out`` holds these poles' values rows
+        already (the derivatives are filtered from them). ``ins`` (recursions only): the inputs each real
+        mode and each pair connects, (R, q) and (P, q); the responses to the others are left zero (a mode of
+        one channel is driven by one input: its input vector is zero elsewhere, and those entries are no
+        parameters)."""
         rows = sequence_rows(r_seq, p_seq, which) if rows is None else rows
         N = self.N
         if out is not None and self.changes is None:
@@ -81,20 +87,53 @@ class Response:
             return x
         mv = self.moving
         values, derivatives = which in ("values", "all"), which in ("derivatives", "all")
-        for i, z in zip(r_seq, zr):
-            f = signal.lfilter([0.0, 1.0], [1.0, -z], self.du, axis=-1)          # through 1 / (q - z)
+        # the derivatives of values already in ``out`` (the same poles' values pass): filtered from them, the
+        # same numbers as filtering the inputs again, one recursion fewer per mode
+        held = have_values and out is not None and not values
+
+        def driving(kind: int, m: int) -> tuple[list[int], Any]:
+            """The moving inputs real mode (``kind`` 0) or pair (1) ``m`` connects, and their rows of ``self.du``
+            (a slice of all of them where it connects every one: the arrays as they are)."""
+            if ins is None or ins[kind][m][mv].all():
+                return mv, slice(None)
+            sel = ins[kind][m][mv]
+            return [j for j, s in zip(mv, sel) if s], sel
+
+        for m, (i, z) in enumerate(zip(r_seq, zr)):
+            cols, sel = driving(0, m)
+            if not cols:
+                continue
+            # through 1 / (q - z)
+            f = x[int(i)][cols] if held else signal.lfilter([0.0, 1.0], [1.0, -z], self.du[sel], axis=-1)
             if values:
-                x[at[int(i)]][mv] = f
+                x[at[int(i)]][cols] = f
             if derivatives:
-                x[at[int(i) + 1]][mv] = signal.lfilter([0.0, 1.0], [1.0, -z], f, axis=-1)
-        for i, z in zip(p_seq, zp):
-            f = signal.lfilter([0.0, 1.0], [1.0, -z], self.du_complex, axis=-1)
+                x[at[int(i) + 1]][cols] = signal.lfilter([0.0, 1.0], [1.0, -z], f, axis=-1)
+        for m, (i, z) in enumerate(zip(p_seq, zp)):
+            cols, sel = driving(1, m)
+            if not cols:
+                continue
+            if held:
+                f = np.empty((len(cols), N), complex)
+                f.real, f.imag = x[int(i)][cols], x[int(i) + 1][cols]
+            else:
+                f = signal.lfilter([0.0, 1.0], [1.0, -z], self.du_complex[sel], axis=-1)
             if values:
-                x[at[int(i)]][mv], x[at[int(i) + 1]][mv] = f.real, f.imag
+                x[at[int(i)]][cols], x[at[int(i) + 1]][cols] = f.real, f.imag
             if derivatives:
                 f = signal.lfilter([0.0, 1.0], [1.0, -z], f, axis=-1)
-                x[at[int(i) + 2]][mv], x[at[int(i) + 3]][mv] = f.real, f.imag
+                x[at[int(i) + 2]][cols], x[at[int(i) + 3]][cols] = f.real, f.imag
         return x
+
+
+def fir(c: NDArray[np.float64], x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``x`` (..., N) through the filter ``c[0] + c[1] q^-1 + ...`` from zero history along its last axis:
+    ``scipy.signal.lfilter(c, [1.0], x, axis=-1)`` in shifted products (for an FIR filter lfilter runs a
+    Python-level convolution per row, and the whitening filters have a few taps on many rows)."""
+    out = c[0] * x
+    for i in range(1, min(len(c), x.shape[-1] + 1)):
+        out[..., i:] += c[i] * x[..., :-i]
+    return out
 
 
 def input_changes(du: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
@@ -252,11 +291,27 @@ class Simulator:
         self.r_seq, self.p_seq = seq[real], seq[pair]
         self.r_pos, self.p_pos = pos[:-1][real], pos[:-1][pair]
         self.r_x0, self.p_x0 = x0_off[real], x0_off[pair]
+        # the inputs each real mode and pair connects (a channel's mode one): the others' responses are not run
+        self.mode_ins = (lay.ins[real], lay.ins[pair])
         # the rows of the modal block each output sees (a single-channel mode drives one output)
         width = np.diff(pos)
         self.lin_rows = [np.concatenate([pos[m] + np.arange(width[m]) for m in range(len(lay.kinds))
                                          if lay.outs[m, a]] + [np.zeros(0, np.int64)]) for a in range(p)]
         self.rows = {w: sequence_rows(self.r_seq, self.p_seq, w) for w in ("values", "derivatives", "all")}
+        # outputs regressed on the same rows (shared modes, no dead times, whitening or gaps, the same
+        # constant columns: a D entry free on one output only sets it apart): one factorization serves each
+        # group's linear solves and projections
+        self.row_groups = [[a] for a in range(p)]
+        if self.shifts is None and self.white is None and self.mask is None:
+            self.row_groups = []
+            for a in range(p):
+                same = [g for g in self.row_groups if np.array_equal(self.lin_rows[g[0]], self.lin_rows[a])
+                        and self.const[g[0]].shape == self.const[a].shape
+                        and np.array_equal(self.const[g[0]], self.const[a])]
+                if same:
+                    same[0].append(a)
+                else:
+                    self.row_groups.append([a])
         # where the modes' output and input vectors sit in theta (real modes; a pair's real and imaginary parts)
         ro, po = self.r_off[:, None], self.p_off[:, None]
         self._vector_index = (ro + 1 + np.arange(p), ro + 1 + p + np.arange(q),
@@ -300,7 +355,7 @@ class Simulator:
         k = c.size - 1
         out = np.empty_like(x)
         for s0, s1 in zip(self.fit_starts[:-1], self.fit_starts[1:]):
-            out[..., s0:s1] = signal.lfilter(c, [1.0], x[..., s0:s1], axis=-1)
+            out[..., s0:s1] = fir(c, x[..., s0:s1])
             out[..., s0: s0 + k] = x[..., s0: s0 + k] @ start.T
         return out
 
@@ -313,7 +368,7 @@ class Simulator:
         k = c.size - 1
         for s0, s1 in zip(self.fit_starts[:-1], self.fit_starts[1:]):
             head = x[..., s0: s0 + k] @ start.T        # from the unfiltered rows, before they are overwritten
-            x[..., s0:s1] = signal.lfilter(c, [1.0], x[..., s0:s1], axis=-1)
+            x[..., s0:s1] = fir(c, x[..., s0:s1])
             x[..., s0: s0 + k] = head
 
     def tail_cost(self, scale: NDArray[np.float64]) -> float:
@@ -415,14 +470,16 @@ class Simulator:
         """Every record's responses of ``which`` rows written into ``cache`` (1, S, q, rows) in place."""
         for resp, s0, s1 in zip(self.responses, self.starts[:-1], self.starts[1:]):
             view = cache[0, :, :, s0:s1]
-            got = resp(seqs, zr, self.r_seq, zp, self.p_seq, which, self.rows[which], out=view)
+            got = resp(seqs, zr, self.r_seq, zp, self.p_seq, which, self.rows[which], out=view,
+                       have_values=which == "derivatives", ins=self.mode_ins)
             if got is not view:          # a step record among general ones: its cumulative sums, copied in
                 view[self.rows[which]] = got
 
     def _responses(self, seqs, zr, zp, which: str) -> NDArray[np.float64]:
         """Every record's responses of ``which`` rows (:class:`Response`), stacked in time and as the
         outputs see them (:meth:`seen`)."""
-        return self.seen(np.concatenate([resp(seqs, zr, self.r_seq, zp, self.p_seq, which, self.rows[which])
+        return self.seen(np.concatenate([resp(seqs, zr, self.r_seq, zp, self.p_seq, which, self.rows[which],
+                                              ins=self.mode_ins)
                                          for resp in self.responses], axis=-1))
 
     def _free(self, rows: NDArray[np.int64], x0: NDArray | None = None) -> NDArray:
@@ -492,7 +549,11 @@ class Simulator:
             M[:, self.p_pos + 1] = -2 * w.imag
         M = self.fitted(M)
         out = []
+        first = {a: g[0] for g in self.row_groups for a in g}
         for a, rows in enumerate(self.lin_rows):
+            if first[a] < a:             # the regressors of an output before it: the same array, not a copy
+                out.append(out[first[a]])
+                continue
             # each output's rows of the modal block, whitened and masked in place, above its constant columns
             Phi = np.empty((rows.size + self.const[a].shape[0], M.shape[-1]))
             modal = Phi[: rows.size]
@@ -652,6 +713,15 @@ def project(sim: Simulator, th: NDArray[np.float64], weights: NDArray[np.float64
     """
     th = th.copy()
     phis = sim.linear(th)
+    if weights is None and len(sim.row_groups) < len(phis):
+        # one factorization per group of outputs on the same regressors, their data its right-hand sides
+        bases = [None] * len(phis)
+        for g in sim.row_groups:
+            sol, basis = least_squares_rows(phis[g[0]], sim.Y[g])
+            for k, a in enumerate(g):
+                th[sim.lin_cols[a]] = sol[:, k]
+                bases[a] = basis
+        return th, phis, bases, sim.residuals(th, phis)
     bases = []
     for a, (Phi, cols) in enumerate(zip(phis, sim.lin_cols)):
         if weights is None:
@@ -825,8 +895,13 @@ def solve(sim: Simulator, theta: NDArray[np.float64], nonlin: NDArray[np.int64],
         Ja = sim.nonlinear(proj["th"], nonlin)               # (n_nonlin, p, rows), ours to overwrite
         if minus_w is not None:
             Ja *= minus_w
-        for a, Vt in enumerate(proj["bases"]):
-            Ja[:, a] -= (Ja[:, a] @ Vt.T) @ Vt   # Kaufman's approximation of the projected Jacobian
+        bases = proj["bases"]
+        if len(bases) > 1 and all(b is bases[0] for b in bases):
+            flat = Ja.reshape(-1, Ja.shape[-1])       # one basis for all outputs: one product
+            Ja -= ((flat @ bases[0].T) @ bases[0]).reshape(Ja.shape)
+        else:
+            for a, Vt in enumerate(bases):
+                Ja[:, a] -= (Ja[:, a] @ Vt.T) @ Vt   # Kaufman's approximation of the projected Jacobian
         if minus_w is None:
             Ja /= minus_scale
         return Ja.reshape(nonlin.size, -1).T
