@@ -155,11 +155,34 @@ def test_outputs_on_the_same_regressors_are_solved_at_once(general, d_free):
     assert _simulator_case(True, general, delays=False)[0].row_groups == [[0], [1]]
 
 
+@pytest.mark.parametrize("case", ["shared", "apart", "whitened", "weighted"])
+def test_projected_normal_matrix_is_that_of_the_projected_jacobian(case):
+    """The solver's normal matrix and gradient, formed without the projected Jacobian, against that Jacobian
+    formed explicitly (each output's model derivative weighted, minus its part in the regressors' span)."""
+    from erakit._simulator import project, projected_normal, row_weights, weigh
+    white = [np.array([1.0, -0.9]), np.array([1.0, -0.5])] if case == "whitened" else None
+    d_free = ((False, False), (False, False)) if case in ("shared", "weighted") else ((True, False), (False, False))
+    sim, th = _simulator_case(True, True, delays=case == "apart", white=white, d_free=d_free)
+    scale = np.array([[0.3, 2.0], [0.3, 2.0]]) if case != "weighted" else np.array([[0.3, 2.0], [0.6, 1.0]])
+    W = row_weights(sim, scale)
+    at = th + 0.01
+    nonlin = np.flatnonzero(~sim.lin)
+    full, _, bases, R = project(sim, at, W)
+    r = weigh(R, scale, W).ravel()
+    G, g = projected_normal(sim, full, bases, nonlin, scale, W, r)
+    D = sim.nonlinear(full, nonlin)
+    D = D * W[None] if W is not None else D / scale[0][None, :, None]
+    J = -np.concatenate([(D[:, a] - (D[:, a] @ V.T) @ V).T for a, V in enumerate(bases)], axis=0)
+    assert (case == "shared") == all(b is bases[0] for b in bases)
+    np.testing.assert_allclose(G, J.T @ J, rtol=1e-9, atol=1e-9 * np.abs(G).max())
+    np.testing.assert_allclose(g, J.T @ r, rtol=1e-8, atol=1e-9 * np.abs(g).max())
+
+
 def test_least_squares_rows_takes_several_right_hand_sides():
     from erakit._numerics import least_squares_rows
     rng = np.random.default_rng(4)
     Phi, Y = rng.standard_normal((4, 50)), rng.standard_normal((3, 50))
-    x, basis = least_squares_rows(Phi, Y)
+    x = least_squares_rows(Phi, Y)[0]
     assert x.shape == (4, 3)
     for a in range(3):
         np.testing.assert_allclose(x[:, a], least_squares_rows(Phi, Y[a])[0], rtol=1e-12)

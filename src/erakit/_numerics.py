@@ -144,24 +144,35 @@ def least_squares_rows(Phi: NDArray[np.float64], y: NDArray[np.float64]) -> tupl
 
 
 def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]],
-                        jac: Callable[[NDArray[np.float64]], NDArray[np.float64]], x0: NDArray[np.float64], *,
-                        max_nfev: int, ftol: float, xtol: float, patience: int = 1) -> tuple[NDArray[np.float64], int]:
+                        jac: Callable[[NDArray[np.float64]], NDArray[np.float64]] | None, x0: NDArray[np.float64], *,
+                        max_nfev: int, ftol: float, xtol: float, patience: int = 1,
+                        normal: Callable[[NDArray[np.float64], NDArray[np.float64]],
+                                         tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None
+                        ) -> tuple[NDArray[np.float64], int]:
     """Minimise ``||fun(x)||^2`` by Levenberg-Marquardt (Nielsen's damping, Marquardt's scaling).
 
     Few parameters against many residuals: each iteration forms the small normal matrix of the
     column-scaled Jacobian and solves the damped system by Cholesky, far cheaper than the SVD of
     the whole Jacobian a general trust-region solver takes. Stops when an accepted step lowers
     the cost by less than ``ftol`` of it, the step is below ``xtol`` of ``x``, or after
-    ``max_nfev`` evaluations. Returns the minimiser and the number of evaluations.
+    ``max_nfev`` evaluations. ``normal(x, r)`` (instead of ``jac``): ``J^T J`` and ``J^T r`` at ``x`` and
+    its residuals ``r``, where the caller forms them cheaper than from J. Returns the minimiser and the
+    number of evaluations.
     """
+    if normal is None:
+        def normal(x, r):
+            J = jac(x)
+            return J.T @ J, J.T @ r
     x = np.array(x0, dtype=float)
     r = fun(x)
     f = float(r @ r)
     nfev = 1
     # the normal matrix of the unscaled Jacobian, scaled after: the column norms are its diagonal, and no
     # scaled copy of J (many residuals by the parameters) is made at every iteration
-    G, Jr = _normal(jac(x), r)
-    d = np.maximum(np.sqrt(np.diag(G)), 1e-300)
+    G, Jr = normal(x, r)
+    # the column norms: a normal matrix formed by a difference may round a null column's below zero; their
+    # floor squared is still a number (a null column scales to zero, not 0 / 0)
+    d = np.maximum(np.sqrt(np.maximum(np.diag(G), 0)), 1e-150)
     lam, nu = None, 2.0
     n_small = 0
     fresh = True
@@ -193,8 +204,8 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
             x, r, f = x_new, r_new, f_new
             if n_small >= patience or tiny:
                 break
-            G, Jr = _normal(jac(x), r)
-            d = np.maximum(d, np.sqrt(np.diag(G)))
+            G, Jr = normal(x, r)
+            d = np.maximum(d, np.sqrt(np.maximum(np.diag(G), 0)))
             fresh = True
             lam *= max(1 / 3, 1 - (2 * min(rho, 1.0) - 1) ** 3)  # rho >= 1 gives 1/3 (and never overflows)
             nu = 2.0
@@ -203,11 +214,6 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
         else:
             lam, nu = lam * nu, nu * 2
     return x, nfev
-
-
-def _normal(J: NDArray[np.float64], r: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``J^T J`` and ``J^T r``: one product each over the residuals."""
-    return J.T @ J, J.T @ r
 
 
 def inverse_normal(J: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

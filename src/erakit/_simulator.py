@@ -21,9 +21,9 @@ from scipy import linalg, signal
 from ._modal import Layout, modes
 from ._numerics import inverse_normal, least_squares_rows, levenberg_marquardt, measurement_std, reached
 
-__all__ = ["Response", "SETTLE_TOL", "Simulator", "alike", "ar_covariance", "ar_start", "input_changes", "linear_columns",
-           "parameter_covariance", "pooled_weights", "project", "record_rms", "rest_states", "row_weights",
-           "settled_tails", "solve", "start_states", "weigh"]
+__all__ = ["Response", "SETTLE_TOL", "Simulator", "alike", "ar_covariance", "ar_start", "fir", "input_changes",
+           "linear_columns", "parameter_covariance", "pooled_weights", "project", "projected_normal", "record_rms",
+           "rest_states", "row_weights", "settled_tails", "solve", "start_states", "weigh"]
 
 #: A record's tail counts as settled once every mode has decayed to this fraction of its amplitude.
 SETTLE_TOL = 1e-6
@@ -864,11 +864,41 @@ def parameter_covariance(sim: Simulator, theta: NDArray[np.float64], free: NDArr
     return cov, cov_sqrt, null
 
 
+def projected_normal(sim: Simulator, th: NDArray[np.float64], bases: list[NDArray[np.float64]],
+                     nonlin: NDArray[np.int64], scale: NDArray[np.float64], W: NDArray[np.float64] | None,
+                     r: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``J^T J`` and ``J^T r`` of the variable-projection Jacobian (Kaufman's approximation) in noise units at
+    ``th`` (its linear parameters solved, ``bases`` their regressors' orthonormal rows per output), without
+    forming J: per output ``J_a = -(I - V_a^T V_a) Jw_a^T``, with ``Jw_a`` the weighted model derivative in
+    the nonlinear parameters, so ``J_a^T J_a = Jw_a Jw_a^T - T_a T_a^T`` with ``T_a = Jw_a V_a^T``, and
+    ``J_a^T r_a = -(Jw_a r_a - T_a V_a r_a)``; ``r`` the weighted residuals (p * rows), ``W`` the row
+    weights or None (each output divided by its std ``scale[0]``). Saves the projection's second product
+    and a pass over the Jacobian at every iteration."""
+    Jw = sim.nonlinear(th, nonlin)                       # (n_nonlin, p, rows), ours to overwrite
+    Jw *= W[None] if W is not None else (1.0 / scale[0])[None, :, None]
+    n, p = Jw.shape[0], Jw.shape[1]
+    flat = Jw.reshape(n, -1)
+    G, g = flat @ flat.T, -(flat @ r)
+    rs = r.reshape(p, -1)
+    if p > 1 and all(b is bases[0] for b in bases):
+        # one basis for all outputs: one product for every output's T
+        Vt = bases[0]
+        T = (Jw.reshape(n * p, -1) @ Vt.T).reshape(n, -1)
+        G -= T @ T.T
+        g += T @ (rs @ Vt.T).ravel()
+    else:
+        for a, Vt in enumerate(bases):
+            T = Jw[:, a] @ Vt.T
+            G -= T @ T.T
+            g += T @ (Vt @ rs[a])
+    return G, g
+
+
 def solve(sim: Simulator, theta: NDArray[np.float64], nonlin: NDArray[np.int64], scale: NDArray[np.float64],
           budget: int, ftol: float, xtol: float) -> tuple[NDArray[np.float64], NDArray[np.float64], int, bool]:
     """One weighted pass of the solver from ``theta``: the optimum, its residuals (p, rows), the
     evaluations spent and whether it converged within ``budget``."""
-    # the linear solve at the latest nonlinear parameters, shared by fun and jac (a plain dict:
+    # the linear solve at the latest nonlinear parameters, shared by fun and normal (a plain dict:
     # no class or cycle that would keep the simulator's arrays alive after the fit)
     cache: dict[str, Any] = {}
     W = row_weights(sim, scale)        # records weighed apart: the linear solves are weighted too
@@ -884,27 +914,9 @@ def solve(sim: Simulator, theta: NDArray[np.float64], nonlin: NDArray[np.int64],
     def fun(x):
         return weigh(at(x)["r"], scale, W).ravel()
 
-    # d residual = -d model, in noise units, in place on the fresh derivative array. Unweighted, the sign
-    # goes with the division after the projection (one pass fewer): negation passes exactly through the
-    # projection and x / (-s) is -(x / s) to the bit, so the numbers are those of negating first
-    minus_w = -W[None] if W is not None else None
-    minus_scale = -scale[0][:, None]
-
-    def jac(x):
+    def normal(x, r):
         proj = at(x)
-        Ja = sim.nonlinear(proj["th"], nonlin)               # (n_nonlin, p, rows), ours to overwrite
-        if minus_w is not None:
-            Ja *= minus_w
-        bases = proj["bases"]
-        if len(bases) > 1 and all(b is bases[0] for b in bases):
-            flat = Ja.reshape(-1, Ja.shape[-1])       # one basis for all outputs: one product
-            Ja -= ((flat @ bases[0].T) @ bases[0]).reshape(Ja.shape)
-        else:
-            for a, Vt in enumerate(bases):
-                Ja[:, a] -= (Ja[:, a] @ Vt.T) @ Vt   # Kaufman's approximation of the projected Jacobian
-        if minus_w is None:
-            Ja /= minus_scale
-        return Ja.reshape(nonlin.size, -1).T
+        return projected_normal(sim, proj["th"], proj["bases"], nonlin, scale, W, r)
 
     if not nonlin.size:
         proj = at(np.zeros(0))
@@ -912,6 +924,7 @@ def solve(sim: Simulator, theta: NDArray[np.float64], nonlin: NDArray[np.int64],
     # a trial step along a direction the data barely see (a mode that lost its output) can
     # overflow; a non-finite cost is no decrease and the damping rejects the step
     with np.errstate(over="ignore", invalid="ignore"):
-        x_opt, nfev = levenberg_marquardt(fun, jac, theta[nonlin], max_nfev=budget, ftol=ftol, xtol=xtol)
+        x_opt, nfev = levenberg_marquardt(fun, None, theta[nonlin], max_nfev=budget, ftol=ftol, xtol=xtol,
+                                          normal=normal)
     proj = at(x_opt)
     return proj["th"], proj["r"], nfev, nfev < budget
