@@ -285,3 +285,29 @@ def test_modal_table_shows_indicators_only_where_era_gave_them():
     # the refinement's modes carry intervals, not ERA's indicators: no empty column (the report's
     # modes table likewise: tests/test_cli.py)
     assert "indicators" not in str(refined.modes()) and not any(m.indicators for m in refined.modes())
+
+
+def test_a_non_square_model_has_the_zeros_every_compression_keeps(rng):
+    """A channel's own zero is no transmission zero of a non-square model: a 2x2 model with one output more
+    has none (its channels' zeros, pooled, had been taken for its zeros, and a false right-half-plane warning
+    came with them); where every output (input) shares a zero, it is the model's, to the pencil's accuracy."""
+    from scipy.signal import tf2ss
+    A = np.diag([0.9, 0.8, 0.7])
+    B, C = rng.normal(size=(3, 2)), rng.normal(size=(2, 3))
+    tall = StateSpaceModel(A, B, np.vstack([C, rng.normal(size=(1, 3))]), np.zeros((3, 2)), dt=1.0)
+    assert tall.zeros().size == 0 and tall.is_minimum_phase()
+    assert sum(z.size for row in tall.channel_zeros() for z in row) > 0     # the channels have zeros of their own
+    wide = StateSpaceModel(A, np.hstack([B, rng.normal(size=(3, 1))]), C, np.zeros((2, 3)), dt=1.0)
+    assert wide.zeros().size == 0
+    # a zero at 1.5 (outside the unit circle) shared by both outputs, or both inputs, of a second-order channel
+    a, b, c, d = tf2ss([1.0, -1.5], [1.0, -1.7, 0.72])
+    for m in (StateSpaceModel(a, b, np.vstack([c, 2 * c]), np.vstack([d, 2 * d]), dt=1.0),
+              StateSpaceModel(a, np.hstack([b, -3 * b]), c, np.hstack([d, -3 * d]), dt=1.0)):
+        np.testing.assert_allclose(m.zeros(), [1.5], rtol=1e-8)
+        assert not m.is_minimum_phase()
+    # square models as before: the pencil's zeros, where the transfer matrix is singular
+    sq = StateSpaceModel(A, B, C, np.zeros((2, 2)), dt=1.0)
+    assert sq.zeros().size == 1
+    for z in sq.zeros():
+        G = C @ np.linalg.solve(z * np.eye(3) - A, B)
+        assert abs(np.linalg.det(G)) < 1e-9 * np.linalg.norm(G) ** 2

@@ -41,6 +41,16 @@ FORMAT = "erakit-model/1"
 _EIG_AT_ONE_TOL = 1e-9
 
 
+def _pencil_zeros(A: NDArray, B: NDArray, C: NDArray, D: NDArray) -> NDArray[np.complex128]:
+    """The finite generalized eigenvalues of the square Rosenbrock pencil ``[[A, B], [C, D]] - z diag(I, 0)``."""
+    n = A.shape[0]
+    M = np.block([[A, B], [C, D]])
+    N = np.zeros_like(M)
+    N[:n, :n] = np.eye(n)
+    z = la.eigvals(M, N)
+    z = z[np.isfinite(z)]
+    return z[np.abs(z) < 1e8]
+
 @dataclass(frozen=True)
 class Mode:
     """One mode of a model: a real pole or a complex-conjugate pair.
@@ -345,20 +355,27 @@ class StateSpaceModel:
     def zeros(self) -> NDArray[np.complex128]:
         """Invariant (transmission) zeros: finite generalized eigenvalues of the Rosenbrock pencil.
 
-        Defined for square systems (p = q); for others the zeros of every channel
-        are pooled instead (see :meth:`channel_zeros`).
+        A square system's (p = q) directly. A non-square one's are the zeros that every square
+        compression keeps: the pencil of ``(A, B, R C, R D)`` (more outputs than inputs) or
+        ``(A, B R, C, D R)`` (more inputs) has the invariant zeros of the system and others that
+        depend on ``R``; of two fixed random compressions, the zeros they share are the system's.
+        A channel's own zero is no transmission zero of a non-square system (one output or input more
+        generically leaves it none): the channels' zeros are :meth:`channel_zeros`.
         """
         n, p, q = self.n_states, self.n_outputs, self.n_inputs
         if n == 0:
             return np.zeros(0, complex)
-        if p != q:
-            return np.concatenate([z for row in self.channel_zeros() for z in row])
-        M = np.block([[self.A, self.B], [self.C, self.D]])
-        N = np.zeros_like(M)
-        N[:n, :n] = np.eye(n)
-        z = la.eigvals(M, N)
-        z = z[np.isfinite(z)]
-        return z[np.abs(z) < 1e8]
+        if p == q:
+            return _pencil_zeros(self.A, self.B, self.C, self.D)
+        rng = np.random.default_rng(0)      # fixed: the same model gives the same zeros
+        found = []
+        for _ in range(2):
+            R = rng.standard_normal((q, p))     # outputs to q combinations, or q inputs from p
+            found.append(_pencil_zeros(self.A, self.B, R @ self.C, R @ self.D) if p > q else
+                         _pencil_zeros(self.A, self.B @ R, self.C, self.D @ R))
+        a, b = found
+        tol = 1e-6 * max(1.0, float(np.abs(self.poles()).max(initial=0)))
+        return np.array([w for w in a if b.size and np.min(np.abs(b - w)) <= tol * max(1.0, abs(w))], dtype=complex)
 
     def channel_zeros(self) -> list[list[NDArray[np.complex128]]]:
         """Zeros of each input-output channel (its minimal SISO part), ``[output][input]``."""
