@@ -168,16 +168,16 @@ def levenberg_marquardt(fun: Callable[[NDArray[np.float64]], NDArray[np.float64]
     f = float(r @ r)
     nfev = 1
     # the normal matrix of the unscaled Jacobian, scaled after: the column norms are its diagonal, and no
-    # scaled copy of J (many residuals by the parameters) is made at every iteration
+    # scaled copy of J (many residuals by the parameters) is made at every iteration. A normal matrix formed
+    # by a difference may round a null column's norm below zero; the floor squared is still a number (a null
+    # column scales to zero, not 0 / 0)
     G, Jr = normal(x, r)
-    # the column norms: a normal matrix formed by a difference may round a null column's below zero; their
-    # floor squared is still a number (a null column scales to zero, not 0 / 0)
     d = np.maximum(np.sqrt(np.maximum(np.diag(G), 0)), 1e-150)
     lam, nu = None, 2.0
     n_small = 0
     fresh = True
     while nfev < max_nfev:
-        if fresh:                        # a rejected step keeps J, d and r: only the damping changes
+        if fresh:                        # a rejected step keeps G, d and r: only the damping changes
             A = G / np.outer(d, d)       # scaled variables: unit-norm columns
             g = Jr / d
             fresh = False
