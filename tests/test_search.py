@@ -387,6 +387,16 @@ def test_channel_growth_finds_each_channels_order_and_drops_an_uncoupled_one():
     assert sel.bic == pytest.approx(sel.refinement.bic())
 
 
+def test_channel_drops_leave_a_model_with_a_state():
+    # no channel responds: each drop gains (a pole and a gain fewer at the same residuals), but the last pole
+    # stays: a model without states is no fit (a whitened search on a CSTR-like 1x2 multisine record tried
+    # one, and the fit's modal decomposition ended in a traceback)
+    problem = ChannelProblem([[0, 0], [0, 0]])
+    sel = grow_channels(problem, shared_fit(), max_states=12)
+    assert sel.channel_orders.sum() == 1
+    assert [[0, 0], [0, 0]] not in problem.fits
+
+
 def test_channel_growth_keeps_a_channel_that_visibly_moves_its_output():
     problem = ChannelProblem([[1, 0], [2, 1]], swing=100.0)   # > 10 residual levels: coupled for certain
     sel = grow_channels(problem, shared_fit(), max_states=12)

@@ -610,7 +610,9 @@ def _drop_uncoupled(problem: FitProblem, weighted: FitProblem, best: Refinement,
     for a, j in np.argwhere(orders == 1):
         fewer = orders.copy()
         fewer[a, j] = 0
-        if swing[a, j] > policy.drop_swing * best.residual_rms[a]:
+        # nor where it is the last pole of all: a model without states explains nothing by the inputs (no
+        # fit takes one; the shared modes answer that case)
+        if swing[a, j] > policy.drop_swing * best.residual_rms[a] or not fewer.any():
             continue
         trial = _try_fit(weighted, channel_model(best.model, fewer), failures, f"orders {fewer.tolist()}",
                          budget=policy.drop_budget)
