@@ -80,6 +80,19 @@ def test_okid_refusals():
         identify([simulate_staggered_test()], method="era-dc")
 
 
+def test_inputs_on_the_same_frequencies_are_refused_with_the_reason():
+    # three inputs, each a sum of the same two sinusoids (phases of their own): their lags span 4 directions,
+    # so no regression can tell the inputs' effects apart; the refusal says so and what to give instead
+    t = np.arange(1500.0)
+    rng = np.random.default_rng(2)
+    u = np.column_stack([sum(np.sin(w * t + rng.uniform(0, 6)) for w in (0.05, 0.13)) for _ in range(3)])
+    plant = StateSpaceModel(np.diag([0.9, 0.8]), rng.normal(size=(2, 3)), rng.normal(size=(1, 2)), np.zeros((1, 3)),
+                            dt=1.0)
+    y = plant.simulate(u) + 0.01 * rng.normal(size=(t.size, 1))
+    with pytest.raises(ExcitationError, match=r"span \d+ of the \d+ directions.*share the same few frequencies"):
+        identify([Experiment(t, u + 10.0, y)])
+
+
 def test_okid_keeps_a_feedthrough_only_where_the_regression_sees_one():
     from erakit import StateSpaceModel
     # the cooling plant (no feedthrough) on noisy records: D is exactly zero, not noise

@@ -473,9 +473,15 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
         coef, *_ = np.linalg.lstsq(Phi / scale, Y, rcond=1e-12)
         if sv[-1] < 1e-8 * sv[0]:
             if not results:
+                # how many directions the inputs and their lags span of those the regression needs: inputs
+                # that move together, or multisines on the same few lines for every input, span too few
+                rank = int(np.sum(sv > 1e-8 * sv[0]))
                 raise ExcitationError(f"the records do not excite the system enough for an observer of order "
-                                      f"{ell} (regression rank-deficient): use richer inputs (steps at "
-                                      "different times, a random binary sequence) or longer records")
+                                      f"{ell}: the inputs and their lags span {rank} of the {ucols.size} "
+                                      "directions its regression needs (inputs that move together, or that "
+                                      "share the same few frequencies, cannot be told apart); give each input "
+                                      "moves of its own (steps at different times, a random binary sequence "
+                                      "per input, or frequencies of its own) or longer records")
             break
         coef = coef / scale[:, None]
         R = Y - Phi @ coef
