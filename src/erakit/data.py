@@ -16,6 +16,7 @@ import math
 import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 from pathlib import Path
 
@@ -880,8 +881,8 @@ def _frozen_runs(y: NDArray[np.float64], ok: NDArray[np.bool_]) -> list[tuple[in
     same = (np.diff(y) == 0) & ok[1:] & ok[:-1]     # a gap's fill-in reads nothing
     if not same.any():
         return []
-    edges = np.diff(np.concatenate([[0], same.astype(np.int8), [0]]))
-    starts, runs = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
+    spans = np.array(_runs(np.flatnonzero(same)))          # [a, b): sample a repeated by a + 1 .. b
+    starts, runs = spans[:, 0], spans[:, 1] - spans[:, 0]
     long = runs >= FROZEN_MIN
     others = same.size - int(runs[long].sum())
     rate = (int(same.sum()) - int(runs[long].sum())) / max(others, 1)
@@ -1274,6 +1275,13 @@ class Records:
     def longest(self) -> int:
         """Samples of the longest record."""
         return max(e.n_samples for e in self.experiments)
+
+    @cached_property
+    def rests_moving(self) -> tuple[bool, ...]:
+        """Per record, whether it is a step or pulse test whose outputs drift over its rest period beyond
+        their noise (:func:`rest_moving`: a plant still settling, or a drifting sensor); read once per records
+        (every fit of an identification asks)."""
+        return tuple(i.kind != "general" and bool(rest_moving(e.y, i.start)[0].any()) for e, i in self)
 
     def input_deviations(self) -> list[NDArray[np.float64]]:
         """Each record's inputs its test applied (:meth:`TestInfo.applied_inputs`) less its operating

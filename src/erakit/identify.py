@@ -22,7 +22,7 @@ from threadpoolctl import threadpool_limits
 from ._progress import stage
 from ._validation import check_choice, check_int
 from ._version import __version__
-from .data import Experiment, Records, TestInfo, analyze_experiment, rest_moving
+from .data import Experiment, Records, TestInfo, analyze_experiment
 from .diagnostics import feedback_inputs, identification_warnings
 from .era import EraResult, era, era_dc, era_step_deficit
 from .exceptions import DataError, ErakitError, ExcitationError, ParameterError
@@ -697,7 +697,8 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
     alts = []
     if general and not problem.initial_states and ref is not None:
         alts.append(replace(problem, initial_states=True))
-    elif not general and ref is not None and (_rest_moves(problem.records) or _slower_than(ref.model, problem.records)):
+    elif not general and ref is not None and (any(problem.records.rests_moving)
+                                              or _slower_than(ref.model, problem.records)):
         # a step or pulse test whose rest period moves, or whose fit needs a mode slower than a third of the
         # record (what a drift looks like to a model without one): the plant was still settling (its initial
         # state) or a sensor drifts (a drift per record); each is searched
@@ -950,11 +951,6 @@ def _slower_than(model: StateSpaceModel, records: Records, share: float = 1 / 3)
     z = np.abs(model.poles())
     return bool(z.size and np.any(z >= np.exp(-1.0 / (share * records.longest))))
 
-
-def _rest_moves(records: Records) -> bool:
-    """Whether a step or pulse test's outputs drift over its rest period beyond their noise (the check
-    the warnings make: :func:`~erakit.data.rest_moving`)."""
-    return any(i.kind in ("step", "impulse") and rest_moving(e.y, i.start)[0].any() for e, i in records)
 
 
 def _undetermined_slow(ref: Refinement, problem: FitProblem, share: float = 1 / 3, spread: float | None = None) -> bool:

@@ -35,7 +35,6 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from functools import cached_property
 from typing import Any, Literal
 
 import numpy as np
@@ -48,7 +47,7 @@ from ._predictor import Predictor
 from ._simulator import (SETTLE_TOL, Simulator, alike, ar_covariance, ar_start, parameter_covariance, pooled_weights,
                          project, record_rms, rest_states, row_weights, settled_tails, solve, start_states, weigh)
 from ._validation import check_choice, check_positive
-from .data import Experiment, Records, TestInfo, rest_moving
+from .data import Experiment, Records, TestInfo
 from .exceptions import ParameterError, RealizationError
 from .markov import markov_noise_std, noise_domain, remove_dead_times
 from .models import StateSpaceModel
@@ -464,14 +463,8 @@ class FitProblem:
         settling: :func:`~erakit.data.rest_moving`); empty where none does or every record would."""
         if not self.initial_states:
             return ()
-        rest = self._rests
+        rest = tuple(bool(i.at_rest) and not moving for i, moving in zip(self.records.tests, self.records.rests_moving))
         return rest if any(rest) and not all(rest) else ()
-
-    @cached_property
-    def _rests(self) -> tuple[bool, ...]:
-        # the records' rests, read once per problem (every fit asks, at 2 ms per step test)
-        return tuple(bool(i.at_rest) and not (i.kind != "general" and rest_moving(e.y, i.start)[0].any())
-                     for e, i in self.records)
 
     def weighted(self, weights: NDArray[np.float64] | None) -> FitProblem:
         """The same problem with fixed residual weights (None: estimated by each fit)."""
