@@ -420,6 +420,8 @@ def test_a_record_taken_in_closed_loop_gets_a_noise_model(tmp_path):
     assert "noise model (innovations form, prediction error)" in summary and "prediction-error order scan" in summary
     assert "fitted with the plant by prediction error" in summary
     assert any("loop closed" in w and "prediction error" in w for w in ident.warnings)
+    # an order asked for is the order given (the prediction-error order scan is the automatic order's)
+    assert identify(e, order=6).model.n_states == 6
     # white noise is the other choice: worse by BIC, and its plant is farther from the truth here
     white = identify(e, noise_model="none")
     assert white.model.noise_gain is None and white.refinement.bic() > ident.refinement.bic()

@@ -248,6 +248,8 @@ FEEDBACK_SHARE = 0.05
 #: open-loop equivalent by taking the inputs' part the reference explains: 0.9994 and 0.9997, where the
 #: test read 87 % and 20 % of feedback; the closed-loop benchmark's PI outputs: 0.76-0.85).
 FEEDBACK_DETERMINED = 0.999
+#: The own past that judges whether an input is deterministic (a multisine of up to half as many lines).
+FEEDBACK_DETERMINED_LAGS = 100
 
 
 def feedback_inputs(records: Records) -> list[tuple[int, float]]:
@@ -290,7 +292,8 @@ def feedback_inputs(records: Records) -> list[tuple[int, float]]:
         n = z.size
         rss0 = _rss(X, z)
         rss1 = _rss(np.hstack([X, Xy]), z)
-        if rss0 <= 0 or rss1 <= 0 or rss0 <= (1 - FEEDBACK_DETERMINED) * float(z @ z):
+        if rss0 <= 0 or rss1 <= 0 or rss0 <= (1 - FEEDBACK_DETERMINED) * float(z @ z) \
+                or _deterministic(records, j, longest):
             # an input its own past predicts all but entirely (a multisine, any periodic signal) carries no
             # noise a loop fed back, which is what biases open-loop fits; and the sliver its past leaves is
             # what the outputs' echo of its older values predicts best, so the test cannot tell there
@@ -300,6 +303,24 @@ def feedback_inputs(records: Records) -> list[tuple[int, float]]:
         if bic1 < bic0 and 1 - rss1 / rss0 >= FEEDBACK_SHARE:
             out.append((j, float(1 - rss1 / rss0)))
     return out
+
+
+def _deterministic(records: Records, j: int, longest: int) -> bool:
+    """Whether input ``j``'s own long past (``FEEDBACK_DETERMINED_LAGS`` samples, at most a 20th of the longest
+    record) predicts it to ``FEEDBACK_DETERMINED``: a multisine of F lines is an autoregression of order 2F,
+    beyond the feedback test's lags from a few lines on (one of 25 lines read 6 % of feedback there)."""
+    ell = min(FEEDBACK_DETERMINED_LAGS, longest // 20)
+    rows, target = [], []
+    for e in records.experiments:
+        N = e.n_samples
+        if N > 2 * ell >= 2:
+            x = e.u[:, j] - e.u[:, j].mean()
+            rows.append(np.column_stack([x[ell - i: N - i] for i in range(1, ell + 1)] + [np.ones(N - ell)]))
+            target.append(x[ell:])
+    if not rows:
+        return False
+    z = np.concatenate(target)
+    return _rss(np.vstack(rows), z) <= (1 - FEEDBACK_DETERMINED) * float(z @ z)
 
 
 def _hold(u: NDArray[np.float64]) -> int:

@@ -774,7 +774,7 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
         # ERA's realizations of other orders, at the dead times the likelihood settled (not the estimate's)
         delays = dict(input_delay_s=ref.model.input_delay_s, output_delay_s=ref.model.output_delay_s)
         noise = fit_noise_model(chosen, ref, closed_loop=closed, forced=forced, policy=o.policy,
-                                realize=lambda n: real.at(n).model.replace(**delays))
+                                realize=(lambda n: real.at(n).model.replace(**delays)) if o.order == "auto" else None)
         if noise.changed and not plant:
             # open loop: the output-error plant and its intervals, with its own noise model beside them
             ref = replace(ref, model=ref.model.replace(
