@@ -247,3 +247,41 @@ def test_a_short_record_of_many_inputs_gets_the_smallest_observer():
     # on the left-out 19 samples (min over outputs): the true plant 88.6 %, erakit 75.2 %, least-squares ARX
     # of orders 1..3 at best 56.7 % (benchmarks/real_records.py's anchor)
     assert compare(ident.model, val).fit.min() > 70.0
+
+
+def test_an_observer_whose_markov_parameters_cannot_simulate_the_records_is_not_chosen():
+    # 3x3, three pairs and two real modes, each input a multisine of 20 lines of its own, 1 % AR noise:
+    # BIC took an observer of 16 lags, whose extra lags the lines leave nearly collinear; their
+    # coefficients summed to Markov parameters that simulate the records at -351 % (8 lags: 98.9 %), and
+    # the model identified from them validated at 62 % (min over outputs); from 8 lags, 98.9 %
+    from scipy.signal import fftconvolve, lfilter
+
+    from erakit.validation import compare
+    rng = np.random.default_rng(1)
+    A = np.zeros((8, 8))
+    for i, (r, w) in enumerate([(0.85, 1.05), (0.95, 0.97), (0.85, 0.56)]):
+        A[2 * i: 2 * i + 2, 2 * i: 2 * i + 2] = r * np.array([[np.cos(w), -np.sin(w)], [np.sin(w), np.cos(w)]])
+    A[6, 6], A[7, 7] = 0.95, 0.97
+    plant = StateSpaceModel(A, rng.normal(size=(8, 3)) * 0.3, rng.normal(size=(3, 8)), np.zeros((3, 3)), dt=2.0)
+    t = np.arange(4000)
+    u = np.column_stack([sum(np.sin(2 * np.pi * f * t + rng.uniform(0, 6.3)) for f in rng.uniform(0.002, 0.25, 20))
+                         for _ in range(3)])
+    y = plant.simulate(u)
+    e = lfilter([1.0], [1, -0.6], rng.standard_normal(y.shape), axis=0)
+    y = y + 0.01 * y.std(axis=0) * e / e.std(axis=0) + 5.0
+    train, val = Experiment(t * 2.0, u + 10, y).split(2 / 3)
+    recs = Records.analyze([train])
+
+    def simulated_fit(est):
+        """The records' fit by the Markov parameters as a convolution from rest (min over outputs)."""
+        du, h = train.u - est.markov.u0, est.markov.h
+        sim = np.column_stack([sum(fftconvolve(du[:, j], h[:, a, j])[: train.n_samples] for j in range(3))
+                               for a in range(3)])
+        r = train.y - sim
+        return float(np.min(100 * (1 - np.linalg.norm(r - r.mean(0), axis=0)
+                                   / np.linalg.norm(train.y - train.y.mean(0), axis=0))))
+
+    est = okid(recs.experiments, recs.tests)
+    assert est.observer_order < 16 and simulated_fit(est) > 95
+    assert simulated_fit(okid(recs.experiments, recs.tests, observer_order=16)) < -100
+    assert compare(identify(train).model, val).fit.min() > 95.0

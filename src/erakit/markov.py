@@ -23,6 +23,7 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import signal
 
 from ._numerics import coarse_resolution, diff_noise_std, measurement_std, robust_std
 from .data import Experiment, TestInfo, analyze_experiment
@@ -418,7 +419,8 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
         Y_0 = D,  Y_k = Ybar1_k + sum_(i=1..k) M_i Y_(k-i)   (M_i: coefficients of y_(k-i))
 
     (``Ybar1_k = 0`` beyond ``l``). ``l`` is chosen by BIC among 2, 4, 8, ... unless given (1 where
-    the records are too short for 2). With ``trend`` each record also gets a linear drift;
+    the records are too short for 2), and a smaller one where BIC's Markov parameters cannot simulate
+    the records (:func:`_simulating_observer`). With ``trend`` each record also gets a linear drift;
     ``trend=None`` lets BIC decide at the chosen ``l`` (a drift the inputs do not explain would
     otherwise bend the Markov parameters).
 
@@ -492,6 +494,8 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
         if len(results) >= 2 and results[-1][0] > results[-2][0] and observer_order is None:
             break  # BIC rose
     bic, ell, coef, rstd = min(results, key=lambda r: r[0])
+    if observer_order is None:
+        bic, ell, coef, rstd = _simulating_observer(results, (bic, ell, coef, rstd), exps, u0s, q, p)
     use_trend = bool(trend)
     if trend is None or trend:
         with_trend = _okid_fit(exps, u0s, ell, True)
@@ -523,20 +527,7 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
     offsets = coef[:, q + ell * (q + p): q + ell * (q + p) + len(exps)].T  # (n_exp, p)
     N_max = max(e.n_samples for e in exps)
     L = int(n_markov) if n_markov is not None else N_max
-    h = np.zeros((L, p, q))
-    h[0] = D
-    ho = np.zeros((L, p, p))
-    for k in range(1, L):
-        acc = Ybar1[k].copy() if k <= ell else np.zeros((p, q))
-        acc_o = -M[k].copy() if k <= ell else np.zeros((p, p))
-        for i in range(1, min(k, ell) + 1):
-            acc += M[i] @ h[k - i]
-            if i < k:
-                acc_o += M[i] @ ho[k - i]
-        h[k] = acc
-        ho[k] = acc_o
-        if k > 4 * ell and np.abs(h[k]).max() < 1e-12 * np.abs(h[:k]).max():
-            break
+    h, ho = _markov_recursion(D, Ybar1, M, L, observer=True)
     # operating point: y0 from the offsets at steady state, (I - sum M) y0 = c + (D + sum Ybar1) * 0
     IminusM = np.eye(p) - M[1:].sum(axis=0)
     y0s = np.array([np.linalg.solve(IminusM, c) for c in offsets])
@@ -545,6 +536,75 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
     tests = tuple((e.source, replace(i, y0=y0e)) for e, i, y0e in zip(exps, infos, y0s))
     est = MarkovEstimate(h, exps[0].dt, exps[0].inputs, exps[0].outputs, u0, y0, np.zeros((p, q)), "okid", tests)
     return OkidEstimate(est, ho, ell, rstd, use_trend, d_std)
+
+
+def _markov_recursion(D, Ybar1, M, L, *, observer=False):
+    """The system Markov parameters (L, p, q) of the observer's coefficients (``Ybar1``, ``M``: (l + 1, p, q)
+    and (l + 1, p, p), index 0 unused), and with ``observer`` the observer gain's (L, p, p), else None."""
+    ell, p, q = Ybar1.shape[0] - 1, D.shape[0], D.shape[1]
+    h = np.zeros((L, p, q))
+    h[0] = D
+    ho = np.zeros((L, p, p)) if observer else None
+    for k in range(1, L):
+        acc = Ybar1[k].copy() if k <= ell else np.zeros((p, q))
+        acc_o = (-M[k].copy() if k <= ell else np.zeros((p, p))) if observer else None
+        for i in range(1, min(k, ell) + 1):
+            acc += M[i] @ h[k - i]
+            if observer and i < k:
+                acc_o += M[i] @ ho[k - i]
+        h[k] = acc
+        if observer:
+            ho[k] = acc_o
+        if k > 4 * ell and np.abs(h[k]).max() < 1e-12 * np.abs(h[:k]).max():
+            break
+    return h, ho
+
+
+def _simulated_fit(coef, ell, exps, u0s, q, p) -> float:
+    """The fit (%) of the records by the system Markov parameters of the regression's coefficients
+    (n_par, p) simulated from rest as a convolution, each record's mean error removed: min over
+    records and outputs."""
+    c = coef.T
+    Ybar1, M = np.zeros((ell + 1, p, q)), np.zeros((ell + 1, p, p))
+    for i in range(1, ell + 1):
+        blk = c[:, q + (i - 1) * (q + p): q + i * (q + p)]
+        Ybar1[i], M[i] = blk[:, :q], blk[:, q:]
+    N_max = max(e.n_samples for e in exps)
+    h, _ = _markov_recursion(c[:, :q], Ybar1, M, N_max)
+    worst = np.inf
+    for e, u0 in zip(exps, u0s):
+        du, N = e.u - u0, e.n_samples
+        for a in range(p):
+            y = sum(signal.fftconvolve(du[:, j], h[:N, a, j])[:N] for j in range(q))
+            r = e.y[:, a] - y
+            ref = e.y[:, a] - e.y[:, a].mean()
+            worst = min(worst, 100.0 * (1.0 - np.linalg.norm(r - r.mean()) / max(np.linalg.norm(ref), 1e-300)))
+    return float(worst)
+
+
+#: The observer BIC chose is replaced by a smaller one where its Markov parameters simulate the records
+#: worse than this (%), a smaller one's at least ``OBSERVER_SANE`` (:func:`_simulating_observer`).
+OBSERVER_BROKEN = -100.0
+OBSERVER_SANE = 0.0
+
+
+def _simulating_observer(results, chosen, exps, u0s, q, p):
+    """BIC's observer (``chosen``, one of ``results``: (BIC, l, coefficients, residual std)), unless its
+    system Markov parameters, simulated from rest, fit the records worse than ``OBSERVER_BROKEN`` while
+    a smaller observer's fit them at least ``OBSERVER_SANE``: then the best-simulating smaller one.
+
+    BIC judges the regression as a one-step predictor. Where the inputs excite few directions of its
+    lags (a multisine's lines seen through many lags, a nonlinearity's harmonics between them), the extra
+    lags fit those the inputs leave nearly collinear with coefficients the predictions hardly show, and
+    the Markov parameters the recursion makes of them are thousands of times the plant's (a 3x3 multisine
+    record of 2,666 samples: a simulation fit of -2601 % at l = 16, 66 % at l = 8; identified from
+    l = 16, 3 % on validation, from l = 8, 85 %)."""
+    ell = chosen[1]
+    if _simulated_fit(chosen[2], ell, exps, u0s, q, p) >= OBSERVER_BROKEN:
+        return chosen
+    smaller = [(r, _simulated_fit(r[2], r[1], exps, u0s, q, p)) for r in results if r[1] < ell]
+    sane = [(f, r) for r, f in smaller if f >= OBSERVER_SANE]
+    return max(sane, key=lambda fr: fr[0])[1] if sane else chosen
 
 
 def _okid_fit(exps, u0s, ell, trend):
