@@ -285,3 +285,23 @@ def test_an_observer_whose_markov_parameters_cannot_simulate_the_records_is_not_
     assert est.observer_order < 16 and simulated_fit(est) > 95
     assert simulated_fit(okid(recs.experiments, recs.tests, observer_order=16)) < -100
     assert compare(identify(train).model, val).fit.min() > 95.0
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_observer_search_looks_past_a_rise_of_bic(seed):
+    # a step up and back down (a general record) through 3 real modes behind 8 samples of dead time: lags
+    # that stop short of the dead time help the regression little, so BIC rose from 2 to 4 lags and the
+    # search stopped there (a 2-state model, step fit 86 %), where 8 or 16 lags fall far below both
+    dt = 5.0
+    A = np.diag(np.exp(-dt / np.array([30.0, 80.0, 150.0])))
+    plant = StateSpaceModel(A, [[0.2], [0.15], [0.1]], [[1.0, -0.5, 0.8]], [[0.0]], dt=dt, output_delay_s=[8 * dt])
+    rng = np.random.default_rng(seed)
+    u = np.full((353, 1), 20.0)
+    u[30:, 0] += 3.0
+    u[191:, 0] -= 3.0
+    y = plant.simulate(u - 20.0) + 7.0
+    y = y + 0.013 * abs(plant.dc_gain()[0, 0] * 3) * rng.standard_normal(y.shape)
+    e = Experiment(np.arange(353) * dt, u, y)
+    recs = Records.analyze([e])
+    assert recs.tests[0].kind == "general" and okid(recs.experiments, recs.tests).observer_order >= 8
+    assert step_fit(identify(e).model, plant.replace(u0=[20.0], y0=[7.0]), duration_s=1000.0).min() > 95.0

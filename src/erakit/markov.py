@@ -491,8 +491,11 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
         sign, logdet = np.linalg.slogdet(Sig)
         bic = R.shape[0] * logdet + p * n_par * math.log(R.shape[0])
         results.append((bic, ell, coef, np.sqrt(np.diag(Sig))))
-        if len(results) >= 2 and results[-1][0] > results[-2][0] and observer_order is None:
-            break  # BIC rose
+        # BIC above its best twice in a row: a dead time makes a rise and then a fall (lags that stop short
+        # of it help the regression little; a 5-state plant behind 8 samples: 8 lags rose, 16 fell far)
+        best_bic = min(r[0] for r in results)
+        if len(results) >= 3 and min(results[-1][0], results[-2][0]) > best_bic and observer_order is None:
+            break
     bic, ell, coef, rstd = min(results, key=lambda r: r[0])
     if observer_order is None:
         bic, ell, coef, rstd = _simulating_observer(results, (bic, ell, coef, rstd), exps, u0s, q, p)
