@@ -573,15 +573,17 @@ def _simulated_fit(coef, ell, exps, u0s, q, p) -> float:
         blk = c[:, q + (i - 1) * (q + p): q + i * (q + p)]
         Ybar1[i], M[i] = blk[:, :q], blk[:, q:]
     N_max = max(e.n_samples for e in exps)
-    h, _ = _markov_recursion(c[:, :q], Ybar1, M, N_max)
     worst = np.inf
-    for e, u0 in zip(exps, u0s):
-        du, N = e.u - u0, e.n_samples
-        for a in range(p):
-            y = sum(signal.fftconvolve(du[:, j], h[:N, a, j])[:N] for j in range(q))
-            r = e.y[:, a] - y
-            ref = e.y[:, a] - e.y[:, a].mean()
-            worst = min(worst, 100.0 * (1.0 - np.linalg.norm(r - r.mean()) / max(np.linalg.norm(ref), 1e-300)))
+    with np.errstate(over="ignore", invalid="ignore"):      # an unstable observer's parameters overflow
+        h, _ = _markov_recursion(c[:, :q], Ybar1, M, N_max)
+        for e, u0 in zip(exps, u0s):
+            du, N = e.u - u0, e.n_samples
+            for a in range(p):
+                y = sum(signal.fftconvolve(du[:, j], h[:N, a, j])[:N] for j in range(q))
+                r = e.y[:, a] - y
+                ref = e.y[:, a] - e.y[:, a].mean()
+                fit = 100.0 * (1.0 - np.linalg.norm(r - r.mean()) / max(np.linalg.norm(ref), 1e-300))
+                worst = min(worst, fit if np.isfinite(fit) else -np.inf)
     return float(worst)
 
 
