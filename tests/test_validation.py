@@ -26,6 +26,25 @@ def test_compare_estimates_the_initial_state_exactly(rng, delays):
     assert rest.fit.min() < c.fit.min() and not rest.x0.any()
 
 
+
+def test_compare_takes_a_delayed_outputs_first_samples_as_its_delay_lines_contents(rng):
+    # a record cut from the middle of a run: over its first 3 (1) samples the delayed outputs show the states
+    # the inputs before the record moved, which no state at the first sample reproduces; they are the delay
+    # line's contents, and the model is judged on the rest (held at C x0: fits 96.5 and 98.7 % of exact data)
+    m = _pair_model(output_delay_s=(3.0, 1.0))
+    u = m.u0 + 3 * rng.standard_normal((400, 2))
+    y = m.simulate(u)
+    part = Experiment(np.arange(300.0), u[100:], y[100:])
+    c = compare(m, part)
+    assert c.fit.min() > 99.999999 and np.abs(c.simulated - part.y).max() < 1e-8
+    np.testing.assert_array_equal(c.simulated[:3, 0], part.y[:3, 0])
+    # the state found is the run's own at sample 100 (the recursion over the first 100 inputs)
+    x = np.zeros(3)
+    for k in range(100):
+        x = m.A @ x + m.B @ (u[k] - m.u0)
+    np.testing.assert_allclose(c.x0, x, rtol=1e-7, atol=1e-9)
+
+
 def test_free_response_is_c_a_to_the_k_with_dead_times():
     m = _pair_model(output_delay_s=(2.0, 0.0))
     O = free_response(m, 6)
