@@ -522,11 +522,7 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
         own[j] = np.linalg.norm(A[:, j] - rest @ fit) * scale[j]
     d_std = rstd[:, None] / np.maximum(own, 1e-300)[None, :]
     D[np.abs(D) < 3 * d_std] = 0.0
-    Ybar1 = np.zeros((ell + 1, p, q))
-    M = np.zeros((ell + 1, p, p))
-    for i in range(1, ell + 1):
-        blk = coef[:, q + (i - 1) * (q + p): q + i * (q + p)]
-        Ybar1[i], M[i] = blk[:, :q], blk[:, q:]
+    Ybar1, M = _observer_blocks(coef, ell, q, p)
     offsets = coef[:, q + ell * (q + p): q + ell * (q + p) + len(exps)].T  # (n_exp, p)
     N_max = max(e.n_samples for e in exps)
     L = int(n_markov) if n_markov is not None else N_max
@@ -539,6 +535,16 @@ def okid(experiments: Sequence[Experiment], infos: Sequence[TestInfo], *, observ
     tests = tuple((e.source, replace(i, y0=y0e)) for e, i, y0e in zip(exps, infos, y0s))
     est = MarkovEstimate(h, exps[0].dt, exps[0].inputs, exps[0].outputs, u0, y0, np.zeros((p, q)), "okid", tests)
     return OkidEstimate(est, ho, ell, rstd, use_trend, d_std)
+
+
+def _observer_blocks(coef, ell, q, p):
+    """The regression's lag coefficients (``coef``: (p, n_par), columns as :func:`_okid_regression` lays them
+    out) as ``Ybar1`` (l + 1, p, q) and ``M`` (l + 1, p, p), index 0 unused."""
+    Ybar1, M = np.zeros((ell + 1, p, q)), np.zeros((ell + 1, p, p))
+    for i in range(1, ell + 1):
+        blk = coef[:, q + (i - 1) * (q + p): q + i * (q + p)]
+        Ybar1[i], M[i] = blk[:, :q], blk[:, q:]
+    return Ybar1, M
 
 
 def _markov_recursion(D, Ybar1, M, L, *, observer=False):
@@ -568,10 +574,7 @@ def _simulated_fit(coef, ell, exps, u0s, q, p) -> float:
     (n_par, p) simulated from rest as a convolution, each record's mean error removed: min over
     records and outputs."""
     c = coef.T
-    Ybar1, M = np.zeros((ell + 1, p, q)), np.zeros((ell + 1, p, p))
-    for i in range(1, ell + 1):
-        blk = c[:, q + (i - 1) * (q + p): q + i * (q + p)]
-        Ybar1[i], M[i] = blk[:, :q], blk[:, q:]
+    Ybar1, M = _observer_blocks(c, ell, q, p)
     N_max = max(e.n_samples for e in exps)
     worst = np.inf
     with np.errstate(over="ignore", invalid="ignore"):      # an unstable observer's parameters overflow
