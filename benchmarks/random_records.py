@@ -36,8 +36,9 @@ from scipy.signal import lfilter
 import erakit as ek
 from erakit.validation import compare
 
+# the anchors, as real_records runs them
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from real_records import Prepared, arx, best, n4sid_models  # noqa: E402  (the anchors, as real_records runs them)
+from real_records import Prepared, arx, best, n4sid_models
 
 
 def _plant(rng, n, p, q, dt):
@@ -132,7 +133,10 @@ def main() -> None:
         import nfoursid  # noqa: F401
     except ImportError as exc:
         sys.exit(f"random_records: the anchors need the bench extra ({exc.name} missing): pip install '.[bench]'")
-    start, stop = (int(v) for v in args.seeds.split(":"))
+    try:
+        start, stop = (int(v) for v in args.seeds.split(":"))
+    except ValueError:
+        ap.error(f"--seeds must be a range start:stop of integers, e.g. 0:95; got {args.seeds!r}")
     seeds = range(start, stop)
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         lines = list(pool.map(run, seeds)) if args.jobs > 1 else [run(s) for s in seeds]

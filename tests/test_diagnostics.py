@@ -82,19 +82,10 @@ def test_the_feedback_test_takes_records_of_their_own_lengths_and_holds():
     assert feedback_inputs(Records.analyze(pieces + [e.part(300, 360)])) == []     # one too short to regress on
 
 
-def test_a_multisine_of_many_lines_is_not_taken_for_feedback():
+def test_a_multisine_of_many_lines_is_not_taken_for_feedback(paired_multisine):
     # 25 lines are an autoregression of order 50, beyond the test's 10 lags: its own past left 6 % of it
     # to the outputs' echo, and the open-loop record was read as taken in closed loop
-    from erakit import StateSpaceModel
-    rng = np.random.default_rng(42)
-    A = np.zeros((4, 4))
-    for i, (r, w) in enumerate([(0.98, 0.3), (0.95, 1.1)]):
-        A[2 * i: 2 * i + 2, 2 * i: 2 * i + 2] = r * np.array([[np.cos(w), -np.sin(w)], [np.sin(w), np.cos(w)]])
-    plant = StateSpaceModel(A, [[1.0], [0.0], [0.5], [0.2]], [[1.0, 0.3, -0.8, 0.1]], np.zeros((1, 1)), dt=1.0)
-    t = np.arange(2666)
-    u = sum(np.sin(2 * np.pi * f * t + rng.uniform(0, 6.28)) for f in np.linspace(0.005, 0.3, 25))[:, None]
-    y = plant.simulate(u)
-    y = y + np.random.default_rng(0).standard_normal(y.shape) * 0.03 * y.std(axis=0)
-    assert feedback_inputs(Records.analyze([Experiment(t * 1.0, u, y)])) == []
+    record, _ = paired_multisine(2666)
+    assert feedback_inputs(Records.analyze([record])) == []
     # a noisy controller output (the first test's loop) is still flagged
     assert [j for j, _ in feedback_inputs(Records.analyze([_loop(True, np.random.default_rng(3))]))] == [0]

@@ -178,21 +178,13 @@ def test_a_held_out_general_record_is_scored_from_its_estimated_initial_state():
     assert np.all(ident.validation[0][2] >= compare(plant, val).fit - 1.0)
 
 
-def test_a_dead_time_misread_from_okid_is_walked_back_also_with_the_initial_states_estimated():
+def test_a_dead_time_misread_from_okid_is_walked_back_also_with_the_initial_states_estimated(paired_multisine):
     # a lightly damped SISO plant under a multisine: OKID's Markov parameters are poor at the first lags
     # and read a one-sample dead time; the likelihood walks it back to none on the fit from rest, and the
     # fit with the initial state estimated (which wins on BIC) must walk too: it kept the estimate's one
     # sample (BIC -4215.6 against -4223.4 without it)
-    rng = np.random.default_rng(42)
-    A = np.zeros((4, 4))
-    for i, (r, w) in enumerate([(0.98, 0.3), (0.95, 1.1)]):
-        A[2 * i: 2 * i + 2, 2 * i: 2 * i + 2] = r * np.array([[np.cos(w), -np.sin(w)], [np.sin(w), np.cos(w)]])
-    plant = StateSpaceModel(A, [[1.0], [0.0], [0.5], [0.2]], [[1.0, 0.3, -0.8, 0.1]], np.zeros((1, 1)), dt=1.0)
-    t = np.arange(4000)
-    u = sum(np.sin(2 * np.pi * f * t + rng.uniform(0, 6.28)) for f in np.linspace(0.005, 0.3, 25))[:, None]
-    y = plant.simulate(u)
-    y = y + np.random.default_rng(0).standard_normal(y.shape) * 0.03 * y.std(axis=0)
-    train = Experiment(t * 1.0, u, y).part(0, 2666)
+    record, plant = paired_multisine(4000)
+    train = record.part(0, 2666)
     ident = identify(train)
     assert ident.model.output_delay.tolist() == [0] and ident.model.input_delay.tolist() == [0]
     assert step_fit(ident.model, plant, duration_s=200.0).min() > 99.0
