@@ -170,6 +170,25 @@ def test_scan_records_failures_instead_of_swallowing_them():
     assert nothing.refinement is None and not nothing.changed and "no fit at order 3" in nothing.reason
 
 
+def test_scan_grows_past_the_hankel_rank_from_the_best_fit():
+    # ERA realizes no more than 4 states (OKID's Markov parameters from 2 lags of 2 outputs): orders 5 and 6
+    # start from the best fit grown by a mode alone, and order 6 is chosen
+    def capped(n):
+        if n > 4:
+            raise RealizationError("the data support at most 4 states")
+        return realization(n)
+    problem = OrderProblem({3: -100.0, 4: -130.0, 5: -160.0, 6: -170.0, 7: -165.0, 8: -300.0})
+    sel = scan_orders(problem, realization(3), capped, auto=True, climb=True, policy=SearchPolicy(climb_patience=1))
+    assert sel.tried == (3, 4, 5, 6, 7) and sel.refinement.model.n_states == 6
+    assert [c for c in problem.calls if c[0] > 4] == [(5, True, 100), (6, True, 100), (7, True, 100)]
+    assert sel.realization.order.order == 6 and sel.realization.model.n_states == 4
+    assert any("order 5: the data support at most 4 states" in f for f in sel.failures)
+    # where the best order is not the one below, nothing grows past the rank: the scan ends there
+    problem = OrderProblem({3: -100.0, 4: -90.0, 5: -300.0})
+    sel = scan_orders(problem, realization(3), capped, auto=True, climb=True)
+    assert sel.tried == (3, 4) and sel.refinement.model.n_states == 3
+
+
 class PairProblem(OrderProblem):
     """An OrderProblem whose residuals show a pair: growing any fit by one bounds BIC at ``pair_bic``
     (the grown start is marked by y0 = 2)."""

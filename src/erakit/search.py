@@ -229,16 +229,25 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
     failures: list[str] = []
     tried: list[int] = []
     rises = 0
+    capped = False
     for n in candidates:
-        try:
-            r_n = start if n == n0 else realize(n)
-        except ErakitError as exc:      # the Hankel matrix supports no more states: nor will higher orders
-            failures.append(f"order {n}: {exc}")
-            break
+        if not capped:
+            try:
+                r_n = start if n == n0 else realize(n)
+            except ErakitError as exc:
+                # the Hankel matrix supports no more states (OKID's Markov parameters from l lags have rank
+                # at most l x outputs, whatever the plant's order): higher orders grow from the best fit alone
+                failures.append(f"order {n}: {exc}")
+                capped = True
+        grown = _grown_start(problem, best, pair_on if pairs and n - 2 in fits else None, n)
+        if capped:
+            if grown is None or best is None:
+                break
+            # ERA's realization of the best order stands for it (its indicators describe that one)
+            r_n = replace(best[2], order=replace(best[2].order, order=n))
         tried.append(n)
         # after the realization, whose ERA reports its own stage (Hankel products)
         stage(f"maximum-likelihood refinement, order {n}", "evaluations")
-        grown = _grown_start(problem, best, pair_on if pairs and n - 2 in fits else None, n)
         if grown is not None:
             grown = grown.replace(provenance=r_n.model.provenance)
         # after a rise, an order whose screening fit is still above the best BIC is not refined further; nor,
@@ -248,7 +257,8 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         bar = own
         if beat is not None and (best is None or best[0] >= beat):
             bar = beat if own is None else min(own, beat)
-        ref = _race(problem, [r_n.model] + ([grown] if grown is not None else []), failures, f"order {n}", policy, bar)
+        starts = [grown] if capped else [r_n.model] + ([grown] if grown is not None else [])
+        ref = _race(problem, starts, failures, f"order {n}", policy, bar)
         if ref is None:
             continue
         # a screening fit left above the best BIC counts as a rise, and is no candidate
