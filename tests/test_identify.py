@@ -596,6 +596,29 @@ def test_coloured_noise_on_an_operating_record_is_modelled_and_the_records_last_
     assert "coloured: an autoregression per output" in summary and "left out of both fits" in summary
 
 
+def test_a_record_too_short_to_leave_a_part_out_lets_the_likelihood_choose_the_noise_model():
+    # 133 samples of 5 inputs and 3 outputs under an AR(0.9) disturbance: refitted on the first two thirds
+    # (about 6 residuals per parameter) the hold-out's fits scatter more than the two structures differ, and
+    # it kept the white-noise fit (6 states, step fit -351 %); the whitened fit, far lower by BIC, stays
+    from scipy.signal import lfilter
+
+    from erakit.validation import compare
+    rng = np.random.default_rng(5)
+    truth = StateSpaceModel(np.diag([0.95, 0.85, 0.6]), rng.normal(size=(3, 5)) * 0.5, rng.normal(size=(3, 3)),
+                            np.zeros((3, 5)), dt=1.0)
+    n = 200
+    u = np.repeat(rng.choice([-1.0, 1.0], size=(n // 3 + 1, 5)), 3, axis=0)[:n]
+    y = truth.simulate(u)
+    y = y + lfilter([1], [1, -0.9], rng.normal(size=y.shape), axis=0) * 0.05 * np.std(y, axis=0)
+    train, val = Experiment(np.arange(n) * 1.0, u, y).split(2 / 3)
+    auto, white = identify(train), identify(train, noise_model="none")
+    assert "noise_autoregression" in auto.model.provenance and auto.model.n_states == 3 < white.model.n_states
+    assert "too short to leave a part out" in auto.summary()
+    assert step_fit(auto.model, truth, duration_s=100.0).min() > step_fit(white.model, truth,
+                                                                          duration_s=100.0).min() + 100.0
+    assert compare(auto.model, val).fit.min() > compare(white.model, val).fit.min() - 1.0
+
+
 def test_an_integrating_plant_keeps_its_integrator_and_is_told_so():
     # a level (an integrator) behind a lag under random binary inputs: a mode slower than the record
     # was refused as "fitting a drift", and the search spent 6 to 12 states approximating it (validation

@@ -87,6 +87,10 @@ UNIT_ROOT_GAP = 0.01
 #: than ``HOLDOUT_MARGIN`` fit points (min over outputs), or as well within that with fewer states.
 HOLDOUT_SHARE = 1 / 3
 HOLDOUT_MARGIN = 2.0
+#: ... but only where the first part gives each fit at least this many residuals per parameter: fitted on
+#: fewer, the refits scatter by more than the two structures differ, and BIC, which chose the whitened
+#: candidate, decides.
+HOLDOUT_RESIDUALS = 10.0
 
 
 @dataclass(frozen=True)
@@ -819,12 +823,20 @@ def _holdout(plain: FitProblem, plain_ref: Refinement, white: FitProblem, white_
     which simulates best, stays; judging ties by the whitened errors' likelihood instead, which the whitened
     fit optimizes, kept it on the shared exchanger and CD player records, which then validate at 57.0 % and
     66.3 % against 65.3 % and 74.0 %). Where the records are too short to split, or a fit fails, the
-    output-error fit stays. Returns the verdict and the note for the summary.
+    output-error fit stays; where the first part leaves fewer than ``HOLDOUT_RESIDUALS`` residuals per
+    parameter, the whitened fit (lower by BIC) is kept: refitted on so few, the two scatter by more than they
+    differ (5-input, 3-output records of 133 samples under AR(0.9) disturbances: the hold-out's choice
+    validated worse on 4 of 8 records where the two differed, and its step fits against the true plants were
+    lower on all). Returns the verdict and the note for the summary.
 
     Measured on the shared DaISy records, the whitened search validates far worse on three of them
     (heating system 68.7 % against 93.1 %): a plant's misfit there is coloured too, and whitening
     forgives it; on synthetic plants with slow disturbances it finds the plant's order where output error
     spends states on the disturbance. The records' own left-out part tells the two apart."""
+    k = max(int(np.sum(plain_ref.parameters_per_output())), int(np.sum(white_ref.parameters_per_output())))
+    if (1 - HOLDOUT_SHARE) * plain_ref.n_residuals < HOLDOUT_RESIDUALS * k:
+        return True, (f"{note}; the records are too short to leave a part out for {k} parameters "
+                      f"(fewer than {HOLDOUT_RESIDUALS:.0f} residuals each): the likelihood decides")
     try:
         parts = [e.split(1 - HOLDOUT_SHARE) for e in plain.records.experiments]
         head = Records.analyze([h for h, _ in parts])
