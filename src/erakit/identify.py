@@ -935,27 +935,21 @@ def _whitened(problem: FitProblem, real: Realizations, o: IdentifyOptions,
     w_res, w_ref, w_notes = search(white)
     if w_ref is None:
         return res, ref, notes, problem
-    for round_ in range(WHITEN_ROUNDS):
+    for _ in range(WHITEN_ROUNDS):
         again = noise_autoregression(record_residuals(white, w_ref), max_order=longest_ar)[0]
         change = _filter_change(again, white.whitening)
         if change <= WHITEN_SETTLED:
             break
-        trial = replace(white, whitening=again)
-        if change > WHITEN_RESEARCH and round_ == 0:
+        white = replace(white, whitening=again)
+        if change > WHITEN_RESEARCH:
             # the first filter came from a fit whose slow errors looked like noise: the search is redone
-            # with the noise model its own whitened fit shows (else the structure keeps the first one's bias);
-            # after that the filters come from whitened fits, and the rounds refine them with the structure
-            # held (each search again cost a 4x4 record of 6,400 samples 9 s, and chose the same order)
-            t_res, t_ref, t_notes = search(trial)
-        else:
-            fit = trial.fit(w_ref.model, budget=o.policy.fit_budget, covariance=True, warm=True)
-            t_res, t_ref, t_notes = w_res, replace(fit, model=fit.model.replace(uncertainty=fit.uncertainty())), w_notes
-        # the rounds alternate between the plant and its noise filter; a round that does not lower the
-        # likelihood's BIC ends them at the best (a 4x4 multisine record under AR(0.9) noise: 64805, 56244,
-        # 45946, then 85193, above the white-noise fit's 81487, whose search it would have lost)
-        if t_ref is None or t_ref.bic() >= w_ref.bic():
-            break
-        white, w_res, w_ref, w_notes = trial, t_res, t_ref, t_notes
+            # with the noise model its own whitened fit shows (else the structure keeps the first one's bias)
+            w_res, w_ref, w_notes = search(white)
+            if w_ref is None:
+                return res, ref, notes, problem
+            continue
+        fit = white.fit(w_ref.model, budget=o.policy.fit_budget, covariance=True, warm=True)
+        w_ref = replace(fit, model=fit.model.replace(uncertainty=fit.uncertainty()))
     if all(len(c) == 1 for c in white.whitening) or w_ref.bic() > ref.bic() - AR_MIN_GAIN:
         # its own errors white, or no strong evidence for it (a differenced fit's random walk and an
         # autoregression next to one tie)
