@@ -297,3 +297,22 @@ def test_the_observer_search_looks_past_a_rise_of_bic(seed):
     recs = Records.analyze([e])
     assert recs.tests[0].kind == "general" and okid(recs.experiments, recs.tests).observer_order >= 8
     assert step_fit(identify(e).model, plant.replace(u0=[20.0], y0=[7.0]), duration_s=1000.0).min() > 95.0
+
+
+def test_an_order_above_what_okids_markov_parameters_realize_is_grown_by_the_refinement():
+    # OKID's Markov parameters from 4 lags of one output have rank 4: ERA realizes at most 4 states of
+    # this 4-mode plant's record, and an order of 5 asked for was refused ("choose a lower order"); the
+    # refinement grows ERA's largest realization to the order given (with the refinement off it stays refused)
+    from erakit.exceptions import RealizationError
+    rng = np.random.default_rng(2)
+    truth = StateSpaceModel(np.diag([0.95, 0.8, 0.5, 0.3]), [[0.1], [0.3], [0.5], [0.5]], [[1.0, 1.0, 1.0, 1.0]],
+                            [[0.0]], dt=1.0)
+    n = 300
+    u = np.repeat(rng.choice([-1.0, 1.0], size=(n // 7 + 1, 1)), 7, axis=0)[:n]
+    e = Experiment(np.arange(n) * 1.0, u, truth.simulate(u) + 0.05 * rng.normal(size=(n, 1)))
+    assert identify(e).model.n_states == 4
+    given = identify(e, order=5)
+    assert given.model.n_states == 5 and given.era.model.n_states == 4
+    assert "ERA realizes at most 4 states" in given.era.order.reason and "order 5" in given.summary()
+    with pytest.raises(RealizationError, match="choose a lower order"):
+        identify(e, order=5, refine=False)

@@ -25,7 +25,7 @@ from ._version import __version__
 from .data import Experiment, Records, TestInfo, analyze_experiment
 from .diagnostics import feedback_inputs, identification_warnings
 from .era import EraResult, era, era_dc, era_step_deficit
-from .exceptions import DataError, ErakitError, ExcitationError, ParameterError
+from .exceptions import DataError, ErakitError, ExcitationError, ParameterError, RealizationError
 from .hankel import SvdCache
 from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, fit_domain, markov_from_experiments,
                      markov_noise_std, noise_domain, okid, remove_dead_times, step_deficit)
@@ -573,8 +573,26 @@ def _first_general(est: MarkovEstimate, records: Records, okid_est: OkidEstimate
         rows, cols = rows or r_def, cols or r_def
     y_scale = max(float(np.max(np.std(np.vstack([e.y for e in records.experiments]), axis=0))), 1e-300)
     exact = float(okid_est.residual_std.max()) < OKID_EXACT * y_scale
-    first = era(est, order=o.order if (exact or o.order != "auto") else 1, rows=rows, cols=cols, svd=o.svd,
-                max_order=o.max_order, provenance=provenance, svd_cache=cache)
+    kw = dict(rows=rows, cols=cols, svd=o.svd, max_order=o.max_order, provenance=provenance, svd_cache=cache)
+    try:
+        first = era(est, order=o.order if (exact or o.order != "auto") else 1, **kw)
+    except RealizationError:
+        if o.order == "auto" or not o.refine:
+            raise
+        # a given order above what ERA realizes (OKID's Markov parameters from l lags have rank at most
+        # l x outputs, whatever the plant's order): its largest realization starts the refinement, which
+        # grows it to the order given (search.scan_orders)
+        for k in range(int(o.order) - 1, 0, -1):
+            try:
+                first = era(est, order=k, **kw)
+                break
+            except RealizationError:
+                continue
+        else:
+            raise
+        first = replace(first, order=replace(first.order, order=int(o.order), reason=(
+            f"order {o.order} given; ERA realizes at most {k} states from OKID's Markov parameters (observer "
+            f"order {okid_est.observer_order}), the refinement grows the rest a mode at a time")))
     if o.order == "auto" and not exact:
         first = replace(first, order=replace(first.order, rule="bic", reason=(
             f"OKID (observer order {okid_est.observer_order}) Markov parameters realized by ERA")))

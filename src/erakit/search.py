@@ -214,6 +214,8 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
     """
     n0 = start.order.order
     p, q = start.model.n_outputs, start.model.n_inputs
+    if not auto and start.model.n_states < n0:
+        return _grown_to(problem, start, policy)
     span, patience = (policy.climb_span, policy.climb_patience) if climb else (policy.scan_span, policy.scan_patience)
     candidates = list(range(n0, min(start.rows * p, start.cols * q, n0 + span) + 1)) if auto else [n0]
     best: tuple[float, int, EraResult, Refinement] | None = None
@@ -292,6 +294,22 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
         ref = replace(ref, model=ref.model.replace(provenance={**ref.model.provenance, "order_rule": "bic",
                                                                "order_reason": reason}))
     return Selected(ref, bic, tuple(tried), reason, tuple(failures), r_n)
+
+
+def _grown_to(problem: FitProblem, start: EraResult, policy: SearchPolicy) -> Selected:
+    """A given order above ERA's realization ``start`` (its order choice says which): the realization
+    refined, then grown by a real mode at a time (:meth:`~erakit.refine.FitProblem.extend`), each
+    refined, to that order."""
+    failures: list[str] = []
+    n0 = start.order.order
+    fit = _try_fit(problem, start.model, failures, f"order {start.model.n_states}", budget=policy.fit_budget)
+    while fit is not None and fit.model.n_states < n0:
+        grown = problem.extend(fit).model.replace(provenance=start.model.provenance)
+        fit = _try_fit(problem, grown, failures, f"order {grown.n_states}", budget=policy.fit_budget)
+    if fit is None:
+        return Selected(None, float("inf"), (n0,), f"order {n0} could not be fitted ({'; '.join(failures)})",
+                        tuple(failures), start, changed=False)
+    return Selected(fit, fit.bic(), (n0,), start.order.reason, tuple(failures), start)
 
 
 def _grown_start(problem: FitProblem, best: tuple[float, int, EraResult, Refinement] | None,
