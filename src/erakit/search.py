@@ -198,7 +198,10 @@ def scan_orders(problem: FitProblem, start: EraResult, realize: Callable[[int], 
     only where its screening fit is already below the best BIC (else it counts as a rise: converging
     a fit that cannot win is the scan's dearest step). A rise does not end the scan where a pair on
     the best order promises a lower BIC (it needs two states). A fit that ends above its own start is
-    not a candidate.
+    not a candidate. Past the Hankel matrix's rank (``realize`` refuses: OKID's Markov parameters from l
+    lags have rank l x outputs), the grown start is the only one, and the scan ends where there is none.
+    With a given order (``auto=False``) whose realization has fewer states (ERA could not realize it), that
+    realization is refined and grown a mode at a time to the order (:func:`_grown_to`).
 
     ``beat``: the BIC of a model the caller has already (another structure of the same records). Until an
     order falls below it, each order's fit is screened against it as after a rise (one that cannot win
