@@ -843,9 +843,10 @@ def _holdout(plain: FitProblem, plain_ref: Refinement, white: FitProblem, white_
     66.3 % against 65.3 % and 74.0 %). Where the records are too short to split, or a fit fails, the
     output-error fit stays; where the first part leaves fewer than ``HOLDOUT_RESIDUALS`` residuals per
     parameter, the whitened fit (lower by BIC) is kept: refitted on so few, the two scatter by more than they
-    differ (5-input, 3-output records of 133 samples under AR(0.9) disturbances: the hold-out's choice
-    validated worse on 4 of 8 records where the two differed, and its step fits against the true plants were
-    lower on all). Returns the verdict and the note for the summary.
+    differ (5-input, 3-output records of 133 samples under AR(0.9) disturbances: of 9 records where the two
+    verdicts differed, the hold-out's choice validated worse on 7 and better on 2, by 10 and 15 points; on
+    the 3 of them whose step fits against the true plant were measured, the hold-out's were lower by 60 to
+    400 points). Returns the verdict and the note for the summary.
 
     Measured on the shared DaISy records, the whitened search validates far worse on three of them
     (heating system 68.7 % against 93.1 %): a plant's misfit there is coloured too, and whitening
