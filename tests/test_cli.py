@@ -296,6 +296,25 @@ def test_compare_scores_a_record_that_starts_anywhere(tmp_path, capsys):
     assert fit_csv.read_text().splitlines()[0].endswith("superheat_predicted_5,power_predicted_5")
     code, _, err = run(["compare", str(model), mid, "--horizon", "0"], capsys)
     assert code == 2 and "horizon" in err and err.count("\n") == 1
+    # a record of another day, 3 K and 400 W above the model's levels: scored at the model's operating
+    # point the levels swamp the fit; with --offset estimate the record's own levels are fitted and said
+    day = rec.part(1500)
+    day = Experiment(day.time, day.u, day.y + [3.0, 400.0], inputs=day.inputs, outputs=day.outputs)
+    other = str(day.to_csv(tmp_path / "day2.csv"))
+    code, out, err = run(["compare", str(model), other], capsys)
+    assert code == 0, err
+    held = float(out.split("superheat ")[1].split(" %")[0])
+    code, out, err = run(["compare", str(model), other, "--offset", "estimate", "--report", str(rep)], capsys)
+    assert code == 0, err
+    assert "output offsets estimated" in out and "scored at output levels" in out
+    own = float(out.split("superheat ")[1].split(" %")[0])
+    code, out, err = run(["compare", str(model), mid, "--offset", "estimate"], capsys)
+    same_day = float(out.split("superheat ")[1].split(" %")[0])
+    # the offsets take the shift exactly (least squares is invariant to it): the other day scores as the same
+    assert abs(own - same_day) <= 0.01 and own > held + 50.0, (held, own, same_day)
+    assert "output level, estimated" in rep.read_text()
+    code, _, err = run(["compare", str(model), other, "--offset", "guess"], capsys)
+    assert code == 2 and "--offset" in err
 
 
 @pytest.mark.parametrize("args, match", [

@@ -512,6 +512,10 @@ def test_step_tests_that_do_not_start_at_rest_or_drift_get_initial_states_or_a_d
     # the weakest channel (valve -> power here, its gain a fifth of the other's) decides; 6 seeds of each
     # case gave medians of 82 % (settling) and 92 % (drift)
     assert step_fit(ident.model, plant).min() > (60.0 if case == "settling" else 80.0)
+    if case == "drift":
+        # detrend="constant" says the records do not drift: no drift competes (it did, and won, before)
+        held = identify(tests, detrend="constant").model.provenance["operating_point"]
+        assert "linear drift" not in held and "detrend constant" in held
     # tests from rest without a drift take neither (the benchmark's path)
     clean, _ = _process_steps(np.random.default_rng(104))
     assert "competed" not in identify(clean).model.provenance["operating_point"]

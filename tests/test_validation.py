@@ -53,10 +53,37 @@ def test_free_response_is_c_a_to_the_k_with_dead_times():
     np.testing.assert_allclose(O[5, 0], m.C[0] @ np.linalg.matrix_power(m.A, 3), atol=1e-15)
 
 
+@pytest.mark.parametrize("initial_state", ["estimate", "zero"])
+def test_compare_estimates_a_records_own_output_levels(rng, initial_state):
+    # the same plant on another day, at other output levels (and input levels: their steady state is the
+    # initial state's): scored at the model's y0 the level difference swamps the dynamics; estimated with
+    # the initial state, the offsets come out exact and the fit is the dynamics'
+    m = _pair_model()
+    u = m.u0 + 5.0 + rng.standard_normal((300, 2))
+    shift = np.array([-3.0, 250.0])
+    x0 = np.zeros(3) if initial_state == "zero" else 5 * rng.standard_normal(3)
+    y = m.simulate(u, x0=x0) + shift
+    e = Experiment(np.arange(300.0), u, y)
+    held = compare(m, e, initial_state=initial_state)
+    np.testing.assert_array_equal(held.y0, m.y0)
+    own = compare(m, e, initial_state=initial_state, offset="estimate")
+    if initial_state == "estimate":
+        assert held.fit.min() < 50.0
+        assert own.fit.min() > 99.999999 and np.abs(own.simulated - y).max() < 1e-8
+        # the steady state of the other inputs is in the state, the level difference in the offsets
+        np.testing.assert_allclose(own.y0, m.y0 + shift, rtol=1e-9)
+    else:
+        # from rest the input levels' transient stays in the errors: only better, not exact (offsets take its mean)
+        assert own.fit.min() > held.fit.min()
+    assert own.y0.shape == (2,)
+
+
 def test_compare_bad_input():
     m = _pair_model()
     with pytest.raises(DataError, match="initial_state must be"):
         compare(m, Experiment(np.arange(10.0), np.ones((10, 2)), np.ones((10, 2))), initial_state="guess")
+    with pytest.raises(DataError, match="offset must be 'model'"):
+        compare(m, Experiment(np.arange(10.0), np.ones((10, 2)), np.ones((10, 2))), offset="record")
     with pytest.raises(DataError, match="needs 2"):
         compare(m, Experiment(np.arange(10.0), np.ones((10, 3)), np.ones((10, 2))))
 

@@ -130,6 +130,9 @@ def _build() -> _Parser:
     _add_reading_options(p)
     p.add_argument("--initial-state", default="estimate", choices=["estimate", "zero"],
                    help="estimate the record's initial state by least squares (default) or start from rest")
+    p.add_argument("--offset", default="model", choices=["model", "estimate"],
+                   help="the outputs' operating point: the model's (default), or estimated from the record with "
+                        "the initial state (a record taken at another operating level, e.g. another day)")
     p.add_argument("--horizon", type=int,
                    help="also score the HORIZON-step-ahead predictions (through the model's noise gain K; a model "
                         "without one predicts by simulating)")
@@ -297,20 +300,26 @@ def _compare(args: argparse.Namespace) -> int:
         if abs(exp.dt - model.dt) > 1e-6 * model.dt:
             raise ParameterError(f"{args.file} is sampled at dt={exp.dt:g} s but the model has dt={model.dt:g} s; "
                                  "resample the record to the model's sample time")
-    cmps = [compare(model, exp, initial_state=args.initial_state, horizon=args.horizon) for exp in segments]
+    cmps = [compare(model, exp, initial_state=args.initial_state, horizon=args.horizon, offset=args.offset)
+            for exp in segments]
     longest = int(np.argmax([e.n_samples for e in segments]))
     html = None
     if rep is not None:
         from .report import comparison_report
 
-        html = comparison_report(model, segments[longest], cmps[longest])
+        html = comparison_report(model, segments[longest], cmps[longest], initial_state=args.initial_state)
     how = "initial state estimated" if args.initial_state == "estimate" else "from rest"
+    if args.offset == "estimate":
+        how += ", output offsets estimated"
     lines = []
 
     def scored(what: str, fits) -> str:
         return f"{what}: " + ", ".join(f"{n} {f:.2f} %" for n, f in zip(model.outputs, fits))
     for exp, cmp in zip(segments, cmps):
         lines.append(scored(f"{exp.source}: simulation fit ({how})", cmp.fit))
+        if args.offset == "estimate":
+            lines.append(f"{exp.source}: scored at output levels " + ", ".join(
+                f"{n} {v:.6g} (model {m:.6g})" for n, v, m in zip(model.outputs, cmp.y0, model.y0)))
         if cmp.horizon is not None:
             src = "through the noise gain K" if model.noise_gain is not None else "no noise model: the simulation"
             lines.append(scored(f"{exp.source}: {cmp.horizon}-step prediction fit ({src})", cmp.prediction_fit))

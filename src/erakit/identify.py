@@ -11,13 +11,14 @@ fleet runner.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from ._progress import stage
 from ._validation import check_choice, check_int
@@ -330,6 +331,13 @@ class Identification:
         return block(f"erakit {__version__}: {self.method} identification, {self.model.n_states} states", parts)
 
 
+
+@functools.cache
+def _blas_threads() -> ThreadpoolController:
+    """The BLAS libraries loaded, found once: a fresh search costs 2 ms at every identification (a fleet
+    runs thousands), and numpy's and scipy's are loaded with erakit."""
+    return ThreadpoolController()
+
 def identify(experiments: Experiment | Sequence[Experiment],
              options: IdentifyOptions | Mapping[str, Any] | None = None, *,
              validate: Sequence[Experiment] = (), provenance: Mapping[str, Any] | None = None,
@@ -379,7 +387,7 @@ def identify(experiments: Experiment | Sequence[Experiment],
     # BLAS threads only contend on erakit's matrices (small, or FFT-structured where they are large:
     # the randomized Hankel SVD), with each other and with the cores a fleet's workers share; measured
     # by benchmarks/threads.py
-    with threadpool_limits(limits=1, user_api="blas"), np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+    with _blas_threads().limit(limits=1, user_api="blas"), np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         try:
             ident = _identify(experiments, opts, validate, provenance)
         except np.linalg.LinAlgError as exc:  # numpy's and scipy's alike
@@ -725,7 +733,8 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
         # record (what a drift looks like to a model without one): the plant was still settling (its initial
         # state) or a sensor drifts (a drift per record); each is searched
         raw = replace(problem, domain="raw")
-        alts += [replace(raw, initial_states=True)] + ([replace(raw, trend=True)] if o.detrend != "none" else [])
+        # a drift only where one may be chosen: detrend="constant" is the user's word that the records do not drift
+        alts += [replace(raw, initial_states=True)] + ([replace(raw, trend=True)] if o.detrend != "constant" else [])
     # on tests, a slow mode the records leave within a factor of 3 at best (a 95 % interval wider than half
     # its time constant) is what a drift or an unsettled start looks like to a model without them: where an
     # alternative explains the records without one, it is preferred; else BIC decides

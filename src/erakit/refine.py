@@ -446,6 +446,9 @@ class FitProblem:
     trend: bool = False
     slowest_mode: float | None = None
     whitening: tuple[NDArray[np.float64], ...] | None = None
+    # what depends on the records and the Markov parameters alone, shared by the problem's variants
+    # (``weighted``, ``with_feedthrough``: ``replace`` passes the same dict): the free D entries per dead times
+    _memo: dict = field(default_factory=dict, repr=False)
 
     def __post_init__(self) -> None:
         check_choice(self.domain, "domain", ("raw", "differenced"))
@@ -480,8 +483,11 @@ class FitProblem:
             return self.feedthrough
         if self.markov is None:
             return np.abs(model.D) > 0
-        h = remove_dead_times(self.markov, model.input_delay, model.output_delay)
-        return np.abs(h[0]) > FEEDTHROUGH_SIGMAS * markov_noise_std(h) + 1e-12 * np.abs(h).max()
+        key = ("feedthrough", model.input_delay.tobytes(), model.output_delay.tobytes())
+        if key not in self._memo:
+            h = remove_dead_times(self.markov, model.input_delay, model.output_delay)
+            self._memo[key] = np.abs(h[0]) > FEEDTHROUGH_SIGMAS * markov_noise_std(h) + 1e-12 * np.abs(h).max()
+        return self._memo[key].copy()
 
     def simulator(self, layout: Layout, model: StateSpaceModel, *, raw: bool | None = None,
                   settle: float | None = None) -> Simulator:

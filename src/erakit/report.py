@@ -445,20 +445,31 @@ def paper_report(repro: Any, ident: Identification, *, units: Mapping[str, str],
 
 
 def comparison_report(model: StateSpaceModel, experiment: Any, comparison: Any, *,
-                      title: str = "erakit: model against a record", units: Mapping[str, str] | None = None) -> str:
-    """An HTML page of :func:`erakit.validation.compare`: the fit per output and the plot."""
+                      title: str = "erakit: model against a record", units: Mapping[str, str] | None = None,
+                      initial_state: str = "estimate") -> str:
+    """An HTML page of :func:`erakit.validation.compare`: the fit per output and the plot (``initial_state``
+    as the comparison was made with)."""
     rows = [[n, f"{f:.2f}"] for n, f in zip(model.outputs, comparison.fit)]
     head = ["output", "fit [%]"]
     if getattr(comparison, "predicted", None) is not None:
         head.append(f"{comparison.horizon}-step prediction fit [%]")
         rows = [r + [f"{f:.2f}"] for r, f in zip(rows, comparison.prediction_fit)]
+    y0 = getattr(comparison, "y0", None)
+    moved = y0 is not None and not np.array_equal(y0, model.y0)
+    if moved:       # compare(offset="estimate"): the record's own levels, beside the model's
+        head.append("output level, estimated (model's)")
+        rows = [r + [f"{v:.6g} ({m:.6g})"] for r, v, m in zip(rows, y0, model.y0)]
     fig = plot_experiment(experiment.time, experiment.u, experiment.y_measured, comparison.simulated, experiment.inputs,
                           experiment.outputs, title=f"{experiment.source}: model against data",
                           fits=comparison.fit, units=units)
-    note = ("<p class=\"note\">Simulation of the model on the record's inputs from an initial state estimated by "
-            "least squares on the record (MATLAB compare's convention); fit = 100 (1 - ||y - yhat|| / "
-            "||y - mean y||).</p>")
-    if len(head) > 2:
+    start = ("an initial state estimated by least squares on the record (MATLAB compare's convention)"
+             if initial_state == "estimate" else "rest")
+    note = (f"<p class=\"note\">Simulation of the model on the record's inputs from {start}; fit = 100 (1 - "
+            "||y - yhat|| / ||y - mean y||).</p>")
+    if moved:
+        note += ("<p class=\"note\">Output levels: each output's offset estimated from the record with the initial "
+                 "state (a record at another operating level); the fit judges the dynamics, not the level.</p>")
+    if getattr(comparison, "predicted", None) is not None:
         note += ("<p class=\"note\">Predictions: each sample from the outputs measured up to "
                  f"{comparison.horizon} samples before it, through the model's noise gain K where it has one "
                  "(else the simulation).</p>")

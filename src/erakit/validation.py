@@ -121,6 +121,9 @@ class Comparison:
         ``K``); a model without one (white measurement noise) predicts by simulating.
     prediction_fit : ndarray, shape (p,), or None
         Fit in percent per output of the predictions.
+    y0 : ndarray, shape (p,), or None
+        The output operating point the record was scored at: the model's, or with
+        ``offset="estimate"`` the record's own, estimated with the initial state.
     """
 
     fit: NDArray[np.float64]
@@ -129,10 +132,11 @@ class Comparison:
     horizon: int | None = None
     predicted: NDArray[np.float64] | None = None
     prediction_fit: NDArray[np.float64] | None = None
+    y0: NDArray[np.float64] | None = None
 
 
 def compare(model: StateSpaceModel, experiment: Experiment, *, initial_state: str = "estimate",
-            horizon: int | None = None) -> Comparison:
+            horizon: int | None = None, offset: str = "model") -> Comparison:
     """Simulate ``model`` on a record's inputs and score it per output.
 
     The model maps ``u - u0`` to ``y - y0`` (its own operating point). With
@@ -143,7 +147,11 @@ def compare(model: StateSpaceModel, experiment: Experiment, *, initial_state: st
     line's contents, part of the initial state, and simulated as measured, as a model that carries the
     dead time as states would fit them); ``"zero"`` starts from rest. ``horizon`` (samples) also scores
     the ``horizon``-step-ahead predictions (:class:`Comparison`), the predictor started from that same
-    state.
+    state. ``offset="estimate"``: the outputs' operating point is the record's own, an offset per output
+    fitted by least squares with the initial state (a record from another day, at another operating
+    level: the model's own ``y0`` would score the level difference, not the dynamics); the default
+    ``"model"`` holds the model's ``y0``. A level the model was not told costs it the offset's fit:
+    ``Comparison.y0`` says what it was scored at.
 
     Examples
     --------
@@ -155,38 +163,54 @@ def compare(model: StateSpaceModel, experiment: Experiment, *, initial_state: st
     >>> y = m.simulate(u, x0=[3.0])                           # starts away from rest
     >>> bool(compare(m, Experiment(np.arange(200.0), u, y)).fit[0] > 99.99)
     True
+    >>> other_day = Experiment(np.arange(200.0), u, y + 40.0)  # the same plant at another level
+    >>> round(float(compare(m, other_day, offset="estimate").y0[0]), 6)
+    40.0
     """
     if initial_state not in ("estimate", "zero"):
         raise DataError(f"initial_state must be 'estimate' or 'zero'; got {initial_state!r}")
+    if offset not in ("model", "estimate"):
+        raise DataError(f"offset must be 'model' (the model's operating point) or 'estimate' (the record's own, "
+                        f"fitted); got {offset!r}")
     if len(experiment.inputs) != model.n_inputs or len(experiment.outputs) != model.n_outputs:
         raise DataError(f"{experiment.source} has {len(experiment.inputs)} input(s) and {len(experiment.outputs)} "
                         f"output(s); the model needs {model.n_inputs} ({', '.join(model.inputs)}) and "
                         f"{model.n_outputs} ({', '.join(model.outputs)})")
     forced = model.simulate(experiment.u - model.u0, deviation=True)
     x0 = np.zeros(model.n_states)
+    y0 = np.array(model.y0, dtype=float)
+    p, N = model.n_outputs, experiment.n_samples
     held = np.zeros(experiment.y.shape, bool)
+    # the state and the offsets from what was measured, not from a gap's fill-in
+    ok = np.ones(N, bool) if experiment.missing is None else experiment.measured
     if initial_state == "estimate" and model.n_states:
-        O = free_response(model, experiment.n_samples)
-        # the state from what was measured, not from a gap's fill-in
-        ok = np.ones(experiment.n_samples, bool) if experiment.missing is None else experiment.measured
         # a delayed output's first samples show the states before the record, moved by inputs before it: the
         # delay line's contents, part of the initial state (as where the dead time is carried by states), are
         # those samples themselves, and the state at the first sample fits the rest (held at C x0 instead, a
         # 3x3 model with 5-sample sensor dead times read 84 % on a record's last third, 92 % simulated through)
-        held = (np.arange(experiment.n_samples)[:, None] < model.output_delay[None, :]) & ok[:, None]
-        fit_rows = ok[:, None] & ~held
-        rest = experiment.y - model.y0 - forced
+        held = (np.arange(N)[:, None] < model.output_delay[None, :]) & ok[:, None]
+    fit_rows = ok[:, None] & ~held
+    free_state = initial_state == "estimate" and model.n_states > 0
+    if free_state or offset == "estimate":
+        # the columns: the free response of each initial state, and a constant per output for its offset
+        O = free_response(model, N) if free_state else np.zeros((N, p, 0))
+        if offset == "estimate":
+            O = np.concatenate([O, np.broadcast_to(np.eye(p), (N, p, p))], axis=2)
+        rest = experiment.y - y0 - forced
         # each output weighed by its own spread, so that units do not decide which output the state fits
         w = 1.0 / np.maximum(np.std(experiment.y[ok], axis=0), 1e-300)
-        x0 = np.linalg.lstsq((O * w[None, :, None])[fit_rows], (rest * w)[fit_rows], rcond=None)[0]
-        forced = forced + O @ x0
+        sol = np.linalg.lstsq((O * w[None, :, None])[fit_rows], (rest * w)[fit_rows], rcond=None)[0]
+        forced = forced + O @ sol
+        n_x = O.shape[2] - (p if offset == "estimate" else 0)
+        x0 = sol[:n_x] if free_state else x0
+        y0 = y0 + (sol[n_x:] if offset == "estimate" else 0.0)
     sim = forced + model.y0
     sim[held] = experiment.y[held]
     if horizon is None:
-        return Comparison(measured_fit(experiment, sim), sim, x0)
+        return Comparison(measured_fit(experiment, sim), sim, x0, y0=y0)
     k = check_int(horizon, "horizon", minimum=1)
-    pred = sim if model.noise_gain is None else _predictions(model, experiment, x0, k)
-    return Comparison(measured_fit(experiment, sim), sim, x0, k, pred, measured_fit(experiment, pred))
+    pred = sim if model.noise_gain is None else _predictions(model.replace(y0=y0), experiment, x0, k)
+    return Comparison(measured_fit(experiment, sim), sim, x0, k, pred, measured_fit(experiment, pred), y0=y0)
 
 
 def _predictions(model: StateSpaceModel, e: Experiment, x0: NDArray[np.float64], k: int) -> NDArray[np.float64]:
