@@ -387,7 +387,8 @@ def identify(experiments: Experiment | Sequence[Experiment],
     # BLAS threads only contend on erakit's matrices (small, or FFT-structured where they are large:
     # the randomized Hankel SVD), with each other and with the cores a fleet's workers share; measured
     # by benchmarks/threads.py
-    with _blas_threads().limit(limits=1, user_api="blas"), np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+    with _blas_threads().limit(limits=1, user_api="blas"), \
+            np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         try:
             ident = _identify(experiments, opts, validate, provenance)
         except np.linalg.LinAlgError as exc:  # numpy's and scipy's alike
