@@ -433,6 +433,19 @@ def test_a_record_taken_in_closed_loop_gets_a_noise_model(tmp_path):
         identify(e, noise_model="arma")
 
 
+def test_a_weak_drift_in_a_closed_loop_record_is_weighed_by_prediction_error():
+    # the white-noise fit of this closed-loop record takes a drift for 0.7 % of its residual variance (the
+    # disturbance the loop leaves, coloured by the plant); kept into the prediction-error fit, the weakest
+    # step fit was -10.7 %. Fitted both ways by prediction error, the noise model explains it: BIC prefers
+    # no drift, and the weakest channel fits 62.5 % (numpy 2.4.6 / scipy 1.17.1)
+    from erakit.benchmark import cooling_plant, simulate_closed_loop_test
+    ident = identify(simulate_closed_loop_test(seed=3))
+    said = ident.model.provenance["operating_point"]
+    assert "linear drift" not in said and "is the noise model's (prediction error: BIC" in said
+    assert ident.refinement.criterion == "prediction-error"
+    assert step_fit(ident.model, cooling_plant(dt=2.0)).min() > 40.0
+
+
 def test_open_loop_records_keep_the_output_error_plant_and_gain_its_noise_model(monkeypatch):
     from scipy.signal import lfilter
 

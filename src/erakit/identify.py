@@ -33,8 +33,8 @@ from .markov import (MarkovEstimate, OkidEstimate, estimate_dead_times, fit_doma
 from .models import StateSpaceModel
 from .refine import (AR_MAX_ORDER, AR_MIN_GAIN, FitProblem, Refinement, noise_autoregression, record_residuals,
                      unit_root_t)
-from .search import (SearchPolicy, compete_channels, dead_times_located, fit_noise_model, fold_fast_mode, scan_orders,
-                     walk_dead_times)
+from .search import (SearchPolicy, Selected, compete_channels, dead_times_located, fit_noise_model, fold_fast_mode,
+                     scan_orders, walk_dead_times)
 from .validation import ResidualTests, compare, measured_fit, residual_tests
 
 __all__ = ["DETRENDS", "Detrend", "Identification", "IdentifyOptions", "METHODS", "Method", "NOISE_MODELS",
@@ -760,6 +760,7 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
         note = ("; a rest period moves or the fit from rest needs a mode slower than a third of the record: "
                 "fits with each record's initial state and with a drift per record competed")
     drift_share = 0.0
+    undrifted = None        # the fit before a drift was taken: the noise model may explain what it did
     if o.detrend == "auto" and general and not chosen.trend:
         drifting = replace(chosen, trend=True)
         drift = drifting.weighted(ref.weights).fit(ref.model, budget=o.policy.fit_budget, covariance=True,
@@ -771,6 +772,7 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
             note = f": BIC {drift.bic():.1f} against {ref.bic():.1f} without the drift"
             # the share of the residual variance the drift explains (BIC per residual is log SSE)
             share = drift_share = 1 - np.exp(-(ref.bic() - drift.bic()) / ref.n_residuals)
+            undrifted = (res, ref, notes, chosen, note)
             ref, chosen = replace(drift, model=drift.model.replace(uncertainty=drift.uncertainty())), drifting
             if share >= DRIFT_REDO:
                 # the drift was the records' largest unexplained part, and the search spent modes on it:
@@ -803,17 +805,36 @@ def _refined(problem: FitProblem, real: Realizations, o: IdentifyOptions, *, gen
         # was closed its order and channels are searched again by prediction error
         forced = o.noise_model == "innovations"
         plant = forced or closed
-        # ERA's realizations of other orders, at the dead times the likelihood settled (not the estimate's)
-        delays = dict(input_delay_s=ref.model.input_delay_s, output_delay_s=ref.model.output_delay_s)
-        noise = fit_noise_model(chosen, ref, closed_loop=closed, forced=forced, policy=o.policy,
-                                realize=(lambda n: real.at(n).model.replace(**delays)) if o.order == "auto" else None)
+
+        def with_noise(chosen: FitProblem, ref: Refinement) -> tuple[Selected, Refinement | None]:
+            # ERA's realizations of other orders, at the dead times the likelihood settled (not the estimate's)
+            delays = dict(input_delay_s=ref.model.input_delay_s, output_delay_s=ref.model.output_delay_s)
+            noise = fit_noise_model(chosen, ref, closed_loop=closed, forced=forced, policy=o.policy,
+                                    realize=(lambda n: real.at(n).model.replace(**delays)) if o.order == "auto"
+                                    else None)
+            final = chosen.fit_innovations(noise.refinement, budget=o.policy.fit_budget, covariance=True) \
+                if noise.changed and plant else None
+            return noise, final
+
+        noise, final = with_noise(chosen, ref)
+        if closed and final is not None and undrifted is not None and drift_share < DRIFT_REDO:
+            # closed loop (open-loop records leave such a drift to the noise autoregression, above): the drift
+            # the white-noise likelihood took on weak evidence may be the disturbance the noise model explains
+            # (closed-loop records of the cooling benchmark: the drift kept, the weakest step
+            # fit -10.7 % where 62.5 % without it): fitted both ways by prediction error, the lower BIC stays
+            _, ref_nd, _, chosen_nd, _ = undrifted
+            noise_nd, final_nd = with_noise(chosen_nd, ref_nd)
+            if final_nd is not None and final_nd.bic() < final.bic():
+                res, ref, notes, chosen, note = undrifted
+                note = f"; the drift the white-noise fit took ({note.lstrip(': ')}) is the noise model's " \
+                       f"(prediction error: BIC {final_nd.bic():.1f} against {final.bic():.1f} with it)"
+                noise, final = noise_nd, final_nd
         if noise.changed and not plant:
             # open loop: the output-error plant and its intervals, with its own noise model beside them
             ref = replace(ref, model=ref.model.replace(
                 noise_gain=noise.refinement.noise_gain, innovations_covariance=noise.refinement.innovations_covariance,
                 provenance={**ref.model.provenance, "noise_model": noise.reason}))
-        elif noise.changed:
-            final = chosen.fit_innovations(noise.refinement, budget=o.policy.fit_budget, covariance=True)
+        elif final is not None:
             reason = f"{res.order.reason}; {noise.reason}"
             res = replace(res, order=replace(res.order, order=final.model.n_states, rule="bic", reason=reason))
             ref = replace(final, model=final.model.replace(uncertainty=final.uncertainty(), provenance={
