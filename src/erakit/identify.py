@@ -331,12 +331,12 @@ class Identification:
         return block(f"erakit {__version__}: {self.method} identification, {self.model.n_states} states", parts)
 
 
-
 @functools.cache
 def _blas_threads() -> ThreadpoolController:
     """The BLAS libraries loaded, found once: a fresh search costs 2 ms at every identification (a fleet
     runs thousands), and numpy's and scipy's are loaded with erakit."""
     return ThreadpoolController()
+
 
 def identify(experiments: Experiment | Sequence[Experiment],
              options: IdentifyOptions | Mapping[str, Any] | None = None, *,
