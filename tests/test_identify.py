@@ -561,6 +561,37 @@ def test_step_tests_under_a_slow_disturbance_are_fitted_with_its_autoregression(
         assert not any(advice in w for w in ident.warnings) and any(advice in w for w in white.warnings)
 
 
+def test_whitening_rounds_end_where_the_whitened_fits_own_errors_are_white(monkeypatch):
+    # a round whose re-estimated autoregression is empty on every output: the noise is white by the whitened
+    # fit's own errors, and a search without a noise model would be the white-noise search again (a 4x4
+    # record of 6,400 samples under white noise ran two such searches, 10 s of 37). The rounds end there
+    # and the white-noise fit stays
+    from scipy.signal import lfilter
+    mod = sys.modules["erakit.identify"]
+    rng = np.random.default_rng(50)
+    tests = [Experiment(e.time, e.u, e.y + lfilter([1.0], [1, -0.9], rng.normal(size=e.y.shape), axis=0)
+                        * 0.3 * np.array([1.2, 7.0]), inputs=e.inputs, outputs=e.outputs)
+             for e in simulate_step_tests(noise="none")]
+    real_ar, calls, searches = mod.noise_autoregression, [], []
+    real_select = mod._select
+
+    def ar(errors, **kw):
+        calls.append(1)
+        got = real_ar(errors, **kw)
+        # the first estimate (the white-noise fit's errors) as it is; the round's re-estimate white
+        return got if len(calls) == 1 else ([np.ones(1) for _ in got[0]], *got[1:])
+
+    def select(problem, *a, **kw):
+        searches.append(problem.whitening is not None)
+        return real_select(problem, *a, **kw)
+    monkeypatch.setattr(mod, "noise_autoregression", ar)
+    monkeypatch.setattr(mod, "_select", select)
+    ident = identify(tests)
+    # the white-noise search, the whitened one, and no more: the re-estimate ended the rounds
+    assert len(calls) == 2 and searches.count(True) == 1
+    assert "noise_autoregression" not in ident.model.provenance
+
+
 def test_a_slow_start_is_not_taken_for_a_dead_time():
     # two lags (30 s and 10 s), no dead time, 1 % noise: the step response starts slowly, the dead-time
     # estimate read 6 s here and a third state fitted it; the orders are scanned once more without dead

@@ -991,6 +991,11 @@ def _whitened(problem: FitProblem, real: Realizations, o: IdentifyOptions,
         if change <= WHITEN_SETTLED:
             break
         white = replace(white, whitening=again)
+        if all(len(c) == 1 for c in again):
+            # the whitened fit's own errors are white: no noise model is needed, and a search with none is
+            # the white-noise search again (a 4x4 record of 6,400 samples under white noise: two more searches,
+            # 10 s of 37, which ended on a fit BIC rejected)
+            break
         if change > WHITEN_RESEARCH:
             # the first filter came from a fit whose slow errors looked like noise: the search is redone
             # with the noise model its own whitened fit shows (else the structure keeps the first one's bias)
