@@ -924,7 +924,7 @@ def _whitened(problem: FitProblem, real: Realizations, o: IdentifyOptions,
     random walk differencing whitens may be an autoregression short of one): the searches redone on the
     raw records with each output's noise autoregression (:func:`~erakit.refine.noise_autoregression` of
     ``selected``'s residuals) whitening data and model, the autoregression re-estimated on the whitened
-    fit's residuals until it settles (generalized least squares, Clarke's iteration: at most
+    fit's residuals until it settles or shows none (generalized least squares, Clarke's iteration: at most
     ``WHITEN_ROUNDS``), kept where its BIC, the coefficients counted, is lower by ``AR_MIN_GAIN``. A
     white-noise fit of such records weighs the disturbance as dynamics, and its BIC counts every
     correlated sample as new evidence; its intervals are too narrow by the same count. Step and pulse
