@@ -137,6 +137,9 @@ def test_demo_writes_report(tmp_path, capsys):
         assert f"Figure {k}." in page
     assert "8.6478e+04" in page and "1.9499e+09" in page
     assert load_model(tmp_path / "d" / "model.json").n_states == 6
+    # noise-free tests fit to rounding: the residual table does not call rounding errors coloured (it read
+    # "white: NO", Ljung-Box p = 0, beside fits of 100.00 % and no warning)
+    assert "n/a (exact fit)" in page and "<td>NO</td>" not in page
 
 
 def test_identify_with_validation_and_report_sections(tmp_path, capsys):
@@ -161,6 +164,8 @@ def test_identify_with_validation_and_report_sections(tmp_path, capsys):
     assert "<th>channel</th>" in page and "<td>valve -&gt; power</td>" in page
     # a refined model's modes have no ERA indicators: no empty columns for them, and a note why
     assert "<th>EMAC</th>" not in page and "belong to its realization" in page
+    # measured tests: the residual tests apply
+    assert "n/a (exact fit)" not in page and "Ljung-Box p" in page
     shared = tmp_path / "shared.json"
     code, stdout, err = run(["identify", *fit, *IO, "-o", str(shared), "--structure", "shared"], capsys)
     assert code == 0, err
