@@ -366,3 +366,21 @@ def test_a_wide_model_s_figures_are_laid_out_without_the_constrained_layout():
         box = ax.get_position()
         assert 0 < box.x0 < box.x1 < 1 and 0 < box.y0 < box.y1 < 1
         assert ax.title.get_window_extent(renderer).y1 <= top
+
+
+@pytest.mark.parametrize("values", [np.geomspace(50.0, 1.5, 12), np.geomspace(1e2, 1e-12, 22)])
+def test_log_axes_label_their_decades_not_every_minor_tick(values):
+    # a singular-value axis spanning 1.5 decades (the paper's Figure 10): matplotlib labelled its minor ticks
+    # ("3x10^1 4x10^1 6x10^0 ..."), which ran into each other; the labels are major ticks, none overlapping
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from erakit.plots import plot_singular_values
+
+    ax = plot_singular_values(values)
+    renderer = FigureCanvasAgg(ax.figure).get_renderer()
+    assert not any(t.get_text() for t in ax.yaxis.get_minorticklabels())
+    shown = [t for t in ax.yaxis.get_majorticklabels() if t.get_text() and t.get_visible()
+             and ax.get_ylim()[0] <= t.get_position()[1] <= ax.get_ylim()[1]]
+    assert len(shown) >= 2
+    boxes = sorted((t.get_window_extent(renderer) for t in shown), key=lambda b: b.y0)
+    assert all(a.y1 <= b.y0 for a, b in zip(boxes, boxes[1:]))

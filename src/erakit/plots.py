@@ -60,6 +60,17 @@ def _label(name: str, units: Mapping[str, str] | None) -> str:
     return f"{name} [{u}]" if u else name
 
 
+def _log_ticks(axis: Any) -> None:
+    """A log axis labelled at its decades only (1, 2 and 5 of each where it spans fewer than three): matplotlib
+    labels a short axis's minor ticks too, and their labels ("3x10^1 4x10^1 ...") run into each other."""
+    from matplotlib import ticker
+
+    lo, hi = sorted(axis.get_view_interval())
+    if lo > 0 and hi > lo and np.log10(hi / lo) < 3:
+        axis.set_major_locator(ticker.LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+    axis.set_minor_formatter(ticker.NullFormatter())
+
+
 def plot_singular_values(s: NDArray[np.float64], *, order: int | None = None, noise_floor: float | None = None,
                          title: str = "Hankel singular values", ax: Any = None, n_show: int = 40) -> Any:
     """Singular values of H(0) on a log scale, with the chosen order and the noise floor."""
@@ -78,6 +89,7 @@ def plot_singular_values(s: NDArray[np.float64], *, order: int | None = None, no
     ax.set_title(title, fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
+    _log_ticks(ax.yaxis)
     return ax
 
 
@@ -190,6 +202,7 @@ def plot_stabilization(stab: Any, *, order: int | None = None, ax: Any = None) -
     ax.set_ylabel("model order")
     ax.set_title("Stabilization diagram (triangles: real poles, circles: pairs; filled = settled)", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
+    _log_ticks(ax.xaxis)
     return ax.figure
 
 
@@ -253,7 +266,9 @@ def plot_frequency_response(models: Sequence[tuple[str, Any]], *, frequency_hz: 
             ax.set_title(f"{first.inputs[j]} -> {first.outputs[i]}", fontsize=9, y=1.0)
             ax.set_ylabel("|G|" + (f" [{per}]" if per != "/" else ""), fontsize=8)
             ax.grid(True, which="both", alpha=0.3)
-            ax.tick_params(which="both", labelsize=7)     # a log axis under a decade labels its minor ticks
+            ax.tick_params(which="both", labelsize=7)
+            _log_ticks(ax.xaxis)
+            _log_ticks(ax.yaxis)
             if i == p - 1:
                 ax.set_xlabel("frequency [Hz]", fontsize=8)
     axes[0, 0].legend(fontsize=7)
@@ -313,6 +328,7 @@ def plot_rga(ia: Any, *, inputs: Sequence[str], outputs: Sequence[str], ax: Any 
     ax.set_ylabel("|relative gain|", fontsize=8)
     ax.grid(True, which="both", alpha=0.3)
     ax.tick_params(labelsize=8)
+    _log_ticks(ax.xaxis)
     ax.legend(fontsize=7)
     ax.set_title("RGA over frequency (solid: the recommended pairing)", fontsize=9)
     return ax
