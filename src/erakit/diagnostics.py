@@ -21,7 +21,12 @@ from .models import StateSpaceModel
 from .refine import noise_colour
 from .validation import ResidualTests
 
-__all__ = ["FEEDBACK_DETERMINED", "FEEDBACK_LAGS", "FEEDBACK_SHARE", "feedback_inputs", "identification_warnings"]
+__all__ = ["EXACT_FIT", "FEEDBACK_DETERMINED", "FEEDBACK_LAGS", "FEEDBACK_SHARE", "feedback_inputs",
+           "identification_warnings"]
+
+#: Fits (%) above this on every record and output: the model reproduces the records to rounding, and its
+#: residuals are rounding errors, not noise (their whiteness says nothing: no warning, no verdict in the report).
+EXACT_FIT = 99.9999
 
 
 def identification_warnings(model: StateSpaceModel, res: EraResult, est: MarkovEstimate, records: Records,
@@ -65,7 +70,7 @@ def identification_warnings(model: StateSpaceModel, res: EraResult, est: MarkovE
         for k, name in enumerate(model.outputs):
             if row[k] < POOR_FIT and k not in still:
                 out.append(_poor_fit(model, e, i, name, float(row[k]), resid.white[k]))
-    exact = bool(np.all(fits > 99.9999))
+    exact = bool(np.all(fits > EXACT_FIT))
     for k, name in enumerate(model.outputs):
         if not resid.white[k] and not exact:  # rounding-level residuals of exact data are not noise
             out.append(f"the residuals of {name} are not white (Ljung-Box p = {resid.whiteness_p[k]:.2g}): "

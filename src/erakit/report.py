@@ -16,6 +16,7 @@ import numpy as np
 from ._version import __version__
 from .identify import Identification
 from ._validation import jsonable
+from .diagnostics import EXACT_FIT
 from .models import StateSpaceModel, nonminimum_phase_zeros
 from .order import hankel_noise_floor
 from .plots import (figure_png, plot_closed_loop, plot_experiment, plot_frequency_response, plot_poles_zeros,
@@ -217,14 +218,14 @@ def identification_report(ident: Identification, *, title: str = "erakit identif
         val.append("<p class=\"note\">No held-out record was given (use --validate FILE).</p>")
     r = ident.residuals
     if r is not None:
-        # an exact fit's residuals are rounding, not noise: their whiteness says nothing (as the warnings hold)
-        exact = bool(np.all(np.asarray(ident.fits) > 99.9999))
+        # an exact fit's residuals are rounding, not noise (as the warnings hold)
+        exact = bool(np.all(np.asarray(ident.fits) > EXACT_FIT))
         rows = [[name, f"{r.whiteness_p[i]:.3g}", "n/a (exact fit)" if exact else "yes" if r.white[i] else "NO",
                  *(f"{r.cross_max[i, j]:.3g}" for j in range(model.n_inputs))] for i, name in enumerate(model.outputs)]
         val.append(f"<h3>Residual tests (records used, lags 1..{r.lags})</h3>" +
                    _table(["output", "Ljung-Box p", "white (1 %)", *(f"max |r| with {n}" for n in model.inputs)], rows) +
                    f"<p class=\"note\">Cross-correlation bound (99 %): {r.cross_bound:.3g}."
-                   + (" The model reproduces the records to rounding (fits above 99.9999 %): the residuals are "
+                   + (f" The model reproduces the records to rounding (fits above {EXACT_FIT:g} %): the residuals are "
                       "rounding errors, not noise, and their tests do not apply." if exact else "") + "</p>")
     sections.append(("validation", "Validation and residuals", "".join(val)))
     # step responses
