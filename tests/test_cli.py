@@ -319,7 +319,7 @@ def test_compare_scores_a_record_that_starts_anywhere(tmp_path, capsys):
     assert abs(own - same_day) <= 0.01 and own > held + 50.0, (held, own, same_day)
     assert "output level, estimated" in rep.read_text()
     code, _, err = run(["compare", str(model), other, "--offset", "guess"], capsys)
-    assert code == 2 and "--offset" in err
+    assert code == 2 and err.startswith("erakit: error:") and "--offset" in err and err.count("\n") == 1
 
 
 @pytest.mark.parametrize("args, match", [
